@@ -1,0 +1,91 @@
+"""The small interfaces every backend implements.
+
+A backend is chosen by config; everything downstream of these interfaces (target cache, field, loss, query)
+is the same code whatever the backend. SAM + OpenCLIP + DINO are the vision backends; the synthetic scene's
+label backends (``labels.py``) are ground-truth stand-ins with the same interfaces.
+"""
+
+from __future__ import annotations
+
+import abc
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+from jaxtyping import Bool, Float, UInt8
+
+
+@dataclass
+class Segmentation:
+    """The object masks of one image."""
+
+    masks: Bool[np.ndarray, "M H W"]
+    """One boolean mask per object; M may be 0."""
+    labels: Optional[List[str]] = None
+    """Class names, only from ground-truth segmenters (None for SAM)."""
+
+    def __post_init__(self) -> None:
+        if self.masks.ndim != 3 or self.masks.dtype != np.bool_:
+            raise ValueError(f"masks must be a bool array [M, H, W], got {self.masks.dtype} {self.masks.shape}")
+        if self.labels is not None and len(self.labels) != len(self.masks):
+            raise ValueError(f"{len(self.labels)} labels for {len(self.masks)} masks")
+
+    @property
+    def num_masks(self) -> int:
+        return int(self.masks.shape[0])
+
+
+class Backend(abc.ABC):
+    """Something whose settings change the targets it produces, so they key the target cache."""
+
+    @abc.abstractmethod
+    def settings(self) -> Dict[str, Any]:
+        """JSON-serialisable settings that determine the output (model name, checkpoint, thresholds...)."""
+
+    def cache_key(self) -> str:
+        return json.dumps({"class": type(self).__name__, **self.settings()}, sort_keys=True, default=str)
+
+
+class Segmenter(Backend):
+    """Image -> object masks."""
+
+    @abc.abstractmethod
+    def segment(self, image: UInt8[np.ndarray, "H W 3"], image_path: Path) -> Segmentation:
+        """Masks of one image. ``image_path`` lets ground-truth segmenters find their annotation."""
+
+
+class ImageTextEncoder(Backend):
+    """A joint image-text embedding space (CLIP or a stand-in). Outputs are L2-normalised."""
+
+    embedding_dim: int
+
+    @abc.abstractmethod
+    def encode_text(self, texts: Sequence[str]) -> Float[torch.Tensor, "N D"]:
+        """Unit-norm text embeddings, float32, on the encoder's device."""
+
+    @abc.abstractmethod
+    def encode_regions(
+        self, image: UInt8[np.ndarray, "H W 3"], segmentation: Segmentation
+    ) -> Float[torch.Tensor, "M D"]:
+        """Unit-norm embedding of each masked object of ``image``, float32."""
+
+
+class DenseFeatureExtractor(Backend):
+    """Image -> a dense feature map (DINO), used as a regularising target."""
+
+    feature_dim: int
+
+    @abc.abstractmethod
+    def extract(self, image: UInt8[np.ndarray, "H W 3"]) -> Float[torch.Tensor, "h w C"]:
+        """Features on a patch grid (h, w need not equal H, W), float32, on the CPU."""
+
+
+def weights_missing_error(what: str, expected: Path, how: str) -> FileNotFoundError:
+    """The one error message shape for weights that are not on disk (nothing here downloads)."""
+    return FileNotFoundError(
+        f"{what} weights not found at '{expected}'. o3drf never downloads weights while a model is built. "
+        f"Obtain them with: {how}  and pass the path in the config."
+    )
