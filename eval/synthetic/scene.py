@@ -1,0 +1,229 @@
+"""The procedural tabletop scene: what is where, in metres, with exact ground-truth meshes.
+
+World frame: +Z up, the floor's top face is the plane z = 0, the scene centre is above the origin. Every object
+is a watertight triangle mesh resting on the floor (its lowest vertex at z = 0), with a class name that no other
+object shares, so one instance id per class. Sizes, colours, rotations about +Z and floor positions are jittered
+from the seed; objects keep a gap between their floor footprints, so no two interpenetrate.
+
+Vertices are rounded to float32 when the scene is built because the meshes are written as float32 PLY: the
+rendered geometry and the stored ground truth are then the same numbers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, List, Tuple
+
+import numpy as np
+import trimesh
+from jaxtyping import Float
+
+FLOOR_HALF_EXTENT = 0.8
+"""The floor is a 1.6 m x 1.6 m slab."""
+FLOOR_THICKNESS = 0.04
+FLOOR_CHECKER_CELL = 0.1
+"""Side of one floor checker square (metres)."""
+PLACEMENT_HALF_EXTENT = 0.55
+"""Object footprint centres are drawn from [-h, h]^2, which keeps every footprint on the floor."""
+FOOTPRINT_GAP = 0.02
+"""Minimum clearance between two objects' floor footprints (metres)."""
+SCENE_CENTRE: Tuple[float, float, float] = (0.0, 0.0, 0.06)
+"""The point every camera looks at."""
+FLOOR_NAME = "floor"
+
+
+@dataclass(frozen=True)
+class CheckerTexture:
+    """Albedo modulated by a checkerboard, so that views have features to match.
+
+    ``planar`` boards vary in x, y only (the floor: its top face is the plane z = 0, where a z-dependent board
+    would flicker with the sign of rounding noise); solid boards vary in x, y, z (objects).
+    """
+
+    cell: float
+    """Side of one square (metres)."""
+    dark_factor: float
+    """Albedo multiplier of the dark squares (the light squares keep the albedo)."""
+    offset: Tuple[float, float, float]
+    """Shifts the board so objects of one scene do not share square boundaries."""
+    planar: bool
+
+    def factor(self, points: Float[np.ndarray, "N 3"]) -> Float[np.ndarray, " N"]:
+        cells = np.floor((points - np.asarray(self.offset)) / self.cell).astype(np.int64)
+        if self.planar:
+            parity = (cells[:, 0] + cells[:, 1]) % 2
+        else:
+            parity = cells.sum(axis=1) % 2
+        return np.where(parity == 0, 1.0, self.dark_factor)
+
+
+@dataclass(frozen=True)
+class SceneObject:
+    """One labelled object (or the floor)."""
+
+    name: str
+    """Class name, unique within the scene."""
+    instance_id: int
+    """Value of its pixels in the instance maps (0 is background)."""
+    mesh: trimesh.Trimesh
+    """Watertight, world frame, metres."""
+    albedo: Tuple[float, float, float]
+    """Linear RGB in [0, 1] before texture and shading."""
+    texture: CheckerTexture
+    evaluate: bool
+    """Whether the 3D evaluation scores it (the floor is labelled, so its pixels get targets, but not scored)."""
+
+    @property
+    def slug(self) -> str:
+        """File-name form of the class name."""
+        return self.name.replace(" ", "_")
+
+
+@dataclass(frozen=True)
+class Scene:
+    seed: int
+    objects: Tuple[SceneObject, ...]
+    """The floor first, then the objects, instance ids 1, 2, ... in order."""
+    centre: Tuple[float, float, float]
+    """Look-at point of the cameras."""
+
+    def object_by_name(self, name: str) -> SceneObject:
+        for obj in self.objects:
+            if obj.name == name:
+                return obj
+        raise KeyError(f"no object named '{name}' in the scene; names: {[o.name for o in self.objects]}")
+
+
+@dataclass(frozen=True)
+class _Blueprint:
+    """How to build one object class before it is placed."""
+
+    name: str
+    albedo: Tuple[float, float, float]
+    checker_cell: float
+    make_mesh: Callable[[np.random.Generator], trimesh.Trimesh]
+    """Mesh centred on the origin in x, y, at its final orientation except the random yaw."""
+
+
+def _jitter(rng: np.random.Generator, value: float, spread: float = 0.15) -> float:
+    return float(value * rng.uniform(1.0 - spread, 1.0 + spread))
+
+
+def _lying_along_x(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """Turns a mesh built along +Z (trimesh's cylinders and capsules) to lie along +X."""
+    mesh.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [0.0, 1.0, 0.0]))
+    return mesh
+
+
+def _blueprints() -> List[_Blueprint]:
+    # Order fixes the instance ids and the draw order from the generator, hence the scene of a seed.
+    c = trimesh.creation
+    return [
+        _Blueprint(
+            "red box", (0.85, 0.15, 0.12), 0.04,
+            lambda r: c.box((_jitter(r, 0.16), _jitter(r, 0.12), _jitter(r, 0.10))),
+        ),
+        _Blueprint(
+            "blue sphere", (0.15, 0.30, 0.85), 0.035,
+            lambda r: c.icosphere(subdivisions=3, radius=_jitter(r, 0.08)),
+        ),
+        _Blueprint(
+            "green cylinder", (0.15, 0.70, 0.25), 0.04,
+            lambda r: c.cylinder(radius=_jitter(r, 0.05), height=_jitter(r, 0.24), sections=32),
+        ),
+        _Blueprint(
+            "yellow torus", (0.92, 0.82, 0.15), 0.03,
+            lambda r: c.torus(
+                major_radius=_jitter(r, 0.08), minor_radius=_jitter(r, 0.025), major_sections=48, minor_sections=16
+            ),
+        ),
+        # Thin: about 2 pixels wide at the default resolution and camera distance.
+        _Blueprint(
+            "pencil", (0.35, 0.25, 0.18), 0.03,
+            lambda r: _lying_along_x(
+                c.cylinder(radius=_jitter(r, 0.01, 0.1), height=_jitter(r, 0.30, 0.1), sections=12)
+            ),
+        ),
+        # Small: about 4 pixels across.
+        _Blueprint(
+            "marble", (0.55, 0.85, 0.95), 0.015,
+            lambda r: c.icosphere(subdivisions=2, radius=_jitter(r, 0.022, 0.1)),
+        ),
+        _Blueprint(
+            "purple cone", (0.55, 0.20, 0.70), 0.035,
+            lambda r: c.cone(radius=_jitter(r, 0.06), height=_jitter(r, 0.16), sections=32),
+        ),
+        _Blueprint(
+            "orange capsule", (0.95, 0.50, 0.10), 0.03,
+            lambda r: _lying_along_x(c.capsule(height=_jitter(r, 0.11), radius=_jitter(r, 0.035), count=[16, 16])),
+        ),
+        # Tall and narrow: hides parts of other objects from many views.
+        _Blueprint(
+            "grey pillar", (0.60, 0.60, 0.62), 0.05,
+            lambda r: c.box((_jitter(r, 0.07), _jitter(r, 0.07), _jitter(r, 0.40))),
+        ),
+    ]
+
+
+def _as_float32_geometry(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    vertices = np.asarray(mesh.vertices, dtype=np.float32).astype(np.float64)
+    return trimesh.Trimesh(vertices=vertices, faces=np.asarray(mesh.faces), process=False)
+
+
+def _floor(rng: np.random.Generator) -> SceneObject:
+    slab = trimesh.creation.box((2 * FLOOR_HALF_EXTENT, 2 * FLOOR_HALF_EXTENT, FLOOR_THICKNESS))
+    slab.apply_translation((0.0, 0.0, -FLOOR_THICKNESS / 2))
+    albedo = tuple(float(np.clip(v + rng.uniform(-0.04, 0.04), 0.0, 1.0)) for v in (0.78, 0.72, 0.62))
+    return SceneObject(
+        name=FLOOR_NAME,
+        instance_id=1,
+        mesh=_as_float32_geometry(slab),
+        albedo=albedo,  # type: ignore[arg-type]
+        texture=CheckerTexture(cell=FLOOR_CHECKER_CELL, dark_factor=0.45, offset=(0.0, 0.0, 0.0), planar=True),
+        evaluate=False,
+    )
+
+
+def _footprint_radius(mesh: trimesh.Trimesh) -> float:
+    """Radius of the smallest origin-centred disc containing the mesh's floor projection."""
+    return float(np.max(np.linalg.norm(mesh.vertices[:, :2], axis=1)))
+
+
+def build_scene(seed: int, max_placement_tries: int = 2000) -> Scene:
+    """The scene of one seed: the floor plus nine objects of distinct classes (deterministic in ``seed``)."""
+    rng = np.random.default_rng(seed)
+    objects: List[SceneObject] = [_floor(rng)]
+    placed: List[Tuple[np.ndarray, float]] = []
+    for instance_id, blueprint in enumerate(_blueprints(), start=2):
+        mesh = blueprint.make_mesh(rng)
+        mesh.apply_transform(trimesh.transformations.rotation_matrix(rng.uniform(0.0, 2 * np.pi), [0.0, 0.0, 1.0]))
+        mesh.apply_translation((0.0, 0.0, -mesh.bounds[0, 2]))
+        radius = _footprint_radius(mesh)
+        for _ in range(max_placement_tries):
+            centre_xy = rng.uniform(-PLACEMENT_HALF_EXTENT, PLACEMENT_HALF_EXTENT, size=2)
+            if all(np.linalg.norm(centre_xy - other) >= radius + r + FOOTPRINT_GAP for other, r in placed):
+                break
+        else:
+            raise RuntimeError(
+                f"could not place '{blueprint.name}' without overlap after {max_placement_tries} tries (seed {seed})"
+            )
+        placed.append((centre_xy, radius))
+        mesh.apply_translation((centre_xy[0], centre_xy[1], 0.0))
+        albedo = tuple(float(np.clip(v + rng.uniform(-0.05, 0.05), 0.0, 1.0)) for v in blueprint.albedo)
+        checker_offset = tuple(float(v) for v in rng.uniform(0.0, blueprint.checker_cell, size=3))
+        objects.append(
+            SceneObject(
+                name=blueprint.name,
+                instance_id=instance_id,
+                mesh=_as_float32_geometry(mesh),
+                albedo=albedo,  # type: ignore[arg-type]
+                texture=CheckerTexture(
+                    cell=_jitter(rng, blueprint.checker_cell, 0.1),
+                    dark_factor=0.6,
+                    offset=checker_offset,  # type: ignore[arg-type]
+                    planar=False,
+                ),
+                evaluate=True,
+            )
+        )
+    return Scene(seed=seed, objects=tuple(objects), centre=SCENE_CENTRE)

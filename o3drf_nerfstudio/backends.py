@@ -1,0 +1,79 @@
+"""Which segmenter, image-text encoder and dense feature extractor make the targets, chosen by config.
+
+``--pipeline.backends.segmenter sam|labels``, ``--pipeline.backends.image-text-encoder openclip|labels`` and
+``--pipeline.backends.dense-features dino|none``. The vision backends (SAM, OpenCLIP, DINO) are the method;
+the label backends are ground-truth stand-ins for the synthetic scene (no weights needed).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Literal, Optional
+
+from o3drf_nerfstudio.encoders.base import DenseFeatureExtractor, ImageTextEncoder, Segmenter
+from o3drf_nerfstudio.encoders.dino import DINOExtractorConfig
+from o3drf_nerfstudio.encoders.labels import LabelEncoderConfig, LabelSegmenterConfig
+from o3drf_nerfstudio.encoders.openclip import OpenCLIPEncoderConfig
+from o3drf_nerfstudio.encoders.sam import SAMSegmenterConfig
+
+OverlapPolicy = Literal["smallest", "largest"]
+
+
+@dataclass
+class BackendsConfig:
+    """Target-making backends and the target cache."""
+
+    segmenter: Literal["sam", "labels"] = "sam"
+    """Object masks: SAM's automatic mask generator, or the synthetic scene's instance masks."""
+    image_text_encoder: Literal["openclip", "labels"] = "openclip"
+    """Embeddings of masked crops and of query text: OpenCLIP, or the synthetic scene's label vectors."""
+    dense_features: Literal["dino", "none"] = "dino"
+    """The DINO regulariser's targets; ``none`` trains without it."""
+    overlap_policy: OverlapPolicy = "smallest"
+    """Where masks overlap a pixel takes the embedding of the smallest (default) or the largest mask."""
+    cache_dir: Optional[Path] = None
+    """Where targets are cached; default ``<dataset>/.o3drf_cache``. Entries are keyed by image bytes and
+    backend settings, so one folder serves several configurations."""
+    sam: SAMSegmenterConfig = field(default_factory=SAMSegmenterConfig)
+    openclip: OpenCLIPEncoderConfig = field(default_factory=OpenCLIPEncoderConfig)
+    dino: DINOExtractorConfig = field(default_factory=DINOExtractorConfig)
+    label_segmenter: LabelSegmenterConfig = field(default_factory=LabelSegmenterConfig)
+    label_encoder: LabelEncoderConfig = field(default_factory=LabelEncoderConfig)
+
+    def make_segmenter(self, device: str, data: Path) -> Segmenter:
+        if self.segmenter == "sam":
+            return self.sam.setup(device=device)
+        labels = self.label_segmenter
+        if labels.scene_root is None:  # the dataset being trained is the synthetic scene
+            labels = replace(labels, scene_root=Path(data))
+        return labels.setup(device=device)
+
+    def make_image_text_encoder(self, device: str) -> ImageTextEncoder:
+        return (self.openclip if self.image_text_encoder == "openclip" else self.label_encoder).setup(device=device)
+
+    def make_dense_extractor(self, device: str) -> Optional[DenseFeatureExtractor]:
+        return self.dino.setup(device=device) if self.dense_features == "dino" else None
+
+    @property
+    def embedding_dim(self) -> int:
+        """The language embedding width, known without loading any weights."""
+        if self.image_text_encoder == "labels":
+            return self.label_encoder.embedding_dim
+        import open_clip
+
+        model_config = open_clip.get_model_config(self.openclip.model_name)
+        if model_config is None:
+            raise ValueError(f"Unknown OpenCLIP model '{self.openclip.model_name}' (see open_clip.list_models())")
+        return int(model_config["embed_dim"])
+
+    @property
+    def dense_dim(self) -> int:
+        """Width of the DINO targets, 0 when the regulariser is off."""
+        return self.dino.feature_dim if self.dense_features == "dino" else 0
+
+    def cache_root(self, data: Path) -> Path:
+        if self.cache_dir is not None:
+            return Path(self.cache_dir)
+        root = Path(data)
+        return (root.parent if root.is_file() else root) / ".o3drf_cache"

@@ -1,0 +1,227 @@
+"""o3drf-nerf: nerfacto geometry + the scale-free language field, supervised point-wise (paper section 3.3)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Dict, List, Literal, Optional, Sequence, Tuple, Type
+
+import torch
+from jaxtyping import Float
+from torch.nn import Parameter
+
+from nerfstudio.cameras.rays import RayBundle, RaySamples
+from nerfstudio.field_components.field_heads import FieldHeadNames
+from nerfstudio.model_components.losses import scale_gradients_by_distance_squared
+from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
+from nerfstudio.utils import colormaps
+from nerfstudio.viewer.viewer_elements import ViewerText
+
+from o3drf_nerfstudio.encoders.base import ImageTextEncoder
+from o3drf_nerfstudio.language_field import LanguageField
+from o3drf_nerfstudio.losses import (
+    pointwise_dino_loss,
+    pointwise_semantic_loss,
+    rendered_dino_loss,
+    rendered_language_loss,
+)
+from o3drf_nerfstudio.offline import deferred_lpips
+from o3drf_nerfstudio.queries import QueryTexts
+from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES, relevancy
+from o3drf_nerfstudio.widths import read_widths
+
+
+@dataclass
+class O3DRFModelConfig(NerfactoModelConfig):
+    _target: Type = field(default_factory=lambda: O3DRFModel)
+    language_loss: Literal["pointwise", "rendered"] = "pointwise"
+    """``pointwise``: the paper's L_PS on 3D samples. ``rendered``: LERF's loss on the rendered embedding (the
+    paper's "w/o L_PS" ablation); the DINO regulariser follows the same switch."""
+    num_language_samples: int = 24
+    """The top-k samples by weight on which the language field is evaluated (LERF's choice)."""
+    language_loss_mult: float = 0.1
+    dino_loss_mult: float = 1.0
+    language_num_levels: int = 16
+    language_base_res: int = 16
+    language_max_res: int = 512
+    language_log2_hashmap_size: int = 19
+    language_features_per_level: int = 4
+    language_hidden_dim: int = 256
+    language_num_layers: int = 3
+    canonical_phrases: Tuple[str, ...] = DEFAULT_CANONICAL_PHRASES
+    """Negatives of the relevancy score (paper eq. 3)."""
+    composite_threshold: float = 0.5
+    """Relevancy above which the ``composited`` view colours a pixel."""
+    query_chunk_size: int = 1 << 16
+    """Points per field evaluation in 3D queries."""
+
+
+class O3DRFModel(NerfactoModel):
+    config: O3DRFModelConfig
+
+    def populate_modules(self):
+        if self.config.predict_normals:
+            raise ValueError("o3drf-nerf does not support --pipeline.model.predict-normals")
+        with deferred_lpips():
+            super().populate_modules()
+        embedding_dim, dino_dim = read_widths(self.kwargs.get("metadata", {}))
+        self.language_field = LanguageField(
+            self.scene_box.aabb,
+            embedding_dim=embedding_dim,
+            dino_dim=dino_dim,
+            spatial_distortion=self.field.spatial_distortion,
+            num_levels=self.config.language_num_levels,
+            base_res=self.config.language_base_res,
+            max_res=self.config.language_max_res,
+            log2_hashmap_size=self.config.language_log2_hashmap_size,
+            features_per_level=self.config.language_features_per_level,
+            hidden_dim=self.config.language_hidden_dim,
+            num_layers=self.config.language_num_layers,
+            implementation=self.config.implementation,
+        )
+        self.texts = QueryTexts(canonical=self.config.canonical_phrases)
+        self.query_box = ViewerText(
+            name="Queries (;-separated)", default_value="", cb_hook=lambda el: self.texts.set_queries(el.value),
+            hint="e.g. mug; spoon",
+        )
+        self.canonical_box = ViewerText(
+            name="Canonical phrases (;-separated)", default_value="; ".join(self.config.canonical_phrases),
+            cb_hook=lambda el: self.texts.set_canonical(el.value),
+        )
+
+    # ----------------------------------------------------------------------------------------------- texts
+    def set_text_encoder_factory(self, factory: Callable[[], ImageTextEncoder]) -> None:
+        """How to build the text encoder when a query first needs it (never at construction)."""
+        self.texts.encoder_factory = factory
+
+    def set_queries(self, queries: Sequence[str] | str) -> None:
+        self.texts.set_queries(queries)
+
+    # ---------------------------------------------------------------------------------------------- params
+    def get_param_groups(self) -> Dict[str, List[Parameter]]:
+        groups = super().get_param_groups()
+        groups["language_field"] = list(self.language_field.parameters())
+        return groups
+
+    # --------------------------------------------------------------------------------------------- forward
+    def get_outputs(self, ray_bundle: RayBundle):
+        if self.training:
+            self.camera_optimizer.apply_to_raybundle(ray_bundle)
+        ray_samples: RaySamples
+        ray_samples, weights_list, ray_samples_list = self.proposal_sampler(ray_bundle, density_fns=self.density_fns)
+        field_outputs = self.field.forward(ray_samples)
+        if self.config.use_gradient_scaling:
+            field_outputs = scale_gradients_by_distance_squared(field_outputs, ray_samples)
+        weights = ray_samples.get_weights(field_outputs[FieldHeadNames.DENSITY])
+        weights_list.append(weights)
+        ray_samples_list.append(ray_samples)
+
+        outputs = {
+            "rgb": self.renderer_rgb(rgb=field_outputs[FieldHeadNames.RGB], weights=weights),
+            "accumulation": self.renderer_accumulation(weights=weights),
+            "expected_depth": self.renderer_expected_depth(weights=weights, ray_samples=ray_samples),
+        }
+        with torch.no_grad():
+            outputs["depth"] = self.renderer_depth(weights=weights, ray_samples=ray_samples)
+        if self.training:
+            outputs["weights_list"] = weights_list
+            outputs["ray_samples_list"] = ray_samples_list
+        for i in range(self.config.num_proposal_iterations):
+            outputs[f"prop_depth_{i}"] = self.renderer_depth(weights=weights_list[i], ray_samples=ray_samples_list[i])
+
+        if self.training:
+            outputs.update(self._language_outputs(ray_samples, weights))
+        elif self.texts.has_queries:  # no query, no language work: the viewer renders at nerfacto's speed
+            outputs.update(self._language_outputs(ray_samples, weights))
+            outputs.update(self._relevancy_outputs(outputs))
+        return outputs
+
+    def _language_outputs(self, ray_samples: RaySamples, weights: torch.Tensor) -> Dict[str, torch.Tensor]:
+        """Language field on the top-k samples of each ray; the rendered (normalised) embedding."""
+        weights = weights.detach()
+        k = min(self.config.num_language_samples, weights.shape[-2])
+        top = torch.topk(weights, k, dim=-2, sorted=False).indices  # [R, k, 1]
+        positions = ray_samples.frustums.get_positions().detach()
+        top_positions = torch.gather(positions, -2, top.expand(-1, -1, 3))
+        top_weights = torch.gather(weights, -2, top)
+        need_dino = self.training and self.language_field.dino_dim > 0
+        field_out = self.language_field(top_positions, with_dino=need_dino)
+        rendered = torch.nn.functional.normalize((top_weights * field_out["language"]).sum(dim=-2), dim=-1)
+        outputs = {"language": rendered}
+        if self.training:
+            outputs["language_weights"] = top_weights
+            outputs["language_points"] = field_out["language"]
+            if need_dino:
+                outputs["dino_points"] = field_out["dino"]
+                outputs["dino"] = (top_weights * field_out["dino"]).sum(dim=-2)
+        return outputs
+
+    def _relevancy_outputs(self, outputs: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+        """``relevancy_<i>`` per query and ``composited``; the raw embedding is dropped (too wide to show)."""
+        embedding = outputs.pop("language")
+        encoded = self.texts.encoded(embedding.device)
+        if encoded is None:
+            return {}
+        positives, negatives = encoded
+        scores = relevancy(embedding, positives, negatives)  # [Q, R]
+        result = {f"relevancy_{i}": scores[i][:, None] for i in range(scores.shape[0])}
+        best = scores.max(dim=0).values[:, None]
+        heat = colormaps.apply_colormap(best, colormaps.ColormapOptions(colormap="turbo"))
+        dimmed = outputs["rgb"] * 0.3
+        result["composited"] = torch.where(best > self.config.composite_threshold, 0.5 * outputs["rgb"] + 0.5 * heat, dimmed)
+        return result
+
+    # ------------------------------------------------------------------------------------------------ loss
+    def get_loss_dict(self, outputs, batch, metrics_dict=None):
+        loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
+        if not self.training or "language" not in batch:
+            return loss_dict
+        valid = batch["language_valid"]
+        target = batch["language"]
+        if self.config.language_loss == "pointwise":
+            loss_dict["language_loss"] = self.config.language_loss_mult * pointwise_semantic_loss(
+                outputs["language_weights"], outputs["language_points"], target, valid
+            )
+        else:
+            loss_dict["language_loss"] = self.config.language_loss_mult * rendered_language_loss(
+                outputs["language"], target, valid
+            )
+        if "dino" in batch and "dino_points" in outputs:
+            every_ray = torch.ones_like(valid)
+            if self.config.language_loss == "pointwise":
+                dino = pointwise_dino_loss(outputs["language_weights"], outputs["dino_points"], batch["dino"], every_ray)
+            else:
+                dino = rendered_dino_loss(outputs["dino"], batch["dino"], every_ray)
+            loss_dict["dino_loss"] = self.config.dino_loss_mult * dino
+        return loss_dict
+
+    def get_image_metrics_and_images(self, outputs, batch):
+        metrics, images = super().get_image_metrics_and_images(outputs, batch)
+        for name in [n for n in outputs if n.startswith("relevancy_")]:
+            images[name] = colormaps.apply_colormap(outputs[name], colormaps.ColormapOptions(colormap="turbo"))
+        return metrics, images
+
+    # -------------------------------------------------------------------------------------------- 3D query
+    @torch.no_grad()
+    def language_at_points(self, points: Float[torch.Tensor, "N 3"]) -> Float[torch.Tensor, "N D"]:
+        """Unit-norm F(x) at world points (the dataparser frame), chunked."""
+        chunks = []
+        for start in range(0, points.shape[0], self.config.query_chunk_size):
+            chunk = points[start : start + self.config.query_chunk_size].to(self.device)
+            chunks.append(self.language_field(chunk, with_dino=False)["language"])
+        if not chunks:
+            return torch.zeros((0, self.language_field.embedding_dim), device=self.device)
+        return torch.cat(chunks)
+
+    @torch.no_grad()
+    def relevancy_at_points(
+        self, points: Float[torch.Tensor, "N 3"], queries: Sequence[str]
+    ) -> Float[torch.Tensor, "Q N"]:
+        """Paper eq. 3 on 3D points, for a batch of query texts at once."""
+        positives, negatives = self.texts.encode_now(queries, self.device)
+        return relevancy(self.language_at_points(points), positives, negatives)
+
+    def segment_surface_points(self, cameras, query: str, **kwargs):
+        """The segmented surface points of ``query`` over ``cameras`` (see ``surface_query``)."""
+        from o3drf_nerfstudio.surface_query import segment_surface_points
+
+        return segment_surface_points(self, cameras, query, **kwargs)

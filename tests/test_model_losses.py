@@ -1,0 +1,93 @@
+"""Model-level behaviour of the language losses: what they train and what they leave alone."""
+
+import pytest
+import torch
+
+from nerfstudio.cameras.rays import RayBundle
+from nerfstudio.data.scene_box import SceneBox
+
+from o3drf_nerfstudio.losses import rendered_language_loss
+from tests.tiny import tiny_model_config
+
+EMBED, DINO = 8, 4
+
+
+def _model(**overrides):
+    config = tiny_model_config(**overrides)
+    scene_box = SceneBox(aabb=torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]))
+    metadata = {"o3drf": {"embedding_dim": EMBED, "dino_dim": DINO}}
+    model = config.setup(scene_box=scene_box, num_train_data=2, metadata=metadata, device="cpu")
+    model.train()
+    return model
+
+
+def _batch_and_rays(num_rays=32, seed=0):
+    generator = torch.Generator().manual_seed(seed)
+    origins = torch.tensor([0.0, 0.0, 2.5]).expand(num_rays, 3).clone()
+    directions = torch.nn.functional.normalize(
+        torch.tensor([0.0, 0.0, -1.0]) + 0.2 * torch.randn(num_rays, 3, generator=generator), dim=-1
+    )
+    rays = RayBundle(
+        origins=origins, directions=directions, pixel_area=torch.full((num_rays, 1), 1e-4),
+        camera_indices=torch.zeros((num_rays, 1), dtype=torch.long),
+    )
+    batch = {
+        "image": torch.rand(num_rays, 3, generator=generator),
+        "language": torch.nn.functional.normalize(torch.randn(num_rays, EMBED, generator=generator), dim=-1),
+        "language_valid": torch.arange(num_rays) % 3 != 0,
+        "dino": torch.randn(num_rays, DINO, generator=generator),
+    }
+    return rays, batch
+
+
+@pytest.mark.parametrize("mode", ["pointwise", "rendered"])
+def test_language_losses_reach_only_the_language_field(mode):
+    model = _model(language_loss=mode)
+    rays, batch = _batch_and_rays()
+    outputs = model(rays)
+    losses = model.get_loss_dict(outputs, batch, model.get_metrics_dict(outputs, batch))
+    (losses["language_loss"] + losses["dino_loss"]).backward()
+    geometry = list(model.field.parameters()) + list(model.proposal_networks.parameters())
+    assert all(p.grad is None or torch.count_nonzero(p.grad) == 0 for p in geometry)
+    language_grads = [p.grad for p in model.language_field.parameters() if p.grad is not None]
+    assert language_grads and any(torch.count_nonzero(g) > 0 for g in language_grads)
+
+
+def test_rgb_loss_does_not_train_the_language_field():
+    model = _model()
+    rays, batch = _batch_and_rays()
+    outputs = model(rays)
+    model.get_loss_dict(outputs, batch, model.get_metrics_dict(outputs, batch))["rgb_loss"].backward()
+    assert all(p.grad is None or torch.count_nonzero(p.grad) == 0 for p in model.language_field.parameters())
+
+
+def test_rendered_switch_uses_lerf_loss_on_the_rendered_embedding():
+    torch.manual_seed(0)
+    pointwise, rendered = _model(language_loss="pointwise"), _model(language_loss="rendered")
+    rendered.load_state_dict(pointwise.state_dict())
+    rays, batch = _batch_and_rays()
+    torch.manual_seed(1)
+    out_r = rendered(rays)
+    torch.manual_seed(1)
+    out_p = pointwise(rays)
+    loss_r = rendered.get_loss_dict(out_r, batch, rendered.get_metrics_dict(out_r, batch))["language_loss"]
+    loss_p = pointwise.get_loss_dict(out_p, batch, pointwise.get_metrics_dict(out_p, batch))["language_loss"]
+    # The rendered embedding is the weight-blended point embeddings, normalised (LERF, paper eq. 1-2).
+    blended = torch.nn.functional.normalize((out_r["language_weights"] * out_r["language_points"]).sum(-2), dim=-1)
+    valid = batch["language_valid"]
+    huber = torch.nn.functional.huber_loss(blended[valid], batch["language"][valid], delta=1.25, reduction="none")
+    assert loss_r.item() == pytest.approx(0.1 * huber.sum(-1).mean().item(), rel=1e-5)
+    # and the point-wise loss is the weighted point similarity, a different number
+    sim = (out_p["language_points"] * batch["language"][:, None]).sum(-1)
+    expected_p = -(out_p["language_weights"][..., 0] * sim).sum(-1)[valid].mean()
+    assert loss_p.item() == pytest.approx(0.1 * expected_p.item(), rel=1e-5)
+    assert loss_p.item() != pytest.approx(loss_r.item())
+
+
+def test_eval_outputs_have_no_language_without_a_query():
+    model = _model()
+    model.eval()
+    rays, _ = _batch_and_rays(8)
+    with torch.no_grad():
+        outputs = model(rays)
+    assert not any(name.startswith("relevancy") or name == "language" for name in outputs)

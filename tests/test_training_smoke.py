@@ -1,0 +1,76 @@
+"""CPU smoke run: train o3drf-nerf a few iterations on a tiny generated scene with the label backends, then
+load the checkpoint the way the viewer and evaluation do and run 3D queries."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from o3drf_eval.synthetic.dataset import generate_scene
+from o3drf_nerfstudio.training import synthetic_config, train
+from tests.tiny import tiny_model_config
+
+STEPS = 4
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("smoke")
+    data = generate_scene(root / "scene", seed=1, num_views=10, width=32, height=24)
+    config = synthetic_config(data, root / "outputs", steps=STEPS, small=True, embedding_dim=16, rays_per_batch=256)
+    tiny = tiny_model_config()
+    for name in tiny.__dataclass_fields__:
+        if name not in ("language_loss", "_target"):
+            setattr(config.pipeline.model, name, getattr(tiny, name))
+    config_path = train(config)
+    return data, config_path
+
+
+def test_training_writes_config_checkpoint_and_targets(trained):
+    data, config_path = trained
+    assert config_path.is_file()
+    checkpoints = sorted((config_path.parent / "nerfstudio_models").glob("step-*.ckpt"))
+    assert checkpoints and checkpoints[-1].name == f"step-{STEPS - 1:09d}.ckpt"
+    state = torch.load(checkpoints[-1], map_location="cpu", weights_only=False)["pipeline"]
+    assert any(key.startswith("_model.language_field.") for key in state)
+    assert not any("lpips" in key for key in state)  # LPIPS stays lazy (offline)
+    transforms = json.loads((data / "transforms.json").read_text())
+    entries = list((data / ".o3drf_cache").rglob("*.npz"))
+    assert 0 < len(entries) <= len(transforms["frames"])
+
+
+def test_loaded_run_answers_3d_queries_without_rebuilding_targets(trained, monkeypatch):
+    import o3drf_nerfstudio.targets.builder as builder
+    from o3drf_eval.export import LoadedScene
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("targets must not be recomputed when loading a trained run")
+
+    monkeypatch.setattr(builder, "build_image_targets", forbidden)
+    data, config_path = trained
+    scene = LoadedScene.load(config_path)
+    points = torch.rand(20, 3) * 2 - 1
+    scores = scene.model.relevancy_at_points(points, ["red box", "floor", "marble"])
+    assert scores.shape == (3, 20)
+    assert bool(((scores >= 0) & (scores <= 1)).all())
+    # a threshold of 0 keeps every surface point: the count is what was asked for
+    segmented = scene.segment("floor", threshold=0.0, num_points=64)
+    assert segmented.points.shape == (64, 3)
+    # points come back in the dataset's metric frame: within a few metres of its origin
+    assert np.abs(segmented.points).max() < 10.0
+    with pytest.raises(ValueError, match="Empty query"):
+        scene.segment("   ")
+
+
+def test_relevancy_maps_at_a_dataset_view(trained):
+    from o3drf_eval.export import LoadedScene
+
+    _, config_path = trained
+    scene = LoadedScene.load(config_path)
+    name = scene.image_names()[0]
+    maps = scene.render_relevancy_at_image(name, ["red box", "floor"])
+    assert maps.shape == (2, 24, 32)
+    assert np.isfinite(maps).all()
+    assert not scene.model.texts.has_queries  # rendering for evaluation leaves the viewer's queries alone
