@@ -11,7 +11,7 @@ import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 import trimesh
@@ -22,6 +22,9 @@ from o3drf_eval.meshing import poisson_mesh, write_points_ply
 from o3drf_eval.thresholds import paper_threshold
 
 PAPER_NUM_POINTS = 30000
+DEFAULT_NUM_RAYS = 1 << 20
+"""Rays cast over the training cameras for the NeRF's surface-point pool."""
+MIN_MESH_POINTS = 16
 
 
 def slugify(text: str) -> str:
@@ -54,6 +57,7 @@ class LoadedScene:
         self.default_threshold = paper_threshold(self.method, "replica")
         self.dataparser_transforms = self.config_path.parent / "dataparser_transforms.json"
         self.frame = DataparserTransform.load(self.dataparser_transforms)
+        self._pools: Dict[tuple, object] = {}
 
     @classmethod
     def load(cls, load_config: Path) -> "LoadedScene":
@@ -68,18 +72,40 @@ class LoadedScene:
         return cls(load_config, pipeline)
 
     # ------------------------------------------------------------------------------------------------ 3D
-    def segment(
-        self, query: str, threshold: Optional[float] = None, num_points: int = PAPER_NUM_POINTS, seed: int = 0
-    ) -> Segmented:
+    def segment_many(
+        self,
+        queries: Sequence[str],
+        threshold: Optional[float] = None,
+        num_points: int = PAPER_NUM_POINTS,
+        num_rays: int = DEFAULT_NUM_RAYS,
+        seed: int = 0,
+    ) -> Dict[str, Segmented]:
+        """Each query's segmented points and Poisson mesh; the queries are scored in one batched call."""
         threshold = self.default_threshold if threshold is None else float(threshold)
-        cameras = self.pipeline.datamanager.train_dataset.cameras
-        found = self.model.segment_surface_points(cameras, query, threshold=threshold, num_points=num_points, seed=seed)
-        points = self._to_original(found.points.numpy())
-        view_points = self._to_original(found.origins.numpy())
-        mesh = None
-        if len(points) >= 4:
-            mesh = poisson_mesh(points, view_points=view_points)
-        return Segmented(query, threshold, points.astype(np.float32), found.colors.numpy().clip(0, 1), view_points, mesh)
+        found = self.model.segment_queries(self._pool(num_rays, seed), queries, threshold=threshold,
+                                           num_points=num_points, seed=seed)
+        result = {}
+        for query, part in found.items():
+            points = self._to_original(part.points.numpy())
+            view_points = self._to_original(part.origins.numpy())
+            mesh = poisson_mesh(points, view_points=view_points) if len(points) >= MIN_MESH_POINTS else None
+            colors = part.colors.numpy().clip(0, 1)
+            result[query] = Segmented(query, threshold, points.astype(np.float32), colors, view_points, mesh)
+        return result
+
+    def segment(self, query: str, threshold: Optional[float] = None, num_points: int = PAPER_NUM_POINTS,
+                num_rays: int = DEFAULT_NUM_RAYS, seed: int = 0) -> Segmented:
+        if not query.strip():
+            raise ValueError("Empty query: give the text of the object to segment")
+        return self.segment_many([query], threshold, num_points, num_rays, seed)[query.strip()]
+
+    def _pool(self, num_rays: int, seed: int):
+        """The query-independent surface points (NeRF) or Gaussian centres (splat), computed once."""
+        key = (num_rays, seed)
+        if key not in self._pools:
+            cameras = self.pipeline.datamanager.train_dataset.cameras
+            self._pools[key] = self.model.query_pool(cameras, num_rays=num_rays, seed=seed)
+        return self._pools[key]
 
     def _to_original(self, points: np.ndarray) -> np.ndarray:
         return to_original_frame(points, self.frame.transform, self.frame.scale)
@@ -121,9 +147,9 @@ class LoadedScene:
         return self.render_relevancy(self.camera_for_image(image_name), queries)
 
 
-def export_query(scene: LoadedScene, query: str, output_dir: Path, threshold: Optional[float], num_points: int) -> dict:
+def write_segmented(segmented: Segmented, output_dir: Path) -> dict:
     """Write ``<query>_points.ply`` and ``<query>_mesh.ply``; return what was written."""
-    segmented = scene.segment(query, threshold=threshold, num_points=num_points)
+    query = segmented.query
     slug = slugify(query)
     written = {"query": query, "threshold": segmented.threshold, "num_points": int(len(segmented.points))}
     written["points"] = str(write_points_ply(output_dir / f"{slug}_points.ply", segmented.points, segmented.colors))
@@ -148,7 +174,9 @@ class ExportArgs:
     threshold: Optional[float] = None
     """Relevancy threshold; default the paper's (0.55 NeRF, 0.6 3DGS)."""
     num_points: int = PAPER_NUM_POINTS
-    """How many segmented points to collect (the paper exports 30K)."""
+    """At most this many segmented points per query (the paper exports 30K)."""
+    num_rays: int = DEFAULT_NUM_RAYS
+    """NeRF: rays cast over the training cameras for the surface-point pool."""
 
 
 def main(args: ExportArgs) -> List[dict]:
@@ -162,8 +190,8 @@ def main(args: ExportArgs) -> List[dict]:
         raise ValueError("--query is empty: give the text of the object to segment, e.g. --query 'chair'")
     scene = LoadedScene.load(args.load_config)
     results = []
-    for query in queries:
-        result = export_query(scene, query, args.output_dir, args.threshold, args.num_points)
+    for query, segmented in scene.segment_many(queries, args.threshold, args.num_points, args.num_rays).items():
+        result = write_segmented(segmented, args.output_dir)
         if "mesh" not in result:
             console.print(f"[yellow]'{query}': only {result['num_points']} points above {result['threshold']}; no mesh")
         console.print(f"[green]'{query}'[/green]: {result['num_points']} points -> {result['points']} {result.get('mesh', '')}")

@@ -220,8 +220,14 @@ class O3DRFModel(NerfactoModel):
         positives, negatives = self.texts.encode_now(queries, self.device)
         return relevancy(self.language_at_points(points), positives, negatives)
 
-    def segment_surface_points(self, cameras, query: str, **kwargs):
-        """The segmented surface points of ``query`` over ``cameras`` (see ``surface_query``)."""
-        from o3drf_nerfstudio.surface_query import segment_surface_points
+    def query_pool(self, cameras, num_rays: int = 1 << 20, seed: int = 0):
+        """The query-independent candidates of a 3D query: surface points over ``cameras``."""
+        from o3drf_nerfstudio.surface_query import surface_points
 
-        return segment_surface_points(self, cameras, query, **kwargs)
+        return surface_points(self, cameras, num_rays=num_rays, seed=seed)
+
+    def segment_queries(self, pool, queries: Sequence[str], **kwargs):
+        """Each query's segmented surface points from a ``query_pool`` (see ``surface_query``)."""
+        from o3drf_nerfstudio.surface_query import segment_queries
+
+        return segment_queries(self, pool, queries, **kwargs)

@@ -1,17 +1,19 @@
 """3D query of a NeRF: segmented surface points of a text over the training cameras (DESIGN.md).
 
 Rays are sampled uniformly over the training cameras' pixels; each ray's surface point is its expected-depth
-point (as ``ns-export pointcloud`` takes one point per ray); F(x) is evaluated at that point, and points whose
-relevancy exceeds the threshold are kept until ``num_points`` are found or the ray budget is spent.
+point (one point per ray, as ``ns-export pointcloud``). F(x) is evaluated at those points and the ones whose
+relevancy exceeds the threshold are the segmented volume's surface. The surface pool does not depend on the
+query, so it is computed once and any number of queries are scored against it in one batched call.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Dict, Sequence
 
 import torch
 from jaxtyping import Float
-from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.model_components.ray_generators import RayGenerator
@@ -26,7 +28,12 @@ class SurfacePoints:
     colors: Float[torch.Tensor, "N 3"]
     origins: Float[torch.Tensor, "N 3"]
     """The camera centre each point was seen from (orients normals for meshing)."""
-    relevancy: Float[torch.Tensor, "N"]
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+    def select(self, keep: torch.Tensor) -> "SurfacePoints":
+        return SurfacePoints(self.points[keep], self.colors[keep], self.origins[keep])
 
 
 def sample_pixel_indices(cameras: Cameras, count: int, generator: torch.Generator) -> torch.Tensor:
@@ -40,52 +47,62 @@ def sample_pixel_indices(cameras: Cameras, count: int, generator: torch.Generato
 
 
 @torch.no_grad()
-def segment_surface_points(
+def surface_points(
     model,
     cameras: Cameras,
-    query: str,
-    threshold: float = PAPER_NERF_THRESHOLD,
-    num_points: int = 30000,
-    rays_per_batch: int = 8192,
-    max_rays: int = 4_000_000,
+    num_rays: int = 1 << 20,
+    rays_per_batch: int = 1 << 14,
     min_accumulation: float = 0.5,
     seed: int = 0,
     progress: bool = True,
 ) -> SurfacePoints:
-    """The segmented surface points of ``query`` (see the module docstring)."""
-    if not query.strip():
-        raise ValueError("Empty query: give the text of the object to segment")
+    """Expected-depth surface points of ``num_rays`` random training rays that hit something opaque."""
     device = model.device
     generator = torch.Generator().manual_seed(seed)
     ray_generator = RayGenerator(cameras.to(device))
-    kept: dict[str, list[torch.Tensor]] = {"points": [], "colors": [], "origins": [], "relevancy": []}
-    found, cast = 0, 0
+    parts: list[SurfacePoints] = []
     was_training = model.training
     model.eval()
-    columns = (TextColumn(f"[bold]segmenting '{query}'"), BarColumn(), TextColumn("{task.completed}/{task.total} pts"),
-               TimeRemainingColumn())
+    columns = (TextColumn("[bold]surface points"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     try:
         with Progress(*columns, disable=not progress, transient=True) as bar:
-            task = bar.add_task("segment", total=num_points)
-            while found < num_points and cast < max_rays:
-                indices = sample_pixel_indices(cameras, rays_per_batch, generator).to(device)
-                ray_bundle = ray_generator(indices)
-                outputs = model(ray_bundle)  # Model.forward applies the near/far collider
-                cast += rays_per_batch
+            task = bar.add_task("rays", total=num_rays)
+            for start in range(0, num_rays, rays_per_batch):
+                count = min(rays_per_batch, num_rays - start)
+                ray_bundle = ray_generator(sample_pixel_indices(cameras, count, generator).to(device))
+                outputs = model.get_outputs(model.collider(ray_bundle))  # geometry only: no query is set here
                 solid = outputs["accumulation"][:, 0] > min_accumulation
                 points = ray_bundle.origins + ray_bundle.directions * outputs["expected_depth"]
-                points, colors, origins = points[solid], outputs["rgb"][solid], ray_bundle.origins[solid]
-                if points.shape[0] == 0:
-                    continue
-                score = model.relevancy_at_points(points, [query])[0]
-                keep = score > threshold
-                for name, value in zip(kept, (points[keep], colors[keep], origins[keep], score[keep])):
-                    kept[name].append(value.cpu())
-                found += int(keep.sum())
-                bar.update(task, completed=min(found, num_points))
+                parts.append(SurfacePoints(points[solid].cpu(), outputs["rgb"][solid].cpu(), ray_bundle.origins[solid].cpu()))
+                bar.update(task, advance=count)
     finally:
         model.train(was_training)
-    merged = {name: torch.cat(values)[:num_points] if values else torch.zeros((0, 3)) for name, values in kept.items()}
-    if not kept["relevancy"]:
-        merged["relevancy"] = torch.zeros((0,))
-    return SurfacePoints(**merged)
+    return SurfacePoints(*(torch.cat([getattr(p, name) for p in parts]) for name in ("points", "colors", "origins")))
+
+
+def select_relevant(
+    pool: SurfacePoints, scores: Float[torch.Tensor, "N"], threshold: float, num_points: int, seed: int = 0
+) -> SurfacePoints:
+    """Points above ``threshold``, at most ``num_points`` of them (a seeded random subset when there are more)."""
+    keep = torch.nonzero(scores.cpu() > threshold)[:, 0]
+    if len(keep) > num_points:
+        generator = torch.Generator().manual_seed(seed)
+        keep = keep[torch.randperm(len(keep), generator=generator)[:num_points]]
+    return pool.select(keep)
+
+
+@torch.no_grad()
+def segment_queries(
+    model,
+    pool: SurfacePoints,
+    queries: Sequence[str],
+    threshold: float = PAPER_NERF_THRESHOLD,
+    num_points: int = 30000,
+    seed: int = 0,
+) -> Dict[str, SurfacePoints]:
+    """Each query's segmented surface points, all queries scored in one batched relevancy call."""
+    queries = [q.strip() for q in queries]
+    if not queries or not all(queries):
+        raise ValueError("Empty query: give the text of each object to segment")
+    scores = model.relevancy_at_points(pool.points, queries)  # [Q, N]
+    return {q: select_relevant(pool, scores[i], threshold, num_points, seed) for i, q in enumerate(queries)}

@@ -56,7 +56,7 @@ def test_loaded_run_answers_3d_queries_without_rebuilding_targets(trained, monke
     assert scores.shape == (3, 20)
     assert bool(((scores >= 0) & (scores <= 1)).all())
     # a threshold of 0 keeps every surface point: the count is what was asked for
-    segmented = scene.segment("floor", threshold=0.0, num_points=64)
+    segmented = scene.segment("floor", threshold=0.0, num_points=64, num_rays=4096)
     assert segmented.points.shape == (64, 3)
     # points come back in the dataset's metric frame: within a few metres of its origin
     assert np.abs(segmented.points).max() < 10.0
