@@ -1,0 +1,253 @@
+"""``o3drf-eval lerf`` / ``3dovs``: the paper's 2D protocol (mIoU and mAP of rendered relevancy maps).
+
+At every labelled view the model renders the relevancy of each query the view has a mask for
+(``LoadedScene.render_relevancy_at_image``). A pixel belongs to the query where its relevancy exceeds the
+threshold (the paper's appendix table as default); IoU compares that mask with the ground truth, AP ranks the
+pixels by relevancy. Each (view, query) pair is one sample and mIoU / mAP are their plain means, in percent
+as the paper reports them. A relevancy map rendered at another size than the ground truth is resized to it
+(bilinear) so that every score counts annotation pixels.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Literal, Optional, Protocol, Sequence
+
+import numpy as np
+from jaxtyping import Bool, Float
+from PIL import Image
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from o3drf_eval.datasets.lerf_ovs import read_lerf_labels
+from o3drf_eval.datasets.ovs3d import read_ovs3d_views
+from o3drf_eval.metrics2d import EmptyMaskWarning, average_precision, relevancy_iou
+from o3drf_eval.paper_results import LERF_MIOU_MAP, METHOD_NAMES, OVS3D_MIOU_MAP
+from o3drf_eval.reports import (
+    MissingInputError,
+    fail,
+    format_number,
+    markdown_table,
+    require_dir,
+    require_file,
+    rich_table,
+    write_report,
+)
+from o3drf_eval.thresholds import paper_threshold
+
+
+class RenderingScene(Protocol):
+    """What the 2D evaluation needs from a trained model (``o3drf_eval.export.LoadedScene``)."""
+
+    method: str
+
+    def render_relevancy_at_image(self, image_name: str, queries: list[str]) -> np.ndarray: ...
+
+
+def load_scene(load_config: Path) -> RenderingScene:
+    """The trained model of a nerfstudio ``config.yml`` (nerfstudio is imported only here)."""
+    from o3drf_eval.export import LoadedScene
+
+    return LoadedScene.load(load_config)
+
+
+@dataclass(frozen=True)
+class LabelledView:
+    """One view to score: its image's stem and a ground-truth mask per query."""
+
+    image_name: str
+    masks: dict[str, Bool[np.ndarray, "H W"]]
+
+
+@dataclass(frozen=True)
+class MaskSample:
+    image_name: str
+    query: str
+    iou: float  # NaN when undefined (empty prediction and empty mask)
+    ap: float  # NaN when undefined (empty mask)
+
+
+@dataclass(frozen=True)
+class Scene2DScore:
+    dataset: str
+    scene: str
+    method: str
+    threshold: float
+    samples: list[MaskSample] = field(default_factory=list)
+
+    def mean(self, metric: Literal["iou", "ap"]) -> float:
+        """Mean over the samples where the metric is defined (NaN when none is)."""
+        values = [getattr(sample, metric) for sample in self.samples if not math.isnan(getattr(sample, metric))]
+        return float(np.mean(values)) if values else math.nan
+
+    @property
+    def num_undefined(self) -> int:
+        return sum(math.isnan(s.iou) or math.isnan(s.ap) for s in self.samples)
+
+    def as_record(self) -> dict:
+        record = asdict(self)
+        record["miou"], record["map"] = self.mean("iou"), self.mean("ap")
+        return record
+
+
+def resize_relevancy(
+    relevancy: Float[np.ndarray, "Q h w"], height: int, width: int
+) -> Float[np.ndarray, "Q H W"]:
+    """Bilinear resize of each map to ``height x width`` (unchanged when the size already matches)."""
+    relevancy = np.asarray(relevancy, dtype=np.float32)
+    if relevancy.shape[1:] == (height, width):
+        return relevancy
+    resized = [Image.fromarray(np.ascontiguousarray(plane)).resize((width, height), Image.BILINEAR) for plane in relevancy]
+    return np.stack([np.asarray(plane, dtype=np.float32) for plane in resized])
+
+
+def score_views(
+    model: RenderingScene, views: Sequence[LabelledView], threshold: float, description: str = "views"
+) -> list[MaskSample]:
+    """Render the relevancy of each view's queries and score every (view, query) pair."""
+    samples = []
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    with Progress(*columns, console=Console(stderr=True)) as progress:
+        task = progress.add_task(description, total=len(views))
+        for view in views:
+            queries = list(view.masks)
+            relevancy = np.asarray(model.render_relevancy_at_image(view.image_name, queries))
+            if relevancy.ndim != 3 or relevancy.shape[0] != len(queries):
+                raise ValueError(
+                    f"render_relevancy_at_image({view.image_name!r}, {len(queries)} queries) returned shape "
+                    f"{relevancy.shape}; expected [{len(queries)}, H, W]"
+                )
+            height, width = next(iter(view.masks.values())).shape
+            relevancy = resize_relevancy(relevancy, height, width)
+            with warnings.catch_warnings():
+                # An empty ground-truth mask makes a sample undefined (NaN); the report counts those.
+                warnings.simplefilter("ignore", EmptyMaskWarning)
+                for query, plane in zip(queries, relevancy):
+                    mask = view.masks[query]
+                    samples.append(
+                        MaskSample(view.image_name, query, relevancy_iou(plane, mask, threshold),
+                                   average_precision(plane, mask))
+                    )
+            progress.advance(task)
+    return samples
+
+
+def scene_markdown(score: Scene2DScore, load_config: Path) -> str:
+    headers = ["view", "query", "IoU (%)", "AP (%)"]
+    rows = [[s.image_name, s.query, format_number(100 * s.iou, 2), format_number(100 * s.ap, 2)]
+            for s in score.samples]
+    summary = markdown_table(
+        ["scene", "mIoU (%)", "mAP (%)", "samples", "undefined"],
+        [[score.scene, format_number(100 * score.mean("iou"), 2), format_number(100 * score.mean("ap"), 2),
+          str(len(score.samples)), str(score.num_undefined)]],
+    )
+    return (
+        f"# {score.dataset} {score.scene}: 2D segmentation ({METHOD_NAMES.get(score.method, score.method)})\n\n"
+        f"model `{load_config}`; relevancy threshold {score.threshold:g}\n\n{summary}\n\n## Per view and query\n\n"
+        + markdown_table(headers, rows)
+    )
+
+
+def _print_summary(score: Scene2DScore, paper: dict[str, dict[str, tuple[float, float]]], report: Path) -> None:
+    rows = [[METHOD_NAMES.get(score.method, score.method), format_number(100 * score.mean("iou"), 2),
+             format_number(100 * score.mean("ap"), 2)]]
+    if score.scene in paper.get(score.method, {}):
+        paper_miou, paper_map = paper[score.method][score.scene]
+        rows.append([f"{METHOD_NAMES[score.method]} (paper)", f"{paper_miou:.2f}", f"{paper_map:.2f}"])
+    console = Console()
+    console.print(rich_table(f"{score.dataset} {score.scene} (threshold {score.threshold:g})",
+                             ["method", "mIoU (%)", "mAP (%)"], rows))
+    if score.num_undefined:
+        console.print(f"[yellow]{score.num_undefined} samples have an empty ground-truth mask and are left out")
+    console.print(f"report: {report}")
+
+
+def _evaluate(
+    dataset: Literal["lerf", "3dovs"],
+    title: str,
+    scene: str,
+    load_config: Path,
+    views: Sequence[LabelledView],
+    threshold: Optional[float],
+    out: Optional[Path],
+) -> tuple[Scene2DScore, Path]:
+    model = load_scene(require_file(load_config, "nerfstudio config (--load-config)"))
+    threshold = threshold if threshold is not None else paper_threshold(model.method, dataset)
+    samples = score_views(model, views, threshold, description=f"{title} {scene}")
+    score = Scene2DScore(title, scene, model.method, threshold, samples)
+    folder = out if out is not None else load_config.parent / "eval"
+    record = {"load_config": str(load_config), **score.as_record()}
+    markdown_path, _ = write_report(folder, f"{dataset}_{scene}_{model.method}", scene_markdown(score, load_config),
+                                    record)
+    return score, markdown_path
+
+
+@dataclass(kw_only=True)
+class LerfCommand:
+    """mIoU / mAP of a trained model on one LERF scene, against LERF-OVS (LangSplat format) masks."""
+
+    load_config: Path
+    """config.yml of the run trained on the scene."""
+    labels_root: Path
+    """The scene's label folder: label/<scene>/frame_XXXXX.json (the frame names are the image stems)."""
+    scene: Optional[str] = None
+    """Scene name for the report (default: the label folder's name)."""
+    threshold: Optional[float] = None
+    """Relevancy threshold; default: the paper's for LERF (0.6 for both o3drf models)."""
+    out: Optional[Path] = None
+    """Report folder (default: <run folder>/eval)."""
+
+    def main(self) -> int:
+        try:
+            require_file(self.load_config, "nerfstudio config (--load-config)")
+            require_dir(self.labels_root, "LERF-OVS label folder (--labels-root, label/<scene>/)")
+            frames = read_lerf_labels(self.labels_root)
+        except (MissingInputError, FileNotFoundError, ValueError) as error:
+            return fail(str(error))
+        views = [LabelledView(frame.image_name, frame.masks) for frame in frames if frame.masks]
+        if not views:
+            return fail(f"the label files in {self.labels_root} hold no objects")
+        scene = self.scene or self.labels_root.name
+        try:
+            score, report = _evaluate("lerf", "LERF", scene, self.load_config, views, self.threshold, self.out)
+        except MissingInputError as error:
+            return fail(str(error))
+        _print_summary(score, LERF_MIOU_MAP, report)
+        return 0
+
+
+@dataclass(kw_only=True)
+class OVS3DCommand:
+    """mIoU / mAP of a trained model on one 3D-OVS scene (segmentations/<view>/<class>.png)."""
+
+    load_config: Path
+    """config.yml of the run trained on the scene (ovs3d-data holds the labelled views out by default)."""
+    scene_root: Path
+    """The scene folder: images/, poses_bounds.npy, segmentations/classes.txt and segmentations/<view>/."""
+    images_folder: str = "images"
+    """Image folder whose sorted list the view numbers index (the one the model was trained on)."""
+    scene: Optional[str] = None
+    """Scene name for the report (default: the scene folder's name)."""
+    threshold: Optional[float] = None
+    """Relevancy threshold; default: the paper's for 3D-OVS (0.55 for both o3drf models)."""
+    out: Optional[Path] = None
+    """Report folder (default: <run folder>/eval)."""
+
+    def main(self) -> int:
+        try:
+            require_file(self.load_config, "nerfstudio config (--load-config)")
+            require_dir(self.scene_root, "3D-OVS scene folder (--scene-root)")
+            views = [LabelledView(view.image_name, view.masks)
+                     for view in read_ovs3d_views(self.scene_root, self.images_folder)]
+        except (MissingInputError, FileNotFoundError, ValueError) as error:
+            return fail(str(error))
+        scene = self.scene or self.scene_root.name
+        try:
+            score, report = _evaluate("3dovs", "3D-OVS", scene, self.load_config, views, self.threshold, self.out)
+        except MissingInputError as error:
+            return fail(str(error))
+        _print_summary(score, OVS3D_MIOU_MAP, report)
+        return 0

@@ -1,0 +1,90 @@
+"""What the dataset evaluation commands share: error exits, markdown tables and atomically written reports."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Sequence
+
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+
+EXIT_BAD_INPUT = 2
+
+
+class MissingInputError(Exception):
+    """A file or folder an evaluation needs is not where it was expected; the message says which and why."""
+
+
+def fail(message: str) -> int:
+    """Print ``error: message`` (no traceback) and return the bad-input exit status."""
+    # soft_wrap: paths in the message stay on one line, copy-pasteable.
+    Console(stderr=True).print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
+    return EXIT_BAD_INPUT
+
+
+def require_file(path: Path, what: str) -> Path:
+    if not Path(path).is_file():
+        raise MissingInputError(f"{what} not found: {path}")
+    return Path(path)
+
+
+def require_dir(path: Path, what: str) -> Path:
+    if not Path(path).is_dir():
+        raise MissingInputError(f"{what} not found: {path}")
+    return Path(path)
+
+
+def format_number(value: float, digits: int = 4) -> str:
+    return "n/a" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
+
+
+def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
+    lines += ["| " + " | ".join(str(cell) for cell in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def rich_table(title: str, headers: Sequence[str], rows: Sequence[Sequence[str]]) -> Table:
+    table = Table(title=title)
+    for index, header in enumerate(headers):
+        table.add_column(header, justify="left" if index == 0 else "right")
+    for row in rows:
+        table.add_row(*[str(cell) for cell in row])
+    return table
+
+
+def _json_safe(value):
+    """NaN is not JSON: write it as null."""
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    if isinstance(value, dict):
+        return {key: _json_safe(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(item) for item in value]
+    return value
+
+
+def write_text_atomically(path: Path, text: str) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(descriptor, "w", encoding="utf-8") as stream:
+            stream.write(text)
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
+def write_report(folder: Path, stem: str, markdown: str, record: dict) -> tuple[Path, Path]:
+    """``<folder>/<stem>.md`` and ``<folder>/<stem>.json``."""
+    markdown_path, json_path = Path(folder) / f"{stem}.md", Path(folder) / f"{stem}.json"
+    write_text_atomically(markdown_path, markdown.rstrip() + "\n")
+    write_text_atomically(json_path, json.dumps(_json_safe(record), indent=2) + "\n")
+    return markdown_path, json_path

@@ -1,0 +1,297 @@
+"""The dataset evaluation commands (``o3drf-eval replica / replica-all / replica-gt / lerf / 3dovs``) run
+through the real CLI parser with a fake LoadedScene: scores equal the library calls / hand-computed values,
+and missing inputs give a clear one-line error (exit status 2, no traceback)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+import tyro
+
+from o3drf_eval import eval2d, replica_eval
+from o3drf_eval.cli import COMMANDS
+from o3drf_eval.volume import volume_f1
+from tests.test_datasets_2d import write_lerf_fixture, write_ovs3d_fixture
+from tests.test_datasets_replica import write_semantic_ply
+
+PITCH, RADIUS = 0.02, 0.02
+
+
+def run_cli(*args: str) -> int:
+    return tyro.extras.subcommand_cli_from_dict(COMMANDS, args=list(args)).main()
+
+
+@dataclass
+class FakeSegmented:
+    points: np.ndarray
+    colors: np.ndarray
+    mesh: trimesh.Trimesh
+
+
+@dataclass
+class FakeScene:
+    """Stands in for o3drf_eval.export.LoadedScene: known meshes per query, known relevancy per image."""
+
+    meshes: dict[str, trimesh.Trimesh] = field(default_factory=dict)
+    relevancy: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+    method: str = "nerf"
+    default_threshold: float = 0.55
+    calls: list = field(default_factory=list)
+
+    def segment(self, query, threshold=None, num_points=30000):
+        self.calls.append((query, threshold, num_points))
+        mesh = self.meshes[query]
+        return FakeSegmented(np.asarray(mesh.vertices, np.float32), np.zeros((len(mesh.vertices), 3)), mesh)
+
+    def render_relevancy_at_image(self, image_name, queries):
+        self.calls.append((image_name, list(queries)))
+        return np.stack([self.relevancy[image_name][query] for query in queries]).astype(np.float32)
+
+
+def cube(low, side=0.2) -> trimesh.Trimesh:
+    low = np.asarray(low, float)
+    placement = trimesh.transformations.translation_matrix(low + side / 2)
+    return trimesh.creation.box(extents=[side] * 3, transform=placement)
+
+
+GT_BOX, GT_PLUG = cube([0.0, 0.0, 0.0]), cube([0.5, 0.0, 0.0])
+
+
+def write_replica_gt(root: Path, scene_folder: str) -> None:
+    """A habitat scene of two objects: a 'box' cube and a 'wall-plug' cube (outward triangles)."""
+    habitat = root / scene_folder / "habitat"
+    habitat.mkdir(parents=True)
+    vertices = np.concatenate([GT_BOX.vertices, GT_PLUG.vertices])
+    faces = np.concatenate([GT_BOX.faces, GT_PLUG.faces + len(GT_BOX.vertices)])
+    object_ids = [1] * len(GT_BOX.faces) + [2] * len(GT_PLUG.faces)
+    write_semantic_ply(habitat / "mesh_semantic.ply", vertices, faces.tolist(), object_ids)
+    objects = [{"id": 1, "class_id": 3, "class_name": "box"}, {"id": 2, "class_id": 4, "class_name": "wall-plug"}]
+    (habitat / "info_semantic.json").write_text(json.dumps({"objects": objects}))
+
+
+def predictions() -> dict[str, trimesh.Trimesh]:
+    return {"box": cube([0.04, 0.0, 0.0]), "wall plug": cube([0.5, 0.06, 0.02], side=0.16)}
+
+
+def touch(path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("method_name: o3drf-nerf\n")
+    return path
+
+
+# ------------------------------------------------------------------------------------------ replica
+
+
+def test_replica_command_f1_equals_volume_f1(tmp_path, monkeypatch):
+    write_replica_gt(tmp_path / "Replica", "office_0")
+    config = touch(tmp_path / "run" / "config.yml")
+    scene = FakeScene(meshes=predictions())
+    monkeypatch.setattr(replica_eval, "load_scene", lambda path: scene)
+
+    status = run_cli("replica", "--load-config", str(config), "--replica-root", str(tmp_path / "Replica"),
+                     "--scene", "office0", "--pitch", str(PITCH), "--radius", str(RADIUS),
+                     "--out", str(tmp_path / "out"))
+    assert status == 0
+    # The paper's Replica threshold for the NeRF, class names turned into plain-word queries.
+    assert scene.calls == [("box", 0.55, 30000), ("wall plug", 0.55, 30000)]
+
+    record = json.loads((tmp_path / "out" / "replica_office0_nerf.json").read_text())
+    expected = {
+        "box": volume_f1(predictions()["box"], GT_BOX, pitch=PITCH, radius=RADIUS),
+        "wall-plug": volume_f1(predictions()["wall plug"], GT_PLUG, pitch=PITCH, radius=RADIUS),
+    }
+    assert [c["class_name"] for c in record["classes"]] == ["box", "wall-plug"]
+    for entry in record["classes"]:
+        reference = expected[entry["class_name"]]
+        assert 0.0 < reference.f1 < 1.0  # a partial overlap, so the comparison means something
+        assert entry["f1"] == pytest.approx(reference.f1, abs=1e-12)
+        assert entry["precision"] == pytest.approx(reference.precision, abs=1e-12)
+        assert entry["recall"] == pytest.approx(reference.recall, abs=1e-12)
+        assert entry["num_gt_inside"] == reference.num_gt
+    assert record["mean"]["f1"] == pytest.approx(np.mean([r.f1 for r in expected.values()]), abs=1e-12)
+    assert record["threshold"] == 0.55
+    markdown = (tmp_path / "out" / "replica_office0_nerf.md").read_text()
+    assert "**mean**" in markdown and "wall-plug" in markdown
+    saved = json.loads((tmp_path / "out" / "replica_office0_nerf_meshes" / "classes.json").read_text())
+    assert sorted(saved) == ["box", "wall-plug"]
+
+
+def test_replica_command_class_selection_and_threshold(tmp_path, monkeypatch, capsys):
+    write_replica_gt(tmp_path / "Replica", "office0")
+    config = touch(tmp_path / "run" / "config.yml")
+    scene = FakeScene(meshes=predictions())
+    monkeypatch.setattr(replica_eval, "load_scene", lambda path: scene)
+    common = ("--load-config", str(config), "--replica-root", str(tmp_path / "Replica"), "--pitch", str(PITCH),
+              "--no-save-meshes")
+
+    assert run_cli("replica", *common, "--classes", "wall-plug", "--threshold", "0.7") == 0
+    assert scene.calls == [("wall plug", 0.7, 30000)]
+    record = json.loads((tmp_path / "run" / "eval" / "replica_office0_nerf.json").read_text())  # default --out
+    assert [c["class_name"] for c in record["classes"]] == ["wall-plug"]
+
+    assert run_cli("replica", *common, "--classes", "sofa") == 2
+    error = capsys.readouterr().err
+    assert "['sofa']" in error and "box, wall-plug" in error
+
+
+def test_replica_missing_inputs_are_clear_errors(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(replica_eval, "load_scene", lambda path: pytest.fail("must not load a model"))
+    config = touch(tmp_path / "run" / "config.yml")
+
+    assert run_cli("replica", "--load-config", str(config), "--replica-root", str(tmp_path / "nowhere")) == 2
+    assert f"Replica root folder not found: {tmp_path / 'nowhere'}" in capsys.readouterr().err
+
+    (tmp_path / "Replica").mkdir()
+    assert run_cli("replica", "--load-config", str(config), "--replica-root", str(tmp_path / "Replica"),
+                   "--scene", "room1") == 2
+    error = capsys.readouterr().err
+    assert "no ground truth for Replica scene 'room1'" in error
+    assert str(tmp_path / "Replica" / "room_1" / "habitat") in error
+    assert str(tmp_path / "Replica" / "semantic_labels_room1.txt") in error
+
+    write_replica_gt(tmp_path / "Replica", "office0")
+    assert run_cli("replica", "--load-config", str(tmp_path / "missing.yml"),
+                   "--replica-root", str(tmp_path / "Replica")) == 2
+    assert f"nerfstudio config (--load-config) not found: {tmp_path / 'missing.yml'}" in capsys.readouterr().err
+
+
+def test_replica_gt_command_writes_class_meshes(tmp_path):
+    write_replica_gt(tmp_path / "Replica", "office_0")
+    assert run_cli("replica-gt", "--replica-root", str(tmp_path / "Replica"), "--scene", "office0",
+                   "--out", str(tmp_path / "gt")) == 0
+    index = json.loads((tmp_path / "gt" / "office0" / "classes.json").read_text())
+    box = trimesh.load(tmp_path / "gt" / "office0" / index["box"], process=False)
+    assert len(box.faces) == 12 and np.allclose(box.bounds, GT_BOX.bounds)
+
+
+def test_replica_all_uses_newest_run_per_scene_and_averages(tmp_path, monkeypatch, capsys):
+    runs = tmp_path / "outputs"
+    for scene in ("office0", "room0"):
+        write_replica_gt(tmp_path / "Replica", scene)
+        touch(runs / scene / "o3drf-nerf" / "2024-01-01_000000" / "config.yml")
+        touch(runs / scene / "o3drf-nerf" / "2024-03-01_120000" / "config.yml")
+    loaded = []
+
+    def load(path):
+        loaded.append(path)
+        return FakeScene(meshes=predictions())
+
+    monkeypatch.setattr(replica_eval, "load_scene", load)
+    status = run_cli("replica-all", "--configs-dir", str(runs), "--replica-root", str(tmp_path / "Replica"),
+                     "--scenes", "office0", "room0", "--pitch", str(PITCH), "--radius", str(RADIUS),
+                     "--no-save-meshes")
+    assert status == 0
+    assert [p.parent.name for p in loaded] == ["2024-03-01_120000"] * 2
+
+    per_class = [volume_f1(predictions()["box"], GT_BOX, pitch=PITCH, radius=RADIUS).f1,
+                 volume_f1(predictions()["wall plug"], GT_PLUG, pitch=PITCH, radius=RADIUS).f1]
+    record = json.loads((runs / "eval_replica" / "replica_all.json").read_text())
+    run = record["runs"]["o3drf-nerf"]
+    assert run["method"] == "nerf"
+    assert run["per_scene_f1"]["office0"] == pytest.approx(np.mean(per_class), abs=1e-12)
+    assert run["mean_f1"] == pytest.approx(np.mean(per_class), abs=1e-12)  # both scenes are identical
+    markdown = (runs / "eval_replica" / "replica_all.md").read_text()
+    assert "| Backbone | Method | Replica F1 |" in markdown
+    assert "o3drf-NeRF (paper) | 0.1544" in markdown  # (0.1434 + 0.1654) / 2 from the paper's table
+    assert (runs / "eval_replica" / "office0" / "replica_office0_o3drf-nerf.json").is_file()
+
+    assert run_cli("replica-all", "--configs-dir", str(runs), "--replica-root", str(tmp_path / "Replica")) == 2
+    error = capsys.readouterr().err
+    assert "no trained run (config.yml) for scenes ['office1'" in error
+
+
+# ------------------------------------------------------------------------------------------ 2D
+
+
+def lerf_relevancy() -> dict[str, dict[str, np.ndarray]]:
+    mug = np.full((6, 8), 0.1)
+    mug[1:3, 1:4] = 0.8  # 6 of the 12 mug pixels
+    mug[0, 6:8] = 0.8  # and 2 background pixels
+    spoon = np.full((6, 8), 0.2)
+    ys, xs = np.mgrid[0:6, 0:8]
+    spoon[(xs + ys) <= 4] = 0.7  # exactly the spoon
+    # Rendered at half the label size: resized to 6 x 8 before scoring (a constant stays constant).
+    return {"frame_00041": {"mug": mug, "spoon": spoon}, "frame_00105": {"mug": np.full((3, 4), 0.3)}}
+
+
+def test_lerf_command_matches_hand_computed_miou_map(tmp_path, monkeypatch):
+    write_lerf_fixture(tmp_path / "label" / "teatime")
+    config = touch(tmp_path / "run" / "config.yml")
+    scene = FakeScene(relevancy=lerf_relevancy())
+    monkeypatch.setattr(eval2d, "load_scene", lambda path: scene)
+
+    assert run_cli("lerf", "--load-config", str(config), "--labels-root", str(tmp_path / "label" / "teatime")) == 0
+    assert scene.calls == [("frame_00041", ["mug", "spoon"]), ("frame_00105", ["mug"])]
+    record = json.loads((tmp_path / "run" / "eval" / "lerf_teatime_nerf.json").read_text())
+    assert record["threshold"] == 0.6 and record["scene"] == "teatime"
+    ious = [s["iou"] for s in record["samples"]]
+    aps = [s["ap"] for s in record["samples"]]
+    # frame 41 mug: 8 predicted, 6 right, 12 true -> IoU 6 / 14; AP: the 0.8 tie holds 6 of its 8 pixels
+    # (precision 3/4 for 6 positives), the 0.1 tie ends at 12 of 48 (1/4 for the other 6) -> 0.5.
+    # frame 41 spoon: exact -> 1, 1. frame 105 mug: nothing above 0.6 -> IoU 0; one tie of 48, 7 true -> 7/48.
+    assert ious == pytest.approx([3 / 7, 1.0, 0.0])
+    assert aps == pytest.approx([0.5, 1.0, 7 / 48])
+    assert record["miou"] == pytest.approx((3 / 7 + 1.0) / 3)
+    assert record["map"] == pytest.approx((0.5 + 1.0 + 7 / 48) / 3)
+    markdown = (tmp_path / "run" / "eval" / "lerf_teatime_nerf.md").read_text()
+    assert f"{100 * (3 / 7 + 1.0) / 3:.2f}" in markdown
+
+
+def test_3dovs_command_matches_hand_computed_miou_map(tmp_path, monkeypatch):
+    write_ovs3d_fixture(tmp_path / "bed")
+    config = touch(tmp_path / "run" / "config.yml")
+    bed = np.full((6, 8), 0.1)
+    bed[2:5, 1:4] = 0.9  # exactly the bed
+    sheet = np.full((6, 8), 0.1)
+    sheet[0, :] = 0.56  # half of the two sheet rows, just above the 0.55 threshold
+    per_view = {"bed": bed, "white sheet": sheet}
+    scene = FakeScene(relevancy={"IMG_00": per_view, "IMG_03": per_view})
+    monkeypatch.setattr(eval2d, "load_scene", lambda path: scene)
+
+    assert run_cli("3dovs", "--load-config", str(config), "--scene-root", str(tmp_path / "bed"),
+                   "--out", str(tmp_path / "out")) == 0
+    assert scene.calls == [("IMG_00", ["bed", "white sheet"]), ("IMG_03", ["bed", "white sheet"])]
+    record = json.loads((tmp_path / "out" / "3dovs_bed_nerf.json").read_text())
+    assert record["threshold"] == 0.55
+    # bed: IoU 1, AP 1. sheet: IoU 8 / 16; AP: 8 positives at precision 1, 8 at 16 / 48 -> (8 + 8/3) / 16 = 2/3.
+    assert [s["iou"] for s in record["samples"]] == pytest.approx([1.0, 0.5, 1.0, 0.5])
+    assert record["miou"] == pytest.approx(0.75)
+    assert record["map"] == pytest.approx((1.0 + 2 / 3) / 2)
+
+
+def test_2d_missing_inputs_are_clear_errors(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(eval2d, "load_scene", lambda path: pytest.fail("must not load a model"))
+    config = touch(tmp_path / "run" / "config.yml")
+
+    assert run_cli("lerf", "--load-config", str(config), "--labels-root", str(tmp_path / "label" / "ramen")) == 2
+    assert f"LERF-OVS label folder (--labels-root, label/<scene>/) not found: {tmp_path / 'label' / 'ramen'}" in (
+        capsys.readouterr().err
+    )
+
+    write_ovs3d_fixture(tmp_path / "bed")
+    (tmp_path / "bed" / "segmentations" / "classes.txt").unlink()
+    assert run_cli("3dovs", "--load-config", str(config), "--scene-root", str(tmp_path / "bed")) == 2
+    assert str(tmp_path / "bed" / "segmentations" / "classes.txt") in capsys.readouterr().err
+
+    assert run_cli("3dovs", "--load-config", str(tmp_path / "nope.yml"), "--scene-root", str(tmp_path / "bed")) == 2
+    assert "nerfstudio config (--load-config) not found" in capsys.readouterr().err
+
+
+def test_replica_empty_and_misplaced_predictions_score_zero_with_a_note(tmp_path, monkeypatch):
+    write_replica_gt(tmp_path / "Replica", "office0")
+    config = touch(tmp_path / "run" / "config.yml")
+    far_away = cube([50.0, 50.0, 50.0])  # what a mesh left in another frame looks like
+    scene = FakeScene(meshes={"box": trimesh.Trimesh(), "wall plug": far_away})
+    monkeypatch.setattr(replica_eval, "load_scene", lambda path: scene)
+    assert run_cli("replica", "--load-config", str(config), "--replica-root", str(tmp_path / "Replica"),
+                   "--pitch", "0.05", "--radius", "0.05") == 0
+    record = json.loads((tmp_path / "run" / "eval" / "replica_office0_nerf.json").read_text())
+    box, plug = record["classes"]
+    assert (box["f1"], box["num_pred_inside"], box["note"]) == (0.0, 0, "nothing segmented")
+    assert plug["f1"] == 0.0 and "outside the ground-truth scene bounds" in plug["note"]
+    assert record["mean"]["f1"] == 0.0
