@@ -1,0 +1,194 @@
+"""OpenCLIP as the image-text encoder: masked square crops -> CLIP image embeddings, text -> CLIP text embeddings.
+
+Weights come from ``checkpoint`` or from the caches open_clip itself fills (the Hugging Face hub cache for hub
+tags, ``~/.cache/clip`` for URL tags), looked up without any network access; nothing here downloads.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Type
+
+import numpy as np
+import open_clip
+import torch
+import torch.nn.functional as F
+from huggingface_hub import constants as hf_constants
+from huggingface_hub import try_to_load_from_cache
+from jaxtyping import Float, UInt8
+from PIL import Image
+
+from nerfstudio.configs.base_config import InstantiateConfig
+
+from o3drf_nerfstudio.encoders.base import ImageTextEncoder, Segmentation, weights_missing_error
+from o3drf_nerfstudio.targets.crops import masked_square_crops
+
+RANDOM_WEIGHTS_SEED = 0
+"""Random weights are seeded so that two encoders built alike agree (and share cache entries)."""
+HF_CACHE_DIR = Path(hf_constants.HF_HUB_CACHE)
+URL_CACHE_DIR = Path("~/.cache/clip").expanduser()
+# open_clip's names for the weights file of a hub repo whose tag names no file (open_clip/constants.py).
+HF_WEIGHT_FILES = ("open_clip_model.safetensors", "open_clip_pytorch_model.bin")
+RESAMPLING = {"bicubic": Image.Resampling.BICUBIC, "bilinear": Image.Resampling.BILINEAR}
+
+
+@dataclass
+class OpenCLIPEncoderConfig(InstantiateConfig):
+    """OpenCLIP image-text encoder (the paper and LERF: ViT-B/16 trained on LAION-2B)."""
+
+    _target: Type = field(default_factory=lambda: OpenCLIPEncoder)
+    model_name: str = "ViT-B-16"
+    """open_clip architecture name (``open_clip.list_models()``)."""
+    pretrained: str = "laion2b_s34b_b88k"
+    """open_clip pretrained tag: which weights to find in the local cache, and the image normalisation."""
+    checkpoint: Optional[Path] = None
+    """A local weights file; overrides the cache lookup of ``pretrained``."""
+    random_weights: bool = False
+    """Seeded random weights: for tests and benchmarks only (embeddings carry no meaning)."""
+    batch_size: int = 64
+    """Crops encoded per forward pass."""
+
+
+def resolve_openclip_weights(
+    model_name: str,
+    pretrained: str,
+    checkpoint: Optional[Path] = None,
+    hf_cache_dir: Optional[Path] = None,
+    url_cache_dir: Optional[Path] = None,
+) -> Path:
+    """The weights file on disk for ``model_name``/``pretrained``; FileNotFoundError naming it if absent."""
+    what = f"OpenCLIP {model_name} ({pretrained})"
+    fill_cache = (
+        f"python -c \"import open_clip; open_clip.create_model('{model_name}', pretrained='{pretrained}')\" "
+        "on a machine with network access, then copy its cache folder here"
+    )
+    if checkpoint is not None:
+        checkpoint = Path(checkpoint).expanduser()
+        if checkpoint.is_file():
+            return checkpoint
+        raise weights_missing_error(what, checkpoint, fill_cache)
+    pretrained_cfg = open_clip.get_pretrained_cfg(model_name, pretrained)
+    if not pretrained_cfg:
+        raise ValueError(
+            f"open_clip knows no pretrained tag '{pretrained}' for {model_name}; known tags: "
+            f"{open_clip.list_pretrained_tags_by_model(model_name)}. Or give checkpoint= a local file."
+        )
+    hf_cache_dir = Path(hf_cache_dir or HF_CACHE_DIR)
+    url_cache_dir = Path(url_cache_dir or URL_CACHE_DIR)
+    missing: List[Tuple[Path, str, Path]] = []  # (where the file is expected, its source, its cache folder)
+    if pretrained_cfg.get("hf_hub"):
+        repo_id, filename = os.path.split(pretrained_cfg["hf_hub"])
+        filenames = (filename,) if filename else HF_WEIGHT_FILES
+        for name in filenames:
+            cached = try_to_load_from_cache(repo_id, name, cache_dir=hf_cache_dir)
+            if isinstance(cached, str):
+                return Path(cached)
+        snapshot = hf_cache_dir / f"models--{repo_id.replace('/', '--')}" / "snapshots" / "<revision>"
+        for name in filenames:
+            missing.append((snapshot / name, f"https://huggingface.co/{repo_id}/resolve/main/{name}", hf_cache_dir))
+    if pretrained_cfg.get("url"):
+        cached_file = url_cache_dir / os.path.basename(pretrained_cfg["url"])
+        if cached_file.is_file():
+            return cached_file
+        missing.append((cached_file, pretrained_cfg["url"], url_cache_dir))
+    expected, source, folder = missing[0]
+    raise weights_missing_error(what, expected, f"{fill_cache} ({folder}), or download {source}")
+
+
+def clip_input(
+    crop: UInt8[np.ndarray, "S S 3"],
+    size: Tuple[int, int],
+    mean: Sequence[float],
+    std: Sequence[float],
+    interpolation: str = "bicubic",
+) -> Float[torch.Tensor, "3 h w"]:
+    """A square crop resized to the model's input (CLIP's resize + centre crop is a plain resize on a
+    square) and normalised with the pretrained weights' mean and std."""
+    resized = Image.fromarray(crop).resize((size[1], size[0]), RESAMPLING[interpolation])
+    pixels = torch.from_numpy(np.asarray(resized, dtype=np.float32) / 255.0).permute(2, 0, 1)
+    return (pixels - torch.tensor(mean).view(3, 1, 1)) / torch.tensor(std).view(3, 1, 1)
+
+
+class OpenCLIPEncoder(ImageTextEncoder):
+    """CLIP embeddings of masked object crops and of text, unit-norm float32."""
+
+    def __init__(self, config: OpenCLIPEncoderConfig, device: str = "cpu") -> None:
+        self.config = config
+        self.device = torch.device(device)
+        model_config = open_clip.get_model_config(config.model_name)
+        if model_config is None:
+            raise ValueError(f"Unknown OpenCLIP model '{config.model_name}' (see open_clip.list_models())")
+        text_config = model_config.get("text_cfg", {})
+        if text_config.get("hf_tokenizer_name") or text_config.get("hf_model_name"):
+            raise ValueError(
+                f"OpenCLIP model '{config.model_name}' needs Hugging Face transformers files for its text tower; "
+                "choose a model with open_clip's bundled tokenizer (e.g. ViT-B-16)"
+            )
+        if config.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {config.batch_size}")
+        weights = None
+        if not config.random_weights:
+            weights = resolve_openclip_weights(config.model_name, config.pretrained, config.checkpoint)
+        pretrained_cfg = open_clip.get_pretrained_cfg(config.model_name, config.pretrained)
+        # OpenAI's weights were trained with QuickGELU; open_clip only warns when the architecture lacks it.
+        self.quick_gelu = bool(pretrained_cfg.get("quick_gelu", False) or model_config.get("quick_gelu", False))
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(RANDOM_WEIGHTS_SEED)
+            model = open_clip.create_model(
+                config.model_name, pretrained=None, pretrained_hf=False, force_quick_gelu=self.quick_gelu
+            )
+        if weights is not None:
+            open_clip.load_checkpoint(model, str(weights))
+        self.model = model.eval().to(self.device)
+        self.tokenizer = open_clip.get_tokenizer(config.model_name)
+        self.embedding_dim = int(model_config["embed_dim"])
+        image_size = model.visual.image_size
+        self.input_size = tuple(image_size) if isinstance(image_size, (tuple, list)) else (image_size, image_size)
+        self.mean = tuple(pretrained_cfg.get("mean", open_clip.OPENAI_DATASET_MEAN))
+        self.std = tuple(pretrained_cfg.get("std", open_clip.OPENAI_DATASET_STD))
+        self.interpolation = pretrained_cfg.get("interpolation", "bicubic")
+        if self.interpolation not in RESAMPLING:
+            raise ValueError(f"unsupported CLIP resize interpolation '{self.interpolation}'")
+
+    def settings(self) -> Dict[str, Any]:
+        checkpoint = None
+        if self.config.checkpoint is not None and not self.config.random_weights:
+            checkpoint = str(Path(self.config.checkpoint).expanduser().resolve())
+        return {
+            "model_name": self.config.model_name,
+            "pretrained": self.config.pretrained,
+            "checkpoint": checkpoint,
+            "random_weights": self.config.random_weights,
+            "crop": "tight_square_black_background",
+            "input_size": list(self.input_size),
+            "interpolation": self.interpolation,
+            "quick_gelu": self.quick_gelu,
+        }
+
+    @torch.no_grad()
+    def encode_text(self, texts: Sequence[str]) -> Float[torch.Tensor, "N D"]:
+        if len(texts) == 0:
+            return torch.zeros((0, self.embedding_dim), device=self.device)
+        tokens = self.tokenizer(list(texts)).to(self.device)
+        return F.normalize(self.model.encode_text(tokens).float(), dim=-1)
+
+    @torch.no_grad()
+    def encode_images(self, crops: Sequence[UInt8[np.ndarray, "S S 3"]]) -> Float[torch.Tensor, "M D"]:
+        """Unit-norm embeddings of square uint8 crops, ``batch_size`` at a time."""
+        embeddings = [torch.zeros((0, self.embedding_dim), device=self.device)]
+        for start in range(0, len(crops), self.config.batch_size):
+            batch = torch.stack(
+                [
+                    clip_input(crop, self.input_size, self.mean, self.std, self.interpolation)
+                    for crop in crops[start : start + self.config.batch_size]
+                ]
+            ).to(self.device)
+            embeddings.append(F.normalize(self.model.encode_image(batch).float(), dim=-1))
+        return torch.cat(embeddings)
+
+    def encode_regions(
+        self, image: UInt8[np.ndarray, "H W 3"], segmentation: Segmentation
+    ) -> Float[torch.Tensor, "M D"]:
+        return self.encode_images(masked_square_crops(image, segmentation.masks))

@@ -1,0 +1,119 @@
+"""SAM's automatic mask generator as the segmenter (the paper's source of scale-free object masks).
+
+The generator's settings are SAM's defaults (chosen by its authors for ViT-H) and are exposed so that a run can
+trade masks for time; all of them except the batch size change the masks, so they key the target cache.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, Literal, Type
+
+import numpy as np
+import torch
+from jaxtyping import UInt8
+from segment_anything import SamAutomaticMaskGenerator, sam_model_registry
+
+from nerfstudio.configs.base_config import InstantiateConfig
+
+from o3drf_nerfstudio.encoders.base import Segmentation, Segmenter, weights_missing_error
+
+RANDOM_WEIGHTS_SEED = 0
+SAM_CHECKPOINT_URLS = {
+    "vit_h": "https://dl.fbaipublicfiles.com/segment_anything/sam_vit_h_4b8939.pth",
+    "vit_l": "https://dl.fbaipublicfiles.com/segment_anything/sam_vit_l_0b3195.pth",
+    "vit_b": "https://dl.fbaipublicfiles.com/segment_anything/sam_vit_b_01ec64.pth",
+}
+
+
+@dataclass
+class SAMSegmenterConfig(InstantiateConfig):
+    """Segment Anything, automatic mask generation."""
+
+    _target: Type = field(default_factory=lambda: SAMSegmenter)
+    model_type: Literal["vit_h", "vit_l", "vit_b"] = "vit_h"
+    """SAM image encoder; the paper uses ViT-H."""
+    checkpoint: Path = Path("sam_vit_h_4b8939.pth")
+    """The SAM weights file for ``model_type`` (relative paths are relative to the working directory)."""
+    random_weights: bool = False
+    """Seeded random weights: for tests and benchmarks only (the masks carry no meaning)."""
+    points_per_side: int = 32
+    """Prompt grid is points_per_side x points_per_side."""
+    points_per_batch: int = 64
+    """Prompts decoded together: memory/speed only, does not change the masks."""
+    pred_iou_thresh: float = 0.88
+    stability_score_thresh: float = 0.95
+    stability_score_offset: float = 1.0
+    box_nms_thresh: float = 0.7
+    crop_n_layers: int = 0
+    crop_nms_thresh: float = 0.7
+    crop_overlap_ratio: float = 512 / 1500
+    crop_n_points_downscale_factor: int = 1
+    min_mask_region_area: int = 0
+    """If > 0, holes and islands smaller than this many pixels are removed (uses OpenCV)."""
+
+
+def generator_kwargs(config: SAMSegmenterConfig) -> Dict[str, Any]:
+    """The config's ``SamAutomaticMaskGenerator`` arguments."""
+    return {
+        "points_per_side": config.points_per_side,
+        "points_per_batch": config.points_per_batch,
+        "pred_iou_thresh": config.pred_iou_thresh,
+        "stability_score_thresh": config.stability_score_thresh,
+        "stability_score_offset": config.stability_score_offset,
+        "box_nms_thresh": config.box_nms_thresh,
+        "crop_n_layers": config.crop_n_layers,
+        "crop_nms_thresh": config.crop_nms_thresh,
+        "crop_overlap_ratio": config.crop_overlap_ratio,
+        "crop_n_points_downscale_factor": config.crop_n_points_downscale_factor,
+        "min_mask_region_area": config.min_mask_region_area,
+    }
+
+
+def sam_settings(config: SAMSegmenterConfig) -> Dict[str, Any]:
+    """What determines the masks: the weights and every generator argument except the batch size."""
+    generator = {key: value for key, value in generator_kwargs(config).items() if key != "points_per_batch"}
+    checkpoint = None if config.random_weights else str(Path(config.checkpoint).expanduser().resolve())
+    return {
+        "model_type": config.model_type,
+        "checkpoint": checkpoint,
+        "random_weights": config.random_weights,
+        **generator,
+    }
+
+
+class SAMSegmenter(Segmenter):
+    """Image -> SAM's automatic masks, in the generator's output order."""
+
+    def __init__(self, config: SAMSegmenterConfig, device: str = "cpu") -> None:
+        if config.model_type not in SAM_CHECKPOINT_URLS:
+            raise ValueError(f"unknown SAM model_type '{config.model_type}'; choose one of {list(SAM_CHECKPOINT_URLS)}")
+        self.config = config
+        checkpoint = Path(config.checkpoint).expanduser()
+        if not config.random_weights and not checkpoint.is_file():
+            url = SAM_CHECKPOINT_URLS[config.model_type]
+            raise weights_missing_error(f"SAM {config.model_type}", checkpoint.absolute(), f"wget {url}")
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(RANDOM_WEIGHTS_SEED)
+            sam = sam_model_registry[config.model_type](checkpoint=None)
+        if not config.random_weights:
+            state_dict = torch.load(checkpoint, map_location="cpu", weights_only=True)
+            try:
+                sam.load_state_dict(state_dict)
+            except RuntimeError as error:
+                raise ValueError(
+                    f"'{checkpoint}' does not hold SAM {config.model_type} weights (is model_type right?): {error}"
+                ) from error
+        sam.to(torch.device(device)).eval()
+        self.generator = SamAutomaticMaskGenerator(sam, **generator_kwargs(config))
+
+    def settings(self) -> Dict[str, Any]:
+        return sam_settings(self.config)
+
+    @torch.no_grad()
+    def segment(self, image: UInt8[np.ndarray, "H W 3"], image_path: Path) -> Segmentation:
+        records = self.generator.generate(image)
+        if not records:
+            return Segmentation(masks=np.zeros((0, *image.shape[:2]), dtype=bool))
+        return Segmentation(masks=np.stack([record["segmentation"] for record in records]).astype(bool))
