@@ -1,0 +1,44 @@
+"""The distribution: declared packages, registered methods/dataparsers, console scripts."""
+
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE_DIRS = {"o3drf_nerfstudio": "o3drf_nerfstudio", "o3drf_splat": "o3drf_splat", "o3drf_eval": "eval"}
+
+
+def _pyproject() -> dict:
+    return tomllib.loads((ROOT / "pyproject.toml").read_text())
+
+
+def test_declared_packages_match_the_folders_on_disk():
+    declared = set(_pyproject()["tool"]["setuptools"]["packages"])
+    on_disk = set()
+    for name, folder in PACKAGE_DIRS.items():
+        for init in (ROOT / folder).rglob("__init__.py"):
+            relative = init.parent.relative_to(ROOT / folder)
+            on_disk.add(".".join((name, *relative.parts)))
+    assert declared == on_disk
+
+
+def _ns_train(*args: str) -> str:
+    result = subprocess.run(
+        [sys.executable, "-m", "nerfstudio.scripts.train", *args], capture_output=True, text=True, timeout=300,
+        env={"COLUMNS": "250", "PATH": "/usr/bin:/bin", "HOME": str(Path.home())},
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    return result.stdout
+
+
+def test_ns_train_lists_the_method_and_its_flags():
+    assert "o3drf-nerf" in _ns_train("--help")
+    method_help = _ns_train("o3drf-nerf", "--help")
+    for flag in ("--pipeline.backends.segmenter", "--pipeline.model.language-loss", "--pipeline.backends.cache-dir"):
+        assert flag in method_help
+
+
+def test_console_scripts_are_declared():
+    scripts = _pyproject()["project"]["scripts"]
+    assert {"o3drf-demo", "o3drf-synth", "o3drf-export", "o3drf-eval"} <= set(scripts)
