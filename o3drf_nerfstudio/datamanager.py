@@ -72,9 +72,7 @@ class O3DRFDataManager(VanillaDataManager):
             del extractor
         cameras = self.train_dataset.cameras
         camera_sizes = torch.cat([cameras.height, cameras.width], dim=-1)
-        targets = PixelTargets(
-            [t.mask_ids for t in image_targets], [t.table for t in image_targets], camera_sizes, dense
-        )
+        targets = PixelTargets(image_targets, camera_sizes, dense)
         if targets.embedding_dim not in (0, self.backends.embedding_dim):
             raise ValueError(
                 f"cached embeddings are {targets.embedding_dim}-d but the encoder gives {self.backends.embedding_dim}-d"

@@ -8,11 +8,14 @@ downscaled cameras too.
 
 from __future__ import annotations
 
-from typing import List, Optional, Sequence, Tuple
+from typing import Optional, Sequence, Tuple
 
 import numpy as np
 import torch
 from jaxtyping import Float, Int
+
+from o3drf_nerfstudio.targets.builder import concat_tables
+from o3drf_nerfstudio.targets.cache import ImageTargets
 
 
 def _flatten_maps(maps: Sequence[np.ndarray]) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -42,34 +45,23 @@ class PixelTargets:
 
     def __init__(
         self,
-        mask_ids: List[np.ndarray],
-        tables: List[np.ndarray],
+        image_targets: Sequence[ImageTargets],
         camera_sizes: Int[torch.Tensor, "N 2"],
-        dense: Optional[List[np.ndarray]] = None,
+        dense: Optional[Sequence[np.ndarray]] = None,
     ) -> None:
-        if not (len(mask_ids) == len(tables) == len(camera_sizes)):
-            raise ValueError(f"{len(mask_ids)} id maps, {len(tables)} tables for {len(camera_sizes)} cameras")
-        if dense is not None and len(dense) != len(mask_ids):
-            raise ValueError(f"{len(dense)} dense feature maps for {len(mask_ids)} images")
-        dims = {int(t.shape[1]) for t in tables if t.shape[0] > 0}
-        if len(dims) > 1:
-            raise ValueError(f"embedding tables disagree on the width: {sorted(dims)}")
-        self.embedding_dim = dims.pop() if dims else int(tables[0].shape[1]) if tables else 0
-        # Local ids -> global rows of one table: -1 (no mask) stays -1.
-        counts = np.array([t.shape[0] for t in tables], dtype=np.int64)
-        table_offsets = np.cumsum(counts) - counts
-        global_maps = [np.where(ids >= 0, ids + off, -1).astype(np.int32) for ids, off in zip(mask_ids, table_offsets)]
+        if len(image_targets) != len(camera_sizes):
+            raise ValueError(f"targets of {len(image_targets)} images for {len(camera_sizes)} cameras")
+        if dense is not None and len(dense) != len(image_targets):
+            raise ValueError(f"{len(dense)} dense feature maps for {len(image_targets)} images")
+        table, global_maps = concat_tables(image_targets)
+        self.embedding_dim = int(table.shape[1])
+        self.num_masks = int(table.shape[0])
+        self.table = torch.from_numpy(table)
         self.ids, self.id_offsets, self.id_sizes = _flatten_maps(global_maps)
-        self.table = torch.from_numpy(
-            np.concatenate([t.reshape(-1, self.embedding_dim) for t in tables]).astype(np.float16)
-        )
         self.camera_sizes = camera_sizes.reshape(-1, 2).long().cpu()
         self.dense: Optional[torch.Tensor] = None
         if dense is not None:
-            self.dense, self.dense_offsets, self.dense_sizes = _flatten_maps(
-                [d.astype(np.float16) for d in dense]
-            )
-        self.num_masks = int(counts.sum())
+            self.dense, self.dense_offsets, self.dense_sizes = _flatten_maps([d.astype(np.float16) for d in dense])
 
     @property
     def dense_dim(self) -> int:

@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from o3drf_nerfstudio.pixel_targets import PixelTargets
+from o3drf_nerfstudio.targets.cache import ImageTargets
 
 
 def _targets():
@@ -17,7 +18,7 @@ def _targets():
     dense1 = np.arange(2 * 1 * 3, dtype=np.float16).reshape(2, 1, 3) + 10
     # cameras at twice the target resolution for image 0, same resolution for image 1
     sizes = torch.tensor([[4, 4], [4, 2]])
-    return PixelTargets([ids0, ids1], [table0, table1], sizes, dense=[dense0, dense1])
+    return PixelTargets([ImageTargets(ids0, table0), ImageTargets(ids1, table1)], sizes, dense=[dense0, dense1])
 
 
 def test_lookup_rescales_and_offsets():
@@ -38,8 +39,8 @@ def test_lookup_rescales_and_offsets():
 
 def test_images_without_masks_and_mismatched_inputs():
     empty = np.full((2, 2), -1, dtype=np.int32)
-    targets = PixelTargets([empty], [np.zeros((0, 5), dtype=np.float16)], torch.tensor([[2, 2]]))
+    targets = PixelTargets([ImageTargets(empty, np.zeros((0, 5), dtype=np.float16))], torch.tensor([[2, 2]]))
     language, valid, dense = targets.lookup(torch.tensor([[0, 1, 1]]))
     assert not valid.any() and language.shape == (1, 5) and dense is None
     with pytest.raises(ValueError, match="cameras"):
-        PixelTargets([empty], [], torch.tensor([[2, 2]]))
+        PixelTargets([ImageTargets(empty, np.zeros((0, 5), dtype=np.float16))], torch.tensor([[2, 2], [2, 2]]))
