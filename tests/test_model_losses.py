@@ -91,3 +91,48 @@ def test_eval_outputs_have_no_language_without_a_query():
     with torch.no_grad():
         outputs = model(rays)
     assert not any(name.startswith("relevancy") or name == "language" for name in outputs)
+
+
+class _FixedTextEncoder:
+    """Texts -> fixed orthonormal vectors: 'a' = e0, 'b' = e1, anything else = e7."""
+
+    def encode_text(self, texts):
+        index = {"a": 0, "b": 1}
+        return torch.stack([torch.nn.functional.one_hot(torch.tensor(index.get(t, 7)), EMBED).float() for t in texts])
+
+
+def test_viewer_text_box_drives_relevancy_outputs():
+    model = _model()
+    model.eval()
+    model.set_text_encoder_factory(_FixedTextEncoder)
+    model.query_box.value = "a; b"
+    model.query_box.cb_hook(model.query_box)  # what the viewer calls when the box changes
+    rays, _ = _batch_and_rays(8)
+    with torch.no_grad():
+        outputs = model(rays)
+    assert {"relevancy_0", "relevancy_1", "composited"} <= set(outputs)
+    assert "language" not in outputs  # 8-d embeddings are not an image to show
+    # relevancy_0 = sigmoid(10 (<phi, e0> - max_canonical <phi, e7>)) with phi the rendered embedding: every
+    # canonical phrase maps to e7 here. Capture phi on its way into the relevancy head.
+    captured = {}
+    original = model._relevancy_outputs
+
+    def capture(outputs):
+        captured["phi"] = outputs["language"].clone()
+        return original(outputs)
+
+    model._relevancy_outputs = capture
+    with torch.no_grad():
+        outputs = model(rays)
+    phi = captured["phi"]
+    expected = torch.sigmoid(10 * (phi[:, 0] - phi[:, 7]))
+    assert torch.allclose(outputs["relevancy_0"][:, 0], expected, atol=1e-6)
+    assert torch.allclose(outputs["relevancy_1"][:, 0], torch.sigmoid(10 * (phi[:, 1] - phi[:, 7])), atol=1e-6)
+    assert torch.allclose(phi.norm(dim=-1), torch.ones(8), atol=1e-5)
+    model.set_queries([])
+    with torch.no_grad():
+        again = model(rays)
+    assert not any(name.startswith("relevancy") for name in again)
+    model.query_box.value = "   "
+    model.query_box.cb_hook(model.query_box)
+    assert not model.texts.has_queries
