@@ -74,3 +74,31 @@ def test_relevancy_maps_at_a_dataset_view(trained):
     assert maps.shape == (2, 24, 32)
     assert np.isfinite(maps).all()
     assert not scene.model.texts.has_queries  # rendering for evaluation leaves the viewer's queries alone
+
+
+def test_o3drf_export_writes_points_and_mesh(trained, tmp_path):
+    from o3drf_eval.export import ExportArgs, main
+    from o3drf_eval.meshing import read_points_ply
+    import trimesh
+
+    _, config_path = trained
+    # threshold 0 keeps every surface point, so the files cannot be empty whatever the tiny model learned
+    results = main(ExportArgs(load_config=config_path, query="floor; red box", output_dir=tmp_path, threshold=0.0,
+                              num_points=500, num_rays=4096))
+    assert [r["query"] for r in results] == ["floor", "red box"]
+    points = read_points_ply(tmp_path / "floor_points.ply")
+    assert points.points.shape == (500, 3) and points.colors is not None
+    mesh = trimesh.load(tmp_path / "red_box_mesh.ply", force="mesh")
+    assert len(mesh.faces) > 0
+
+
+def test_o3drf_export_rejects_bad_input(tmp_path, capsys, monkeypatch):
+    import sys
+
+    from o3drf_eval import export
+
+    monkeypatch.setattr(sys, "argv", ["o3drf-export", "--load-config", str(tmp_path / "missing.yml"), "--query", "mug"])
+    with pytest.raises(SystemExit) as exit_info:
+        export.entrypoint()
+    assert exit_info.value.code == 2
+    assert "missing.yml" in capsys.readouterr().err
