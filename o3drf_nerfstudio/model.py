@@ -57,6 +57,7 @@ class O3DRFModelConfig(NerfactoModelConfig):
 
 class O3DRFModel(NerfactoModel):
     config: O3DRFModelConfig
+    o3drf_method = "nerf"
 
     def populate_modules(self):
         if self.config.predict_normals:

@@ -9,10 +9,10 @@ query, so it is computed once and any number of queries are scored against it in
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, Sequence
+from typing import Dict, Optional, Sequence
 
 import torch
-from jaxtyping import Float
+from jaxtyping import Float, Int
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from nerfstudio.cameras.cameras import Cameras
@@ -28,12 +28,15 @@ class SurfacePoints:
     colors: Float[torch.Tensor, "N 3"]
     origins: Float[torch.Tensor, "N 3"]
     """The camera centre each point was seen from (orients normals for meshing)."""
+    indices: Optional[Int[torch.Tensor, " N"]] = None
+    """o3drf-splat: the Gaussian each point is the centre of (None for NeRF surface points)."""
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
 
     def select(self, keep: torch.Tensor) -> "SurfacePoints":
-        return SurfacePoints(self.points[keep], self.colors[keep], self.origins[keep])
+        indices = None if self.indices is None else self.indices[keep]
+        return SurfacePoints(self.points[keep], self.colors[keep], self.origins[keep], indices)
 
 
 def sample_pixel_indices(cameras: Cameras, count: int, generator: torch.Generator) -> torch.Tensor:

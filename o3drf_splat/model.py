@@ -1,0 +1,428 @@
+"""o3drf-splat: splatfacto with frozen centres taken from a trained o3drf-nerf and language baked at them (paper 3.4).
+
+Differences from splatfacto, all from the paper's appendix: the means are not optimised (``requires_grad=False``
+and in no optimiser group), there is no densification, pruning or opacity reset (the strategy is never built, so
+the Gaussian count never changes), and the rotation learning rate is 1e-4 (the method config). The language
+features are the NeRF's field at the centres, baked once at construction (the centres never move, so baking
+before or after training is the same) and stored in the checkpoint.
+
+Inherited splatfacto fields that only drive densification, pruning, opacity reset or random initialisation
+(``warmup_length``, ``refine_every``, ``cull_*``, ``densify_*``, ``reset_alpha_every``, ``stop_split_at``,
+``split_screen_size``, ``stop_screen_size_at``, ``n_split_samples``, ``use_absgrad``, ``random_*``, ``num_random``)
+have no effect here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, List, Literal, Optional, Sequence, Tuple, Type, Union
+
+import torch
+from jaxtyping import Float, Int
+from pytorch_msssim import SSIM
+from torch.nn import Parameter
+
+from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
+from nerfstudio.model_components.lib_bilagrid import BilateralGrid
+from nerfstudio.models.splatfacto import (
+    RGB2SH,
+    SplatfactoModel,
+    SplatfactoModelConfig,
+    num_sh_bases,
+    random_quat_tensor,
+)
+from nerfstudio.utils import colormaps
+from nerfstudio.utils.colors import get_color
+from nerfstudio.viewer.viewer_elements import ViewerText
+
+from o3drf_nerfstudio.offline import deferred_lpips
+from o3drf_nerfstudio.queries import QueryTexts
+from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES
+from o3drf_nerfstudio.surface_query import SurfacePoints, select_relevant
+from o3drf_splat.init_points import InitialGaussians, nearest_neighbour_scales
+from o3drf_splat.language_features import (
+    MODE_CODES,
+    FeatureRenderMode,
+    bake_language,
+    coefficients,
+    feature_basis,
+    feature_relevancy,
+    language_head,
+)
+from o3drf_splat.nerf_source import NeRFSource
+from o3drf_splat.rasterizer import RasterBackend, rasterize, resolve_backend, world_to_camera_opencv
+
+PAPER_SPLAT_THRESHOLD = 0.6
+TRAINED_GAUSSIAN_PARAMS = ("scales", "quats", "features_dc", "features_rest", "opacities")
+"""Everything but the means (frozen)."""
+INITIAL_OPACITY = 0.1
+"""splatfacto's initial opacity."""
+
+
+@dataclass
+class O3DRFSplatModelConfig(SplatfactoModelConfig):
+    _target: Type = field(default_factory=lambda: O3DRFSplatModel)
+    rasterizer: RasterBackend = "auto"
+    """``auto``: gsplat on CUDA, the pure-torch reference rasterizer elsewhere; or force one."""
+    feature_render_mode: FeatureRenderMode = "exact"
+    """``exact``: render the D-d baked features; ``subspace``: their coefficients in the exact span of the
+    language field's final linear layer (same relevancy, k = its rank channels); ``pca``: ``pca_components``
+    uncentred-PCA coefficients (approximate)."""
+    pca_components: int = 32
+    """k of the ``pca`` mode."""
+    baked_dtype: Literal["float16", "float32"] = "float16"
+    """Storage of the baked features and coefficients (fp16 halves memory; its rounding moves relevancy by ~1e-3)."""
+    bake_chunk_size: int = 1 << 18
+    """Centres per language-field evaluation when baking."""
+    feature_channel_chunk: int = 32
+    """gsplat's ``channel_chunk`` when rendering features (its default; larger chunks are slower on an H100)."""
+    canonical_phrases: Tuple[str, ...] = DEFAULT_CANONICAL_PHRASES
+    """Negatives of the relevancy score (paper eq. 3)."""
+    composite_threshold: float = 0.5
+    """Relevancy above which the ``composited`` view colours a pixel."""
+    query_min_opacity: float = 0.1
+    """3D query: centres of Gaussians less opaque than this are not candidates (splatfacto's cull threshold)."""
+
+
+class O3DRFSplatModel(SplatfactoModel):
+    config: O3DRFSplatModelConfig
+    o3drf_method = "splat"
+
+    def __init__(
+        self,
+        *args,
+        initial_gaussians: Optional[InitialGaussians] = None,
+        nerf_source: Optional[NeRFSource] = None,
+        **kwargs,
+    ):
+        # Plain attributes, not submodules: the NeRF must stay out of the state dict, optimisers and viewer.
+        self._initial_gaussians = initial_gaussians
+        self._nerf_source = nerf_source
+        self._float_channels: Optional[Tuple[tuple, torch.Tensor]] = None
+        super().__init__(*args, seed_points=None, **kwargs)
+
+    # ------------------------------------------------------------------------------------------------ setup
+    def populate_modules(self):
+        initial = self._initial_gaussians
+        self._initial_gaussians = None  # not kept: the parameters hold it now
+        if initial is not None:
+            means, colors, origins = initial.means.float(), initial.colors.float(), initial.origins.float()
+            log_scales = nearest_neighbour_scales(means)
+        else:  # built to load a checkpoint: load_state_dict sizes everything
+            means, colors, origins = torch.zeros(0, 3), torch.zeros(0, 3), torch.zeros(0, 3)
+            log_scales = torch.zeros(0, 3)
+        num_points = means.shape[0]
+        dim_sh = num_sh_bases(self.config.sh_degree)
+        if self.config.sh_degree > 0:
+            features_dc = RGB2SH(colors)
+        else:
+            features_dc = torch.logit(colors, eps=1e-10)
+        self.gauss_params = torch.nn.ParameterDict(
+            {
+                "means": Parameter(means, requires_grad=False),
+                "scales": Parameter(log_scales),
+                "quats": Parameter(random_quat_tensor(num_points)),
+                "features_dc": Parameter(features_dc),
+                "features_rest": Parameter(torch.zeros(num_points, dim_sh - 1, 3)),
+                "opacities": Parameter(torch.logit(INITIAL_OPACITY * torch.ones(num_points, 1))),
+            }
+        )
+        # The camera centre each centre was seen from: it orients normals when segmented centres are meshed.
+        self.register_buffer("init_origins", origins)
+        self.register_buffer("baked_language", torch.zeros(0, 0, dtype=self._baked_dtype))
+        self.register_buffer("language_head", torch.zeros(0, 0))
+        self.register_buffer("feature_basis", torch.zeros(0, 0))
+        self.register_buffer("feature_coefficients", torch.zeros(0, 0, dtype=self._baked_dtype))
+        self.register_buffer("feature_mode", torch.tensor(MODE_CODES[self.config.feature_render_mode]))
+
+        self.camera_optimizer = self.config.camera_optimizer.setup(num_cameras=self.num_train_data, device="cpu")
+        from torchmetrics.image import PeakSignalNoiseRatio
+
+        self.psnr = PeakSignalNoiseRatio(data_range=1.0)
+        self.ssim = SSIM(data_range=1.0, size_average=True, channel=3)
+        with deferred_lpips():
+            from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
+
+            self.lpips = LearnedPerceptualImagePatchSimilarity(normalize=True)
+        self.step = 0
+        self.crop_box = None
+        if self.config.background_color == "random":
+            self.background_color = torch.tensor([0.1490, 0.1647, 0.2157])  # splatfacto's (viser's) eval background
+        else:
+            self.background_color = get_color(self.config.background_color)
+        if self.config.use_bilateral_grid:
+            self.bil_grids = BilateralGrid(
+                num=self.num_train_data,
+                grid_X=self.config.grid_shape[0],
+                grid_Y=self.config.grid_shape[1],
+                grid_W=self.config.grid_shape[2],
+            )
+
+        self.texts = QueryTexts(canonical=self.config.canonical_phrases)
+        self.query_box = ViewerText(
+            name="Queries (;-separated)", default_value="", cb_hook=lambda el: self.texts.set_queries(el.value),
+            hint="e.g. mug; spoon",
+        )
+        self.canonical_box = ViewerText(
+            name="Canonical phrases (;-separated)", default_value="; ".join(self.config.canonical_phrases),
+            cb_hook=lambda el: self.texts.set_canonical(el.value),
+        )
+        if initial is not None:
+            self._set_language_buffers(self._bake(means))
+
+    @property
+    def _baked_dtype(self) -> torch.dtype:
+        return torch.float16 if self.config.baked_dtype == "float16" else torch.float32
+
+    # ------------------------------------------------------------------------------------------------ baking
+    def _bake(self, means: Float[torch.Tensor, "N 3"]) -> Dict[str, torch.Tensor]:
+        """All language buffers for ``means``, from the NeRF's field (loads the NeRF)."""
+        if self._nerf_source is None or self._nerf_source.config_path is None:
+            raise ValueError(
+                "this o3drf-splat checkpoint has no baked language features and names no NeRF to bake them from "
+                "(pipeline.load_nerf); retrain with ns-train o3drf-splat --load-nerf PATH/config.yml"
+            )
+        if not self._nerf_source.config_path.is_file():
+            raise FileNotFoundError(
+                f"this o3drf-splat checkpoint has no baked language features, and the NeRF to bake them from is gone "
+                f"({self._nerf_source.config_path}); restore that run or retrain o3drf-splat"
+            )
+        field = self._nerf_source.model().language_field
+        features, _ = bake_language(field, means, chunk_size=self.config.bake_chunk_size)
+        baked = features.to(self._baked_dtype).cpu()
+        return self._derived_buffers(baked, language_head(field).cpu())
+
+    def _derived_buffers(self, baked: torch.Tensor, head: torch.Tensor) -> Dict[str, torch.Tensor]:
+        """The buffers of the configured mode from the stored features and ``[W | b]`` (no NeRF needed)."""
+        basis = feature_basis(self.config.feature_render_mode, baked, head, self.config.pca_components)
+        return {
+            "baked_language": baked,
+            "language_head": head,
+            "feature_basis": basis,
+            "feature_coefficients": coefficients(baked, basis).to(self._baked_dtype),
+            "feature_mode": torch.tensor(MODE_CODES[self.config.feature_render_mode]),
+        }
+
+    def _set_language_buffers(self, buffers: Dict[str, torch.Tensor]) -> None:
+        for name, value in buffers.items():
+            setattr(self, name, value.to(self.gauss_params["means"].device))
+        self._float_channels = None
+
+    def _basis_is_stale(self, state: Dict[str, torch.Tensor]) -> bool:
+        if int(state["feature_mode"]) != MODE_CODES[self.config.feature_render_mode]:
+            return True
+        if state["baked_language"].dtype != self._baked_dtype:
+            return True
+        return self.config.feature_render_mode == "pca" and state["feature_basis"].shape[1] != self.config.pca_components
+
+    def load_state_dict(self, state_dict, strict: bool = True, **kwargs):  # type: ignore[override]
+        """Resize to the checkpoint's Gaussians; bake only if the checkpoint lacks the features (needs the NeRF);
+        re-derive the basis when the configured mode differs from the stored one."""
+        state = dict(state_dict)
+        num_points = state["gauss_params.means"].shape[0]
+        for name, param in self.gauss_params.items():
+            shape = (num_points,) + tuple(param.shape[1:])
+            self.gauss_params[name] = Parameter(torch.zeros(shape, device=param.device), requires_grad=name != "means")
+        if "baked_language" not in state:
+            state.update(self._bake(state["gauss_params.means"]))
+        elif self._basis_is_stale(state):
+            state.update(self._derived_buffers(state["baked_language"].to(self._baked_dtype), state["language_head"]))
+        for name in ("init_origins", "baked_language", "language_head", "feature_basis", "feature_coefficients"):
+            if name in state:
+                setattr(self, name, torch.empty_like(state[name], device=self.gauss_params["means"].device))
+        self._float_channels = None  # the buffers are refilled in place: a cached copy would be stale
+        return torch.nn.Module.load_state_dict(self, state, strict=strict, **kwargs)
+
+    def update_to_step(self, step: int) -> None:
+        self.step = step
+
+    # ----------------------------------------------------------------------------------------------- texts
+    def set_text_encoder_factory(self, factory) -> None:
+        """How to build the text encoder when a query first needs it (never at construction)."""
+        self.texts.encoder_factory = factory
+
+    def set_queries(self, queries: Sequence[str] | str) -> None:
+        self.texts.set_queries(queries)
+
+    # ---------------------------------------------------------------------------------------------- training
+    def get_gaussian_param_groups(self) -> Dict[str, List[Parameter]]:
+        return {name: [self.gauss_params[name]] for name in TRAINED_GAUSSIAN_PARAMS}
+
+    def get_training_callbacks(
+        self, training_callback_attributes: TrainingCallbackAttributes
+    ) -> List[TrainingCallback]:
+        # splatfacto's second callback runs the densification strategy: left out on purpose.
+        return [
+            TrainingCallback(
+                [TrainingCallbackLocation.BEFORE_TRAIN_ITERATION],
+                self.step_cb,
+                args=[training_callback_attributes.optimizers],
+            )
+        ]
+
+    # ----------------------------------------------------------------------------------------------- render
+    @property
+    def backend(self) -> str:
+        return resolve_backend(self.config.rasterizer, self.gauss_params["means"].device)
+
+    def render_channels(self) -> Float[torch.Tensor, "N C"]:
+        """Per-Gaussian channels the language is rendered from: features (``exact``) or coefficients."""
+        if self.config.feature_render_mode == "exact":
+            return self.baked_language
+        return self.feature_coefficients
+
+    def float_render_channels(self) -> Float[torch.Tensor, "N C"]:
+        """``render_channels`` in float32 (what the rasterizers take), converted once per stored tensor rather than
+        per frame: for 1M x 512 fp16 features the conversion is a 2 GB write."""
+        source = self.render_channels()
+        key = (source.data_ptr(), source.device, source.dtype, tuple(source.shape))
+        if self._float_channels is None or self._float_channels[0] != key:
+            self._float_channels = (key, source.float())
+        return self._float_channels[1]
+
+    def get_outputs(self, camera: Cameras) -> Dict[str, Union[torch.Tensor, List]]:
+        if not isinstance(camera, Cameras):
+            raise TypeError(f"o3drf-splat renders Cameras, got {type(camera).__name__}")
+        if self.training:
+            if camera.shape[0] != 1:
+                raise ValueError("o3drf-splat trains on one camera at a time")
+            camera_to_world = self.camera_optimizer.apply_to_camera(camera)
+        else:
+            camera_to_world = camera.camera_to_worlds
+
+        crop_ids = None
+        if self.crop_box is not None and not self.training:
+            crop_ids = self.crop_box.within(self.means).squeeze()
+            if crop_ids.sum() == 0:
+                return self.get_empty_outputs(int(camera.width.item()), int(camera.height.item()), self.background_color)
+
+        def crop(tensor: torch.Tensor) -> torch.Tensor:
+            return tensor if crop_ids is None else tensor[crop_ids]
+
+        scale_factor = self._get_downscale_factor()
+        camera.rescale_output_resolution(1 / scale_factor)
+        viewmat = world_to_camera_opencv(camera_to_world)
+        K = camera.get_intrinsics_matrices().to(self.device)
+        width, height = int(camera.width.item()), int(camera.height.item())
+        self.last_size = (height, width)
+        camera.rescale_output_resolution(scale_factor)
+
+        render_mode = "RGB+ED" if self.config.output_depth_during_training or not self.training else "RGB"
+        if self.config.sh_degree > 0:
+            sh_degree = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
+            colors = torch.cat([crop(self.features_dc)[:, None, :], crop(self.features_rest)], dim=1)
+        else:
+            sh_degree = None
+            colors = torch.sigmoid(crop(self.features_dc))
+        geometry = dict(
+            means=crop(self.means),
+            quats=crop(self.quats),
+            scales=torch.exp(crop(self.scales)),
+            opacities=torch.sigmoid(crop(self.opacities)).squeeze(-1),
+            viewmat=viewmat,
+            K=K,
+            width=width,
+            height=height,
+            rasterize_mode=self.config.rasterize_mode,
+        )
+        render, alpha, self.info = rasterize(
+            self.backend, colors=colors, sh_degree=sh_degree, render_mode=render_mode, **geometry
+        )
+        background = self._get_background_color()
+        rgb = torch.clamp(render[..., :3] + (1 - alpha) * background, 0.0, 1.0)
+        if self.config.use_bilateral_grid and self.training:
+            if camera.metadata is not None and "cam_idx" in camera.metadata:
+                rgb = self._apply_bilateral_grid(rgb, camera.metadata["cam_idx"], height, width)
+        depth = None
+        if render_mode == "RGB+ED":
+            depth = render[..., 3:4]
+            depth = torch.where(alpha > 0, depth, depth.detach().max()).squeeze(0)
+        if background.shape[0] == 3 and not self.training:
+            background = background.expand(height, width, 3)
+        outputs = {"rgb": rgb.squeeze(0), "depth": depth, "accumulation": alpha.squeeze(0), "background": background}
+        if not self.training and self.texts.has_queries:  # no query, no language work
+            channels = crop(self.float_render_channels())
+            outputs.update(self._relevancy_outputs(geometry, channels, outputs["rgb"]))
+        return outputs
+
+    def _relevancy_outputs(
+        self, geometry: dict, channels: torch.Tensor, rgb: torch.Tensor
+    ) -> Dict[str, torch.Tensor]:
+        """``relevancy_<i>`` per query and ``composited``, as o3drf-nerf names them."""
+        encoded = self.texts.encoded(self.device)
+        if encoded is None:
+            return {}
+        positives, negatives = encoded
+        rendered, _, _ = rasterize(self.backend, colors=channels, channel_chunk=self.config.feature_channel_chunk, **geometry)
+        scores = feature_relevancy(self.config.feature_render_mode, rendered[0], self.feature_basis, positives, negatives)
+        result = {f"relevancy_{i}": scores[i][..., None] for i in range(scores.shape[0])}
+        best = scores.max(dim=0).values[..., None]
+        heat = colormaps.apply_colormap(best, colormaps.ColormapOptions(colormap="turbo"))
+        result["composited"] = torch.where(best > self.config.composite_threshold, 0.5 * rgb + 0.5 * heat, rgb * 0.3)
+        return result
+
+    def get_image_metrics_and_images(self, outputs, batch):
+        metrics, images = super().get_image_metrics_and_images(outputs, batch)
+        for name in [n for n in outputs if n.startswith("relevancy_")]:
+            images[name] = colormaps.apply_colormap(outputs[name], colormaps.ColormapOptions(colormap="turbo"))
+        return metrics, images
+
+    # -------------------------------------------------------------------------------------------- 3D query
+    @torch.no_grad()
+    def relevancy_of_gaussians(
+        self, indices: Int[torch.Tensor, " N"], queries: Sequence[str]
+    ) -> Float[torch.Tensor, "Q N"]:
+        """Paper eq. 3 on the baked feature at each selected centre, in the configured feature mode."""
+        positives, negatives = self.texts.encode_now(queries, self.device)
+        # Scoring every centre and picking columns beats gathering a [N, D] copy of the features first.
+        channels = self.float_render_channels()
+        scores = feature_relevancy(self.config.feature_render_mode, channels, self.feature_basis, positives, negatives)
+        return scores[:, indices.to(scores.device)]
+
+    @torch.no_grad()
+    def relevancy_at_points(
+        self, points: Float[torch.Tensor, "N 3"], queries: Sequence[str]
+    ) -> Float[torch.Tensor, "Q N"]:
+        """Relevancy at world points: that of the nearest Gaussian centre (the splat's language lives there)."""
+        from scipy.spatial import cKDTree
+
+        if len(self.means) == 0:
+            raise ValueError("the splat has no Gaussians")
+        _, nearest = cKDTree(self.means.detach().cpu().numpy()).query(points.detach().cpu().numpy())
+        return self.relevancy_of_gaussians(torch.as_tensor(nearest, dtype=torch.long), queries)
+
+    @torch.no_grad()
+    def query_pool(self, cameras=None, num_rays: int = 0, seed: int = 0) -> SurfacePoints:
+        """The query-independent candidates of a 3D query: the centres at least ``query_min_opacity`` opaque.
+
+        ``cameras``, ``num_rays`` and ``seed`` are the NeRF's pool arguments (its pool is cast rays); a splat's
+        pool is its Gaussians, so they do not change it.
+        """
+        opacity = torch.sigmoid(self.opacities.detach()[:, 0])
+        indices = torch.nonzero(opacity >= self.config.query_min_opacity)[:, 0]
+        colors = self.colors.detach().clamp(0, 1)
+        return SurfacePoints(
+            points=self.means.detach()[indices].cpu(),
+            colors=colors[indices].cpu(),
+            origins=self.init_origins[indices].cpu(),
+            indices=indices.cpu(),
+        )
+
+    @torch.no_grad()
+    def segment_queries(
+        self,
+        pool: SurfacePoints,
+        queries: Sequence[str],
+        threshold: float = PAPER_SPLAT_THRESHOLD,
+        num_points: int = 30000,
+        seed: int = 0,
+    ) -> Dict[str, SurfacePoints]:
+        """Each query's segmented centres from a ``query_pool``, all queries scored in one batched call."""
+        queries = [q.strip() for q in queries]
+        if not queries or not all(queries):
+            raise ValueError("Empty query: give the text of each object to segment")
+        if pool.indices is None:
+            raise ValueError("the pool holds no Gaussian indices: build it with this model's query_pool")
+        scores = self.relevancy_of_gaussians(pool.indices, queries)
+        return {q: select_relevant(pool, scores[i], threshold, num_points, seed) for i, q in enumerate(queries)}

@@ -1,0 +1,98 @@
+"""The o3drf-splat pipeline: builds the Gaussians from the trained NeRF when training, plain splats when loading.
+
+When training (``test_mode="val"``, what ``ns-train`` uses) the NeRF is loaded, its densest ray samples become
+the Gaussians and its language field is baked at them; then it is released. When loading a trained splat
+(``ns-viewer``, ``o3drf-export``, ``ns-eval``: ``test``/``inference``) nothing is initialised: the checkpoint
+sizes the Gaussians and holds the baked features, and the NeRF is touched only if those are missing.
+"""
+
+from __future__ import annotations
+
+import typing
+from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import Literal, Optional, Type
+
+import torch.distributed as dist
+from torch.cuda.amp.grad_scaler import GradScaler
+from torch.nn.parallel import DistributedDataParallel as DDP
+
+from nerfstudio.models.base_model import Model
+from nerfstudio.pipelines.base_pipeline import Pipeline, VanillaPipeline, VanillaPipelineConfig
+from nerfstudio.utils.rich_utils import CONSOLE
+
+from o3drf_nerfstudio.backends import BackendsConfig
+from o3drf_splat.init_points import densest_points
+from o3drf_splat.nerf_source import NeRFSource, check_same_frame
+
+
+@dataclass
+class O3DRFSplatPipelineConfig(VanillaPipelineConfig):
+    _target: Type = field(default_factory=lambda: O3DRFSplatPipeline)
+    load_nerf: Optional[Path] = None
+    """config.yml of the trained o3drf-nerf (set by ``ns-train o3drf-splat --load-nerf``)."""
+    backends: BackendsConfig = field(default_factory=BackendsConfig)
+    """The NeRF's backends (copied by ``--load-nerf``): the query text encoder must be the one it was trained with."""
+    num_gaussians: int = 1_000_000
+    """N: the Gaussians are the N densest NeRF samples (paper: 1M)."""
+    init_num_rays: int = 1 << 21
+    """Distinct training rays whose samples compete for the N places (capped at the number of training pixels)."""
+    init_rays_per_batch: int = 1 << 14
+    """Rays per NeRF evaluation during initialisation (bounds memory with the running top-k)."""
+    init_seed: int = 0
+    """Seed of the initialisation rays."""
+
+
+class O3DRFSplatPipeline(VanillaPipeline):
+    config: O3DRFSplatPipelineConfig
+
+    def __init__(
+        self,
+        config: O3DRFSplatPipelineConfig,
+        device: str,
+        test_mode: Literal["test", "val", "inference"] = "val",
+        world_size: int = 1,
+        local_rank: int = 0,
+        grad_scaler: Optional[GradScaler] = None,
+    ):
+        Pipeline.__init__(self)  # VanillaPipeline's own __init__ would pass SfM seed points instead of ours
+        if test_mode == "val" and config.load_nerf is None:
+            raise ValueError("o3drf-splat starts from a trained NeRF: ns-train o3drf-splat --load-nerf PATH/config.yml")
+        self.config = config
+        self.test_mode = test_mode
+        self.datamanager = config.datamanager.setup(
+            device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank
+        )
+        self.datamanager.to(device)
+        assert self.datamanager.train_dataset is not None, "Missing input dataset"
+        nerf_source = NeRFSource(config.load_nerf, device)
+        initial_gaussians = None
+        if test_mode == "val":
+            outputs = self.datamanager.train_dataparser_outputs
+            check_same_frame(config.load_nerf, outputs.dataparser_transform, outputs.dataparser_scale)
+            CONSOLE.log(f"Initialising {config.num_gaussians} Gaussians from {config.load_nerf}")
+            initial_gaussians = densest_points(
+                nerf_source.model(),
+                self.datamanager.train_dataset.cameras,
+                num_points=config.num_gaussians,
+                num_rays=config.init_num_rays,
+                rays_per_batch=config.init_rays_per_batch,
+                seed=config.init_seed,
+            )
+        self._model = config.model.setup(
+            scene_box=self.datamanager.train_dataset.scene_box,
+            num_train_data=len(self.datamanager.train_dataset),
+            metadata=self.datamanager.train_dataset.metadata,
+            device=device,
+            grad_scaler=grad_scaler,
+            initial_gaussians=initial_gaussians,
+            nerf_source=nerf_source,
+        )
+        nerf_source.release()  # built and baked: the NeRF is no longer needed
+        self.model.to(device)
+        self.model.set_text_encoder_factory(partial(config.backends.make_image_text_encoder, str(device)))
+        self.world_size = world_size
+        if world_size > 1:
+            self._model = typing.cast(Model, DDP(self._model, device_ids=[local_rank], find_unused_parameters=True))
+            dist.barrier(device_ids=[local_rank])

@@ -1,0 +1,367 @@
+"""o3drf-splat on CPU: --load-nerf, initialisation from the NeRF, frozen means, baking, rendering, 3D query."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+import yaml
+
+from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.engine.trainer import TrainerConfig
+from nerfstudio.field_components.field_heads import FieldHeadNames
+from nerfstudio.model_components.ray_generators import RayGenerator
+from nerfstudio.models.splatfacto import SH2RGB
+
+from o3drf_nerfstudio.relevancy import relevancy
+from o3drf_splat.init_points import RunningTopK, densest_points, distinct_pixel_indices, nerf_ray_samples
+from o3drf_splat.nerf_source import NeRFSource
+from o3drf_splat.rasterizer import rasterize, resolve_backend, sh_to_rgb, world_to_camera_opencv
+from o3drf_splat.reference_rasterizer import rasterize_reference
+from o3drf_splat.splat_config import o3drf_splat_config
+from tests.splat_helpers import INIT_NUM_RAYS, NUM_GAUSSIANS, tiny_splat_config, train_tiny_nerf
+
+STEPS = 3
+
+
+@pytest.fixture(scope="module")
+def nerf_config(tmp_path_factory) -> Path:
+    return train_tiny_nerf(tmp_path_factory.mktemp("splat_nerf"))
+
+
+@pytest.fixture(scope="module")
+def nerf_pipeline(nerf_config):
+    return NeRFSource(nerf_config, "cpu").pipeline()
+
+
+@pytest.fixture(scope="module")
+def nerf_model(nerf_pipeline):
+    return nerf_pipeline.model
+
+
+@pytest.fixture(scope="module")
+def cameras(nerf_pipeline) -> Cameras:
+    return nerf_pipeline.datamanager.train_dataset.cameras
+
+
+@pytest.fixture(scope="module")
+def splat_run(nerf_config, tmp_path_factory) -> Path:
+    """A CPU smoke train of o3drf-splat through ns-train's main; returns the saved config.yml."""
+    from nerfstudio.scripts.train import main
+
+    config = tiny_splat_config(nerf_config, tmp_path_factory.mktemp("splat_out"), steps=STEPS)
+    main(config)
+    return config.get_base_dir() / "config.yml"
+
+
+@pytest.fixture(scope="module")
+def splat_state(splat_run) -> dict:
+    checkpoint = sorted((splat_run.parent / "nerfstudio_models").glob("step-*.ckpt"))[-1]
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False)["pipeline"]
+    return {key[len("_model.") :]: value for key, value in state.items() if key.startswith("_model.")}
+
+
+@pytest.fixture(scope="module")
+def loaded(splat_run):
+    from o3drf_eval.export import LoadedScene
+
+    return LoadedScene.load(splat_run)
+
+
+# ---------------------------------------------------------------------------------------------- pure pieces
+def test_running_topk_equals_one_shot_topk():
+    generator = torch.Generator().manual_seed(0)
+    batches = [torch.rand(n, generator=generator) for n in (7, 50, 1, 33, 20)]
+    payloads = [torch.randn(len(b), 4, generator=generator) for b in batches]
+    top = RunningTopK(16)
+    for scores, payload in zip(batches, payloads):
+        top.update(scores, payload)
+    scores, payload = top.result()
+    all_scores, all_payload = torch.cat(batches), torch.cat(payloads)
+    expected = torch.topk(all_scores, 16)  # sorted descending
+    assert torch.equal(scores, expected.values)
+    assert torch.equal(payload, all_payload[expected.indices])
+
+
+def test_running_topk_keeps_everything_when_fewer_candidates_than_k():
+    top = RunningTopK(10)
+    top.update(torch.tensor([0.5, 2.0, 1.0]), torch.tensor([[5.0], [20.0], [10.0]]))
+    scores, payload = top.result()
+    assert scores.tolist() == [2.0, 1.0, 0.5]
+    assert payload[:, 0].tolist() == [20.0, 10.0, 5.0]
+
+
+def _cameras(sizes: list[tuple[int, int]]) -> Cameras:
+    count = len(sizes)
+    return Cameras(
+        camera_to_worlds=torch.eye(4)[None, :3, :].repeat(count, 1, 1),
+        fx=10.0, fy=10.0, cx=4.0, cy=3.0,
+        width=torch.tensor([[w] for w, _ in sizes]), height=torch.tensor([[h] for _, h in sizes]),
+    )  # fmt: skip
+
+
+def test_distinct_pixel_indices_are_distinct_and_inside_their_image():
+    cameras = _cameras([(8, 6), (4, 3), (5, 5)])
+    pixels = distinct_pixel_indices(cameras, 60, torch.Generator().manual_seed(1))
+    assert len(pixels) == 60
+    assert len({tuple(p) for p in pixels.tolist()}) == 60
+    widths, heights = torch.tensor([8, 4, 5]), torch.tensor([6, 3, 5])
+    assert bool((pixels[:, 2] < widths[pixels[:, 0]]).all() and (pixels[:, 1] < heights[pixels[:, 0]]).all())
+    everything = distinct_pixel_indices(cameras, 10_000, torch.Generator().manual_seed(1))
+    assert len(everything) == 8 * 6 + 4 * 3 + 5 * 5  # capped at every pixel once
+
+
+def test_world_to_camera_inverts_the_flipped_camera_to_world():
+    angle = 0.3
+    rotation = torch.tensor([[1.0, 0, 0], [0, torch.cos(torch.tensor(angle)), -torch.sin(torch.tensor(angle))],
+                             [0, torch.sin(torch.tensor(angle)), torch.cos(torch.tensor(angle))]])  # fmt: skip
+    camera_to_world = torch.cat([rotation, torch.tensor([[1.0], [2.0], [3.0]])], dim=1)[None]
+    opencv = torch.eye(4)
+    opencv[:3, :4] = camera_to_world[0]
+    opencv[:3, 1:3] *= -1  # OpenGL (y up, z back) -> OpenCV (y down, z forward) camera axes
+    assert torch.allclose(world_to_camera_opencv(camera_to_world)[0], torch.linalg.inv(opencv), atol=1e-6)
+
+
+def test_backend_choice():
+    assert resolve_backend("auto", "cpu") == "reference"
+    assert resolve_backend("reference", "cpu") == "reference"
+    with pytest.raises(ValueError, match="CUDA only"):
+        resolve_backend("gsplat", "cpu")
+
+
+def test_sh_degree_zero_is_the_dc_colour_plus_half():
+    coefficients = torch.tensor([[[0.4, -0.2, 1.0]]])
+    rgb = sh_to_rgb(0, torch.tensor([[0.0, 0.0, 2.0]]), coefficients, torch.zeros(3))
+    c0 = 0.28209479177387814  # Y_0^0
+    expected = torch.clamp_min(c0 * coefficients[0, 0] + 0.5, 0.0)
+    assert torch.allclose(rgb[0], expected)
+
+
+def test_reference_expected_depth_of_one_gaussian_is_its_depth():
+    viewmat, K = torch.eye(4)[None], torch.tensor([[[20.0, 0, 8.0], [0, 20.0, 8.0], [0, 0, 1.0]]])
+    render, alpha, _ = rasterize(
+        "reference", torch.tensor([[0.0, 0.0, 2.5]]), torch.tensor([[1.0, 0, 0, 0]]), torch.full((1, 3), 0.2),
+        torch.tensor([0.8]), torch.tensor([[0.1, 0.2, 0.3]]), viewmat, K, 16, 16, render_mode="RGB+ED",
+    )  # fmt: skip
+    assert render.shape == (1, 16, 16, 4)
+    centre = (0, 8, 8)
+    assert float(alpha[centre + (0,)]) > 0.5
+    assert torch.isclose(render[centre + (3,)], torch.tensor(2.5), atol=1e-5)
+
+
+# -------------------------------------------------------------------------------------------- --load-nerf
+def test_help_lists_load_nerf():
+    result = subprocess.run(
+        [sys.executable, "-m", "nerfstudio.scripts.train", "o3drf-splat", "--help"],
+        capture_output=True, text=True, timeout=120, env={**os.environ, "COLUMNS": "200"},
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "--load-nerf" in result.stdout
+
+
+def test_training_without_load_nerf_is_named():
+    with pytest.raises(ValueError, match="--load-nerf"):
+        o3drf_splat_config().pipeline.setup(device="cpu", test_mode="val")
+
+
+def test_load_nerf_missing_file_is_named(tmp_path):
+    missing = tmp_path / "nope" / "config.yml"
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        dataclasses.replace(o3drf_splat_config(), load_nerf=missing)
+
+
+def test_load_nerf_rejects_other_methods_and_non_configs(tmp_path):
+    from nerfstudio.configs.method_configs import method_configs
+
+    nerfacto = tmp_path / "nerfacto" / "config.yml"
+    nerfacto.parent.mkdir()
+    nerfacto.write_text(yaml.dump(method_configs["nerfacto"]))
+    with pytest.raises(ValueError, match="'nerfacto' run"):
+        dataclasses.replace(o3drf_splat_config(), load_nerf=nerfacto)
+    not_config = tmp_path / "plain.yml"
+    not_config.write_text("a: 1\n")
+    with pytest.raises(ValueError, match="not a nerfstudio config"):
+        dataclasses.replace(o3drf_splat_config(), load_nerf=not_config)
+
+
+def test_load_nerf_without_checkpoint_is_named(nerf_config, tmp_path):
+    copied = tmp_path / "config.yml"
+    shutil.copy(nerf_config, copied)
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        dataclasses.replace(o3drf_splat_config(), load_nerf=copied)
+
+
+def test_load_nerf_rejects_another_dataset(nerf_config, tmp_path):
+    with pytest.raises(ValueError, match="differs from the dataset the NeRF was trained on"):
+        dataclasses.replace(o3drf_splat_config(), load_nerf=nerf_config, data=tmp_path)
+
+
+def test_load_nerf_fills_the_pipeline_config(nerf_config):
+    nerf = yaml.load(nerf_config.read_text(), Loader=yaml.Loader)
+    config = dataclasses.replace(o3drf_splat_config(), load_nerf=nerf_config)
+    same_data = dataclasses.replace(o3drf_splat_config(), load_nerf=nerf_config, data=nerf.pipeline.datamanager.data)
+    assert same_data.data == config.data == nerf.pipeline.datamanager.data
+    assert config.pipeline.load_nerf == nerf_config.resolve()
+    assert config.pipeline.datamanager.dataparser == nerf.pipeline.datamanager.dataparser
+    assert config.pipeline.backends == nerf.pipeline.backends
+    assert o3drf_splat_config().pipeline.load_nerf is None  # the method's default is left alone
+
+
+# ------------------------------------------------------------------------------------------- initialisation
+def test_initial_points_are_the_densest_samples(cameras, nerf_model):
+    found = densest_points(nerf_model, cameras, num_points=50, num_rays=300, rays_per_batch=64, seed=3, progress=False)
+    # brute force: the same rays in one batch, every sample, one top-50
+    pixels = distinct_pixel_indices(cameras, 300, torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        bundle = RayGenerator(cameras)(pixels)
+        positions, densities, _ = nerf_ray_samples(nerf_model, bundle)
+    expected = torch.topk(densities.reshape(-1), 50)
+    assert torch.allclose(found.densities, expected.values, rtol=1e-5)
+    assert torch.allclose(found.means, positions.reshape(-1, 3)[expected.indices], atol=1e-5)
+    # the density at each chosen point is the field's own density there (independent of the sampler)
+    with torch.no_grad():
+        direct, _ = nerf_model.field.get_density(_samples_at(found.means))
+    assert torch.allclose(direct.reshape(-1), found.densities, rtol=1e-4, atol=1e-5)
+    assert bool(((found.colors >= 0) & (found.colors <= 1)).all())
+    origins = cameras.camera_to_worlds[:, :3, 3]
+    assert bool((torch.cdist(found.origins, origins).min(dim=1).values < 1e-5).all())  # each origin is a camera
+
+
+def _samples_at(points: torch.Tensor):
+    from nerfstudio.cameras.rays import Frustums, RaySamples
+
+    zeros = torch.zeros_like(points[:, :1])
+    frustums = Frustums(origins=points, directions=torch.tensor([[0.0, 0.0, 1.0]]).expand_as(points),
+                        starts=zeros, ends=zeros, pixel_area=torch.ones_like(zeros))  # fmt: skip
+    return RaySamples(frustums=frustums)
+
+
+def test_field_rgb_colours_come_from_the_ray_direction(cameras, nerf_model):
+    pixels = distinct_pixel_indices(cameras, 8, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        bundle = RayGenerator(cameras)(pixels)
+        _, _, rgb = nerf_ray_samples(nerf_model, bundle)
+        ray_samples, _, _ = nerf_model.proposal_sampler(nerf_model.collider(bundle), density_fns=nerf_model.density_fns)
+        expected = nerf_model.field.forward(ray_samples)[FieldHeadNames.RGB]
+    assert torch.allclose(rgb, expected)
+
+
+# ---------------------------------------------------------------------------------------------- training
+def test_training_keeps_means_and_count_and_trains_the_rest(splat_state, cameras, nerf_model):
+    initial = densest_points(
+        nerf_model, cameras, num_points=NUM_GAUSSIANS, num_rays=INIT_NUM_RAYS,
+        rays_per_batch=256, seed=0, progress=False,
+    )  # fmt: skip
+    means = splat_state["gauss_params.means"]
+    assert means.shape == (NUM_GAUSSIANS, 3)
+    assert torch.equal(means, initial.means)  # bitwise: never optimised
+    for name in ("scales", "quats", "features_dc", "features_rest", "opacities"):
+        assert splat_state[f"gauss_params.{name}"].shape[0] == NUM_GAUSSIANS
+    initial_opacity_logit = torch.logit(torch.tensor(0.1))
+    assert not torch.allclose(splat_state["gauss_params.opacities"], initial_opacity_logit.expand(NUM_GAUSSIANS, 1))
+    assert torch.allclose(SH2RGB(splat_state["gauss_params.features_dc"]), initial.colors, atol=0.05)
+
+
+def test_optimisers_leave_means_out_and_use_the_paper_rotation_lr(nerf_config, tmp_path):
+    config = tiny_splat_config(nerf_config, tmp_path, steps=1)
+    config.set_timestamp()
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    model = trainer.pipeline.model
+    means = model.gauss_params["means"]
+    assert not means.requires_grad
+    optimised = [p for opt in trainer.optimizers.optimizers.values() for g in opt.param_groups for p in g["params"]]
+    assert all(p is not means for p in optimised)
+    assert "means" not in trainer.optimizers.optimizers
+    assert trainer.optimizers.optimizers["quats"].param_groups[0]["lr"] == 1e-4
+    assert sorted(trainer.optimizers.optimizers) == ["features_dc", "features_rest", "opacities", "quats", "scales"]
+    # the NeRF is neither in the state dict nor among the viewer's elements
+    keys = list(trainer.pipeline.state_dict())
+    assert not any("language_field" in k or "proposal" in k or ".field." in k for k in keys)
+    from nerfstudio.viewer.utils import parse_object
+    from nerfstudio.viewer.viewer_elements import ViewerElement
+
+    elements = [element.name for _, element in parse_object(trainer.pipeline, ViewerElement, "Custom Elements")]
+    assert sorted(elements) == ["Canonical phrases (;-separated)", "Queries (;-separated)"]
+
+
+def test_saved_config_is_self_contained(splat_run, nerf_config):
+    saved = yaml.load(splat_run.read_text(), Loader=yaml.Loader)
+    nerf = yaml.load(nerf_config.read_text(), Loader=yaml.Loader)
+    assert isinstance(saved, TrainerConfig) and saved.method_name == "o3drf-splat"
+    assert saved.pipeline.load_nerf == nerf_config.resolve()
+    assert saved.pipeline.datamanager.dataparser == nerf.pipeline.datamanager.dataparser
+    assert saved.pipeline.backends == nerf.pipeline.backends
+
+
+# ---------------------------------------------------------------------------------------------- baking
+def test_baked_features_equal_the_field_at_the_centres(splat_state, nerf_model):
+    baked = splat_state["baked_language"]
+    assert baked.dtype == torch.float16 and baked.shape == (NUM_GAUSSIANS, 64)
+    with torch.no_grad():
+        direct = nerf_model.language_field(splat_state["gauss_params.means"], with_dino=False)["language"]
+    assert torch.allclose(baked.float(), direct, atol=1e-3)
+
+
+# ----------------------------------------------------------------------------------------- loaded queries
+def test_loaded_splat_answers_3d_queries(loaded, splat_state):
+    model = loaded.model
+    assert model.o3drf_method == "splat" and loaded.default_threshold == 0.6
+    opaque = torch.sigmoid(splat_state["gauss_params.opacities"][:, 0]) >= model.config.query_min_opacity
+    everything = loaded.segment("floor", threshold=0.0, num_points=10_000)
+    assert len(everything.points) == int(opaque.sum()) > 0
+    # the segmented centres at the paper threshold, worked out from the stored features directly
+    positives, negatives = model.texts.encode_now(["floor", "red box"], "cpu")
+    scores = relevancy(F.normalize(splat_state["baked_language"].float(), dim=-1), positives, negatives)
+    found = loaded.model.segment_queries(loaded.model.query_pool(), ["floor", "red box"], threshold=0.6, num_points=10_000)
+    for i, query in enumerate(["floor", "red box"]):
+        expected = torch.nonzero(opaque & (scores[i] > 0.6))[:, 0]
+        assert sorted(found[query].indices.tolist()) == expected.tolist()
+        assert torch.equal(found[query].points, splat_state["gauss_params.means"][found[query].indices])
+    with pytest.raises(ValueError, match="Empty query"):
+        loaded.segment("  ")
+
+
+def test_relevancy_at_points_is_that_of_the_nearest_centre(loaded, splat_state):
+    means = splat_state["gauss_params.means"]
+    points = means[[4, 9, 2]] + 1e-6
+    positives, negatives = loaded.model.texts.encode_now(["floor"], "cpu")
+    expected = relevancy(F.normalize(splat_state["baked_language"][[4, 9, 2]].float(), dim=-1), positives, negatives)
+    assert torch.allclose(loaded.model.relevancy_at_points(points, ["floor"]), expected, atol=1e-6)
+
+
+def test_loaded_splat_renders_relevancy_maps(loaded, splat_state):
+    name = loaded.image_names()[0]
+    maps = loaded.render_relevancy_at_image(name, ["red box", "floor"])
+    assert maps.shape == (2, 24, 32)
+    # the same maps from the reference rasterizer called directly on the checkpoint's tensors
+    camera = loaded.camera_for_image(name)
+    viewmat = world_to_camera_opencv(camera.camera_to_worlds)
+    rendered, _, _ = rasterize_reference(
+        splat_state["gauss_params.means"], splat_state["gauss_params.quats"],
+        torch.exp(splat_state["gauss_params.scales"]), torch.sigmoid(splat_state["gauss_params.opacities"][:, 0]),
+        splat_state["baked_language"].float(), viewmat, camera.get_intrinsics_matrices(), 32, 24,
+    )  # fmt: skip
+    positives, negatives = loaded.model.texts.encode_now(["red box", "floor"], "cpu")
+    expected = relevancy(F.normalize(rendered[0], dim=-1), positives, negatives)
+    assert torch.allclose(torch.from_numpy(maps), expected, atol=1e-5)
+    assert not loaded.model.texts.has_queries
+
+
+def test_viewer_outputs_have_the_nerf_names(loaded):
+    camera = loaded.camera_for_image(loaded.image_names()[0])
+    loaded.model.set_queries("floor; red box")
+    try:
+        outputs = loaded.model.get_outputs_for_camera(camera)
+    finally:
+        loaded.model.set_queries([])
+    assert {"rgb", "depth", "accumulation", "relevancy_0", "relevancy_1", "composited"} <= set(outputs)
+    assert outputs["composited"].shape == (24, 32, 3)
+    assert "relevancy_0" not in loaded.model.get_outputs_for_camera(camera)  # no query, no language work
