@@ -1,0 +1,132 @@
+"""The benchmark scripts' CPU smoke modes, run in-process: they complete, write the JSON they promise, and what
+they report agrees with facts known without them (which losses each model sums, the exact-span identity, the
+DINO patch grid of a 64 x 48 image, a ratio worked by hand)."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+sys.path.insert(0, str(BENCHMARKS))
+
+import ablation_ps_loss  # noqa: E402
+import bake_query  # noqa: E402
+import nerf_iteration  # noqa: E402
+import preprocess_throughput  # noqa: E402
+import render_speed  # noqa: E402
+
+QUICK = ["--device", "cpu", "--repeats", "1", "--warmup", "0"]
+
+
+def numbers(value):
+    """Every int/float in a JSON document (bools are flags, not measurements)."""
+    if isinstance(value, dict):
+        for item in value.values():
+            yield from numbers(item)
+    elif isinstance(value, list):
+        for item in value:
+            yield from numbers(item)
+    elif isinstance(value, (int, float)) and not isinstance(value, bool):
+        yield value
+
+
+def load(path: Path, returned: dict) -> dict:
+    written = json.loads(path.read_text())
+    assert written == json.loads(json.dumps(returned))
+    assert all(math.isfinite(x) for x in numbers(written))
+    assert {"date", "commit", "device", "torch"} <= set(written["environment"])
+    return written
+
+
+def test_nerf_iteration_times_every_variant_with_its_losses(tmp_path):
+    out = tmp_path / "nerf.json"
+    result = load(out, nerf_iteration.main([*QUICK, "--out", str(out)]))
+    variants = result["variants"]
+    assert list(variants) == [v.name for v in nerf_iteration.VARIANTS]
+    assert all(row["median_ms"] > 0 for row in variants.values())
+    assert variants["nerfacto"]["ratio_to_nerfacto"] == 1.0
+    nerfacto_losses = set(variants["nerfacto"]["losses"])
+    assert {"rgb_loss", "interlevel_loss", "distortion_loss"} <= nerfacto_losses
+    assert "language_loss" not in nerfacto_losses
+    assert set(variants["o3drf (point-wise)"]["losses"]) == nerfacto_losses | {"language_loss", "dino_loss"}
+    assert set(variants["o3drf (point-wise, no DINO)"]["losses"]) == nerfacto_losses | {"language_loss"}
+    assert variants["o3drf (rendered loss)"]["language_loss"] == "rendered"
+    assert variants["o3drf (point-wise)"]["parameters"] > variants["o3drf (point-wise, no DINO)"]["parameters"]
+
+
+def test_preprocess_throughput_clip_and_dino(tmp_path):
+    # SAM is left out: its ViT always encodes 1024 x 1024 (~25 s per call here); the script's own
+    # `--device cpu` smoke runs it.
+    out = tmp_path / "preprocess.json"
+    result = load(out, preprocess_throughput.main([*QUICK, "--skip-sam", "--out", str(out)]))
+    assert result["sam"] == [] and result["total_complete"] is False
+    assert result["clip"][0]["masks"] == 4 and result["clip"][0]["median_ms"] > 0
+    # 64 x 48 -> shorter side 64 -> 85 x 64 px -> 10 x 8 patches of 8 px, 384 channels.
+    assert result["dino"]["grid"] == [8, 10, 384]
+    expected_total = result["clip"][0]["median_ms"] + result["dino"]["median_ms"]
+    assert result["total_s_per_image"] == pytest.approx(expected_total / 1e3)
+
+
+def test_bake_query_variants_agree_with_the_reference(tmp_path):
+    out = tmp_path / "bake.json"
+    result = load(out, bake_query.main([*QUICK, "--out", str(out)]))
+    names = [row["name"] for row in result["bake"]]
+    assert len(names) == 7 and not any("error" in row for row in result["bake"])
+    reference = result["bake"][0]
+    assert reference["feature_max_abs"] == 0 and reference["relevancy_max_abs"] == 0
+    assert all(row["dtype"] == "float16" for row in result["bake"])
+    # float32 variants differ from the reference by chunking only: at most one fp16 rounding step.
+    assert all(row["feature_max_abs"] <= 2**-11 for row in result["bake"] if not row["autocast_fp16"])
+    query = {row["name"]: row for row in result["query"]}
+    # The margin form is eq. 3 rewritten (sigmoid is monotonic): equal to the reference up to rounding.
+    assert query["one fp16 matmul of 40 text differences, fp16 features"]["max_abs_vs_reference"] < 1e-3
+    assert query["relevancy(), fp16 features (reference)"]["max_abs_vs_reference"] == 0
+
+
+def test_render_speed_check_subspace_is_exact(tmp_path):
+    out = tmp_path / "render.json"
+    result = load(out, render_speed.main([*QUICK, "--check", "--out", str(out)]))
+    rows = [row for row in result["rows"] if "error_10_queries" in row]
+    modes = {row["mode"] for row in rows}
+    assert {"subspace k=257", "subspace k=32 (bottleneck width 31)", "pca k=8", "pca k=32"} <= modes
+    assert {row["channels"] for row in rows if row["mode"].startswith("subspace")} == {257, 32}
+    for row in rows:
+        if row["mode"].startswith(("subspace", "exact 512-d")) and "fp16" not in row["mode"]:
+            # The exact-span identity: <U z, t> = <z, U^T t>, ||U z|| = ||z||.
+            assert row["error_10_queries"]["max_abs_error"] < 1e-4, row["mode"]
+            assert row["error_10_queries"]["iou_0.5"] == 1.0 and row["error_10_queries"]["iou_0.6"] == 1.0
+    assert result["subspace_failures"] == []
+
+
+def test_ablation_compares_two_runs_on_one_scene(tmp_path):
+    out = tmp_path / "ablation.json"
+    argv = ["--steps", "3", "--num-views", "4", "--width", "32", "--height", "24", "--num-rays", "4096",
+            "--num-points", "2000", "--device", "cpu", "--work-dir", str(tmp_path / "runs"), "--out", str(out)]
+    result = load(out, ablation_ps_loss.main(argv))
+    assert result["runs"]["pointwise"]["nerf"]["language_loss"] == "pointwise"
+    assert result["runs"]["rendered"]["nerf"]["language_loss"] == "rendered"
+    assert (tmp_path / "runs/pointwise/scene").resolve() == (tmp_path / "runs/rendered/scene").resolve()
+    classes = result["per_class_f1"]
+    assert classes and all(0.0 <= f1 <= 1.0 for scores in classes.values() for f1 in scores.values())
+    for loss in ("pointwise", "rendered"):
+        mean = sum(scores[loss] for scores in classes.values()) / len(classes)
+        assert result["mean_f1"][loss] == pytest.approx(mean)
+
+
+def test_ablation_ratio_on_a_hand_made_report():
+    def report(f1s):
+        per_class = {name: {"precision": 1.0, "recall": 1.0, "f1": f1} for name, f1 in f1s.items()}
+        return {"nerf": {"per_class": per_class, "mean_f1": sum(f1s.values()) / len(f1s)}}
+
+    reports = {"pointwise": report({"mug": 0.8, "spoon": 0.4}), "rendered": report({"mug": 0.2, "spoon": 0.2})}
+    comparison = ablation_ps_loss.compare(reports)
+    assert comparison["per_class_f1"] == {"mug": {"pointwise": 0.8, "rendered": 0.2},
+                                          "spoon": {"pointwise": 0.4, "rendered": 0.2}}  # fmt: skip
+    assert comparison["ratio_pointwise_over_rendered"] == pytest.approx(0.6 / 0.2)
+    reports["rendered"] = report({"mug": 0.0, "spoon": 0.0})
+    assert ablation_ps_loss.compare(reports)["ratio_pointwise_over_rendered"] is None
