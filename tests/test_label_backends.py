@@ -12,14 +12,24 @@ import numpy as np
 import pytest
 import torch
 
+from o3drf_nerfstudio.relevancy import relevancy
+
 from o3drf_eval.synthetic import generate_scene
 from o3drf_nerfstudio.encoders.base import ImageTextEncoder, Segmentation, Segmenter
 from o3drf_nerfstudio.encoders.labels import LabelEncoder, LabelEncoderConfig, LabelSegmenterConfig
 
 
-def _independent_label_vector(name: str, dim: int) -> np.ndarray:
-    seed = int.from_bytes(hashlib.sha256(name.strip().lower().encode("utf-8")).digest(), "big")
+def _independent_unit(seed_text: str, dim: int) -> np.ndarray:
+    seed = int.from_bytes(hashlib.sha256(seed_text.encode("utf-8")).digest(), "big")
     vector = np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed))).standard_normal(dim)
+    return vector / np.sqrt(np.sum(vector**2))
+
+
+def _independent_label_vector(name: str, dim: int) -> np.ndarray:
+    """The documented recipe, written out: normalize(g + r_name) for a class, normalize(g + 0.1 r) if generic."""
+    name = name.strip().lower()
+    own, shared = _independent_unit(name, dim), _independent_unit("<o3drf generic direction>", dim)
+    vector = shared + 0.1 * own if name in ("object", "things", "stuff", "texture") else shared + own
     return vector / np.sqrt(np.sum(vector**2))
 
 
@@ -40,12 +50,24 @@ def test_encoder_is_deterministic_unit_norm_and_matches_sha256_recipe(encoder: L
     assert not torch.allclose(vectors[0], vectors[4])
 
 
-def test_different_names_are_nearly_orthogonal(encoder: LabelEncoder) -> None:
-    names = ["floor", "red box", "blue sphere", "green cylinder", "yellow torus", "pencil", "marble",
-             "purple cone", "orange capsule", "grey pillar", "object", "things", "stuff", "texture"]
-    vectors = encoder.encode_text(names)
-    for i, j in itertools.combinations(range(len(names)), 2):
-        assert abs(float(vectors[i] @ vectors[j])) < 0.2, (names[i], names[j])
+NAMES = ["floor", "red box", "blue sphere", "green cylinder", "yellow torus", "pencil", "marble", "purple cone",
+         "orange capsule", "grey pillar"]
+CANONICAL = ["object", "things", "stuff", "texture"]
+
+
+def test_class_vectors_share_only_the_generic_direction(encoder: LabelEncoder) -> None:
+    vectors = encoder.encode_text(NAMES)
+    # normalize(g + r_i) . normalize(g + r_j) = (1 + g.r_i + g.r_j + r_i.r_j) / (|g + r_i| |g + r_j|) ~ 1/2
+    for i, j in itertools.combinations(range(len(NAMES)), 2):
+        assert abs(float(vectors[i] @ vectors[j]) - 0.5) < 0.15, (NAMES[i], NAMES[j])
+
+
+def test_relevancy_separates_a_class_from_the_others_at_the_paper_threshold(encoder: LabelEncoder) -> None:
+    classes, canonical = encoder.encode_text(NAMES), encoder.encode_text(CANONICAL)
+    scores = relevancy(classes, classes, canonical)  # [query, point]
+    own = scores.diagonal()
+    others = scores[~torch.eye(len(NAMES), dtype=torch.bool)]
+    assert float(own.min()) > 0.9 and float(others.max()) < 0.3
 
 
 def test_embedding_dim_is_configurable_and_keys_the_cache() -> None:

@@ -1,7 +1,7 @@
 """Ground-truth label backends for the synthetic scene: stand-ins for SAM and CLIP that need no weights.
 
 These are NOT vision models. ``LabelSegmenter`` reads the instance masks that ``o3drf-synth`` rendered, and
-``LabelEncoder`` gives every class name a fixed random unit vector, so a region's "image embedding" is exactly the
+``LabelEncoder`` gives every class name a fixed unit vector (see ``label_vector``), so a region's "image embedding" is exactly the
 embedding of its class name's text. With them the whole pipeline (targets, language field, point-wise loss,
 relevancy, 3D query, evaluation) runs offline on the synthetic scene, with supervision that is correct by
 construction: a failure there is a failure of the pipeline, not of a vision model.
@@ -16,7 +16,7 @@ import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Type
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Type
 
 import cv2
 import numpy as np
@@ -25,6 +25,7 @@ from jaxtyping import Float, UInt8
 from nerfstudio.configs.base_config import InstantiateConfig
 
 from o3drf_nerfstudio.encoders.base import ImageTextEncoder, Segmentation, Segmenter
+from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES
 
 LABELS_FILE = "labels.json"
 SCENE_FILE = "scene.json"
@@ -141,16 +142,41 @@ def normalise_class_name(name: str) -> str:
     return normalised
 
 
-def label_vector(name: str, embedding_dim: int) -> Float[np.ndarray, " D"]:
-    """The fixed unit vector of a class name.
+GENERIC_SEED_NAME = "<o3drf generic direction>"
+"""Seeds the direction every label vector shares (not a class name: it has no normalised form)."""
+GENERIC_PHRASE_OFFSET = 0.1
+"""Generic phrases sit this close to the shared direction (a small own part keeps them distinct)."""
 
-    ``sha256(normalise_class_name(name).encode("utf-8"))``, read as a big-endian integer, seeds
-    ``numpy.random.default_rng``; the vector is its ``standard_normal(embedding_dim)`` (float64), L2-normalised.
-    Vectors of different names are independent Gaussian directions, so their cosine is about
-    ``N(0, 1 / embedding_dim)``: nearly orthogonal for the default 512.
-    """
-    digest = hashlib.sha256(normalise_class_name(name).encode("utf-8")).digest()
+
+def _seeded_unit(seed_text: str, embedding_dim: int) -> Float[np.ndarray, " D"]:
+    """``sha256(seed_text)`` as a big-endian integer seeds ``numpy.random.default_rng``; standard normal, unit norm."""
+    digest = hashlib.sha256(seed_text.encode("utf-8")).digest()
     vector = np.random.default_rng(int.from_bytes(digest, "big")).standard_normal(embedding_dim)
+    return vector / np.linalg.norm(vector)
+
+
+def label_vector(
+    name: str,
+    embedding_dim: int,
+    generic_phrases: Sequence[str] = DEFAULT_CANONICAL_PHRASES,
+    shared_weight: float = 1.0,
+) -> Float[np.ndarray, " D"]:
+    """The fixed unit vector of a class name: ``normalize(shared_weight * g + r_name)``.
+
+    ``r_name`` is the name's own direction (``_seeded_unit`` of the normalised name), ``g`` a direction every
+    vector shares. Generic phrases (LERF's canonical phrases by default) are ``normalize(g + 0.1 r_name)``: they
+    sit at the centre of the label space, close to every object, as generic words do in CLIP. LERF's relevancy
+    needs exactly that: an object's embedding must be closer to "object" than to an unrelated object's name.
+    With independent random vectors every cosine is ``N(0, 1/D)`` noise, the relevancy of unrelated classes
+    scatters around 0.5 and a 0.55 threshold lets whole classes through. With ``shared_weight`` 1 an object
+    scores ``sigmoid(10 (1 - 0.70)) ~ 0.95`` for its own name and ``sigmoid(10 (0.5 - 0.70)) ~ 0.12`` for
+    another's.
+    """
+    normalised = normalise_class_name(name)
+    own = _seeded_unit(normalised, embedding_dim)
+    shared = _seeded_unit(GENERIC_SEED_NAME, embedding_dim)
+    generic = {normalise_class_name(p) for p in generic_phrases}
+    vector = shared + GENERIC_PHRASE_OFFSET * own if normalised in generic else shared_weight * shared + own
     return vector / np.linalg.norm(vector)
 
 
@@ -160,7 +186,11 @@ class LabelEncoderConfig(InstantiateConfig):
 
     _target: Type = field(default_factory=lambda: LabelEncoder)
     embedding_dim: int = 512
-    """Width of the vectors; the CPU demo may lower it (nearly orthogonal needs it well above the class count)."""
+    """Width of the vectors; the CPU demo may lower it (the own parts must stay nearly orthogonal)."""
+    generic_phrases: Tuple[str, ...] = DEFAULT_CANONICAL_PHRASES
+    """Texts placed at the centre of the label space (see ``label_vector``): the relevancy's canonical phrases."""
+    shared_weight: float = 1.0
+    """Weight of the direction all class vectors share."""
 
 
 class LabelEncoder(ImageTextEncoder):
@@ -178,12 +208,19 @@ class LabelEncoder(ImageTextEncoder):
         self.embedding_dim = config.embedding_dim
 
     def settings(self) -> Dict[str, Any]:
-        return {"embedding_dim": self.embedding_dim, "scheme": "sha256-normalised-name/numpy-default_rng/normal"}
+        return {
+            "embedding_dim": self.embedding_dim,
+            "scheme": "shared+own/sha256-normalised-name/numpy-default_rng/normal",
+            "generic_phrases": sorted(normalise_class_name(p) for p in self.config.generic_phrases),
+            "shared_weight": self.config.shared_weight,
+        }
 
     def encode_text(self, texts: Sequence[str]) -> Float[torch.Tensor, "N D"]:
         if isinstance(texts, str):
             raise TypeError("encode_text takes a sequence of strings; wrap a single query in a list")
-        vectors = np.stack([label_vector(t, self.embedding_dim) for t in texts]) if len(texts) else np.zeros(
+        vectors = np.stack(
+            [label_vector(t, self.embedding_dim, self.config.generic_phrases, self.config.shared_weight) for t in texts]
+        ) if len(texts) else np.zeros(
             (0, self.embedding_dim)
         )
         return torch.from_numpy(vectors.astype(np.float32)).to(self.device)
