@@ -79,8 +79,9 @@ class LoadedScene:
         num_points: int = PAPER_NUM_POINTS,
         num_rays: int = DEFAULT_NUM_RAYS,
         seed: int = 0,
+        mesh: bool = True,
     ) -> Dict[str, Segmented]:
-        """Each query's segmented points and Poisson mesh; the queries are scored in one batched call."""
+        """Each query's segmented points and (``mesh``) Poisson mesh; the queries are scored in one batched call."""
         threshold = self.default_threshold if threshold is None else float(threshold)
         found = self.model.segment_queries(self._pool(num_rays, seed), queries, threshold=threshold,
                                            num_points=num_points, seed=seed)
@@ -88,9 +89,9 @@ class LoadedScene:
         for query, part in found.items():
             points = self._to_original(part.points.numpy())
             view_points = self._to_original(part.origins.numpy())
-            mesh = poisson_mesh(points, view_points=view_points) if len(points) >= MIN_MESH_POINTS else None
+            surface = poisson_mesh(points, view_points=view_points) if mesh and len(points) >= MIN_MESH_POINTS else None
             colors = part.colors.numpy().clip(0, 1)
-            result[query] = Segmented(query, threshold, points.astype(np.float32), colors, view_points, mesh)
+            result[query] = Segmented(query, threshold, points.astype(np.float32), colors, view_points, surface)
         return result
 
     def segment(self, query: str, threshold: Optional[float] = None, num_points: int = PAPER_NUM_POINTS,

@@ -1,7 +1,9 @@
 """3D query of a NeRF: segmented surface points of a text over the training cameras (DESIGN.md).
 
 Rays are sampled uniformly over the training cameras' pixels; each ray's surface point is its expected-depth
-point (one point per ray, as ``ns-export pointcloud``). F(x) is evaluated at those points and the ones whose
+point (one point per ray, as ``ns-export pointcloud``), kept when the ray is opaque and the point lies in the
+model's scene box (``ns-export pointcloud``'s default bounding box too: beyond it nerfacto's contracted space
+holds the background, where no target supervised the language field). F(x) is evaluated at those points and the ones whose
 relevancy exceeds the threshold are the segmented volume's surface. The surface pool does not depend on the
 query, so it is computed once and any number of queries are scored against it in one batched call.
 """
@@ -63,6 +65,7 @@ def surface_points(
     device = model.device
     generator = torch.Generator().manual_seed(seed)
     ray_generator = RayGenerator(cameras.to(device))
+    aabb = model.scene_box.aabb.to(device)
     parts: list[SurfacePoints] = []
     was_training = model.training
     model.eval()
@@ -74,8 +77,9 @@ def surface_points(
                 count = min(rays_per_batch, num_rays - start)
                 ray_bundle = ray_generator(sample_pixel_indices(cameras, count, generator).to(device))
                 outputs = model.get_outputs(model.collider(ray_bundle))  # geometry only: no query is set here
-                solid = outputs["accumulation"][:, 0] > min_accumulation
                 points = ray_bundle.origins + ray_bundle.directions * outputs["expected_depth"]
+                inside = ((points >= aabb[0]) & (points <= aabb[1])).all(dim=-1)
+                solid = (outputs["accumulation"][:, 0] > min_accumulation) & inside
                 parts.append(SurfacePoints(points[solid].cpu(), outputs["rgb"][solid].cpu(), ray_bundle.origins[solid].cpu()))
                 bar.update(task, advance=count)
     finally:
