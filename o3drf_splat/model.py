@@ -234,6 +234,15 @@ class O3DRFSplatModel(SplatfactoModel):
         self._float_channels = None  # the buffers are refilled in place: a cached copy would be stale
         return torch.nn.Module.load_state_dict(self, state, strict=strict, **kwargs)
 
+    def set_feature_render_mode(self, mode: FeatureRenderMode, pca_components: Optional[int] = None) -> None:
+        """Switch how language is rendered, re-deriving the basis from the stored features (no NeRF needed)."""
+        if mode not in MODE_CODES:
+            raise ValueError(f"unknown feature_render_mode '{mode}'; choose one of {sorted(MODE_CODES)}")
+        self.config.feature_render_mode = mode
+        if pca_components is not None:
+            self.config.pca_components = pca_components
+        self._set_language_buffers(self._derived_buffers(self.baked_language, self.language_head))
+
     def update_to_step(self, step: int) -> None:
         self.step = step
 
