@@ -22,11 +22,12 @@ import torch
 from benchmarks._timing import environment, time_call, write_json
 
 
-def train_nerf(scene: Path, out: Path, steps: int) -> Path:
+def train_nerf(scene: Path, out: Path, steps: int, bottleneck: int) -> Path:
     from o3drf_nerfstudio.training import synthetic_config, train
 
     config = synthetic_config(scene, out, steps=steps, device="cuda", small=False, embedding_dim=512)
     config.pipeline.model.implementation = "torch"
+    config.pipeline.model.language_bottleneck_dim = bottleneck
     return train(config)
 
 
@@ -88,12 +89,14 @@ def main(argv=None) -> dict:
     parser.add_argument("--splat-steps", type=int, default=2000)
     parser.add_argument("--num-gaussians", type=int, default=300_000)
     parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--bottleneck", type=int, default=31,
+                        help="language_bottleneck_dim of the NeRF (31: the exact subspace is 32-d, one gsplat pass)")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
     classes = [c["name"] for c in json.loads((args.scene / "labels.json").read_text())["classes"] if c["evaluate"]]
     result = {"environment": environment(torch.device("cuda")), "args": {k: str(v) for k, v in vars(args).items()}}
     start = time.perf_counter()
-    nerf_config = train_nerf(args.scene, args.work / "nerf", args.nerf_steps)
+    nerf_config = train_nerf(args.scene, args.work / "nerf", args.nerf_steps, args.bottleneck)
     result["nerf_train_s"] = time.perf_counter() - start
     start = time.perf_counter()
     splat_config = train_splat(nerf_config, args.work / "splat", args.splat_steps, args.num_gaussians)

@@ -23,7 +23,9 @@ class LanguageField(nn.Module):
 
     The embedding head ends in an explicit ``nn.Linear`` (``final_linear``): every embedding the field can
     produce is ``normalize(W h + b)``, so it lies in the span of W's columns and b. The splat method uses this
-    to render a low-dimensional exact subspace instead of the full embedding.
+    to render a low-dimensional exact subspace instead of the full embedding. ``bottleneck_dim`` (default: the
+    hidden width) is the width of ``h``: 31 makes that span 32-dimensional, one gsplat pass, with no
+    approximation.
     """
 
     def __init__(
@@ -40,6 +42,7 @@ class LanguageField(nn.Module):
         hidden_dim: int = 256,
         num_layers: int = 3,
         dino_hidden_dim: int = 256,
+        bottleneck_dim: int = 0,
         implementation: Literal["tcnn", "torch"] = "tcnn",
     ) -> None:
         super().__init__()
@@ -57,16 +60,17 @@ class LanguageField(nn.Module):
             features_per_level=features_per_level,
             implementation=implementation,
         )
+        head_width = bottleneck_dim if bottleneck_dim > 0 else hidden_dim
         self.trunk = MLP(
             in_dim=self.encoding.get_out_dim(),
             num_layers=num_layers,
             layer_width=hidden_dim,
-            out_dim=hidden_dim,
+            out_dim=head_width,
             activation=nn.ReLU(),
             out_activation=nn.ReLU(),
             implementation=implementation,
         )
-        self.final_linear = nn.Linear(hidden_dim, embedding_dim)
+        self.final_linear = nn.Linear(head_width, embedding_dim)
         self.dino_head: Optional[MLP] = None
         if dino_dim > 0:
             self.dino_head = MLP(

@@ -47,6 +47,9 @@ class O3DRFModelConfig(NerfactoModelConfig):
     language_features_per_level: int = 4
     language_hidden_dim: int = 256
     language_num_layers: int = 3
+    language_bottleneck_dim: int = 0
+    """Width of the input of the field's final linear layer (0: the hidden width). 31 makes every embedding lie
+    in a 32-d subspace, so o3drf-splat's ``subspace`` mode renders it exactly in one gsplat pass."""
     canonical_phrases: Tuple[str, ...] = DEFAULT_CANONICAL_PHRASES
     """Negatives of the relevancy score (paper eq. 3)."""
     composite_threshold: float = 0.5
@@ -77,6 +80,7 @@ class O3DRFModel(NerfactoModel):
             features_per_level=self.config.language_features_per_level,
             hidden_dim=self.config.language_hidden_dim,
             num_layers=self.config.language_num_layers,
+            bottleneck_dim=self.config.language_bottleneck_dim,
             implementation=self.config.implementation,
         )
         self.texts = QueryTexts(canonical=self.config.canonical_phrases)
