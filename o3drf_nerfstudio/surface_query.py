@@ -64,7 +64,7 @@ def surface_points(
     """Expected-depth surface points of ``num_rays`` random training rays that hit something opaque."""
     device = model.device
     generator = torch.Generator().manual_seed(seed)
-    ray_generator = RayGenerator(cameras.to(device))
+    ray_generator = RayGenerator(cameras.to(device)).to(device)  # its pixel-coordinate buffer starts on the CPU
     aabb = model.scene_box.aabb.to(device)
     parts: list[SurfacePoints] = []
     was_training = model.training

@@ -134,7 +134,7 @@ def densest_points(
     pixels = distinct_pixel_indices(cameras, num_rays, generator)
     if len(pixels) < num_rays:
         LOGGER.info("Only %d training pixels: casting one ray through each instead of %d", len(pixels), num_rays)
-    ray_generator = RayGenerator(cameras.to(device))
+    ray_generator = RayGenerator(cameras.to(device)).to(device)  # its pixel-coordinate buffer starts on the CPU
     top = RunningTopK(num_points)
     was_training = model.training
     model.eval()
