@@ -109,6 +109,11 @@ def main(argv: Optional[List[str]] = None) -> Dict[str, Any]:
         "--skip-sam", action="store_true",
         help="leave SAM out (its ViT encoder always runs at 1024x1024: ~25 s per call on a 2-core CPU)",
     )  # fmt: skip
+    parser.add_argument(
+        "--sam-upper-bound", action="store_true",
+        help="also time SAM with its quality filters off (random weights then keep ~3000 masks whose CPU "
+        "post-processing takes minutes; off by default)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     device = resolve_device(args.device)
     sizes = dict(SMOKE_SIZES if device.type == "cpu" else GPU_SIZES)
@@ -124,8 +129,10 @@ def main(argv: Optional[List[str]] = None) -> Dict[str, Any]:
         if "points_per_side" in sizes:
             sam = dataclasses.replace(sam, points_per_side=sizes["points_per_side"])
         no_filters = dataclasses.replace(sam, pred_iou_thresh=float("-inf"), stability_score_thresh=float("-inf"))
-        for name, config in ((f"sam {sam.model_type}, default filters", sam),
-                             (f"sam {sam.model_type}, filters off (upper bound)", no_filters)):  # fmt: skip
+        variants = [(f"sam {sam.model_type}, default filters", sam)]
+        if args.sam_upper_bound:
+            variants.append((f"sam {sam.model_type}, filters off (upper bound)", no_filters))
+        for name, config in variants:
             print(f"timing {name} ...", flush=True)
             on_cpu = device.type == "cpu"
             sam_warmup, sam_repeats = SMOKE_SAM_CALLS if on_cpu else (min(warmup, SAM_MAX_WARMUP), repeats)
