@@ -31,7 +31,7 @@ from nerfstudio.utils.rich_utils import CONSOLE
 
 from o3drf_nerfstudio.language_field import LanguageField
 from o3drf_nerfstudio.model import O3DRFModelConfig
-from o3drf_nerfstudio.relevancy import LERF_TEMPERATURE, relevancy
+from o3drf_nerfstudio.relevancy import LERF_TEMPERATURE, relevancy, relevancy_by_margins
 from o3drf_splat.language_features import bake_language
 from o3drf_splat.model import O3DRFSplatModelConfig
 
@@ -180,16 +180,6 @@ def fused_relevancy(features: torch.Tensor, texts: torch.Tensor, num_queries: in
     return torch.sigmoid(LERF_TEMPERATURE * (similarity[:, :num_queries] - hardest_negative)).T
 
 
-def margin_relevancy(features: torch.Tensor, positives: torch.Tensor, negatives: torch.Tensor) -> torch.Tensor:
-    """Eq. 3 as ``sigmoid(T min_c <f, t_q - t_c>)``, from one matmul with the Q x C text differences in the
-    features' dtype. Equal to ``relevancy`` (the sigmoid is monotonic), but the margins are small numbers that
-    fp16 keeps to ~1e-4, while raw similarities near 0.5-1 each lose up to 2.4e-4 to fp16 rounding."""
-    differences = (positives[:, None, :] - negatives[None, :, :]).reshape(-1, positives.shape[1])
-    margins = features @ differences.to(features.dtype).T  # [P, Q * C]
-    closest = margins.reshape(features.shape[0], positives.shape[0], negatives.shape[0]).amin(dim=-1)
-    return torch.sigmoid(LERF_TEMPERATURE * closest.float()).T
-
-
 def run_query(features16: torch.Tensor, texts: torch.Tensor, device, repeats, warmup) -> List[Dict[str, Any]]:
     positives, negatives = texts[:NUM_QUERIES], texts[NUM_QUERIES:]
     features32 = features16.float()
@@ -198,7 +188,7 @@ def run_query(features16: torch.Tensor, texts: torch.Tensor, device, repeats, wa
         "relevancy(), fp32 features": lambda: relevancy(features32, positives, negatives),
         "one fp16 matmul of 14 texts, fp16 features": lambda: fused_relevancy(features16, texts, NUM_QUERIES),
         "one fp32 matmul of 14 texts, fp32 features": lambda: fused_relevancy(features32, texts, NUM_QUERIES),
-        "one fp16 matmul of 40 text differences, fp16 features": lambda: margin_relevancy(features16, positives,
+        "one fp16 matmul of 40 text differences, fp16 features": lambda: relevancy_by_margins(features16, positives,
                                                                                           negatives),
     }
     reference = relevancy(features16, positives, negatives)

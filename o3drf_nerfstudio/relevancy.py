@@ -30,12 +30,35 @@ def relevancy(
         return embeddings.new_zeros((0, *embeddings.shape[:-1]))
     if negatives.shape[0] == 0:
         raise ValueError("relevancy needs at least one canonical (negative) phrase")
+    if embeddings.is_cuda and embeddings.dtype in (torch.float16, torch.bfloat16):
+        return relevancy_by_margins(embeddings, positives, negatives, temperature)
     dtype = torch.promote_types(embeddings.dtype, torch.float32)
     flat = embeddings.reshape(-1, embeddings.shape[-1]).to(dtype)
     sim_pos = flat @ positives.to(dtype).T  # [P, Q]
     sim_neg = flat @ negatives.to(dtype).T  # [P, C]
     hardest_negative = sim_neg.max(dim=-1, keepdim=True).values  # [P, 1]
     score = torch.sigmoid(temperature * (sim_pos - hardest_negative)).T  # [Q, P]
+    return score.reshape(positives.shape[0], *embeddings.shape[:-1])
+
+
+def relevancy_by_margins(
+    embeddings: Float[torch.Tensor, "*batch D"],
+    positives: Float[torch.Tensor, "Q D"],
+    negatives: Float[torch.Tensor, "C D"],
+    temperature: float = LERF_TEMPERATURE,
+) -> Float[torch.Tensor, "Q *batch"]:
+    """The same score as ``sigmoid(T min_j <e, q - c_j>)``: one matmul with the Q x C text differences, in the
+    embeddings' own dtype (no float32 copy of them).
+
+    ``relevancy`` takes this path for half-precision CUDA embeddings (baked fp16 features): the margins are small
+    numbers that fp16 keeps to ~1e-4, where raw similarities near 0.5-1 would each lose up to 2.4e-4, and the
+    1M-feature 3D query drops from 3.3 ms to 0.7 ms on an H200 (BENCHMARKS.md).
+    """
+    flat = embeddings.reshape(-1, embeddings.shape[-1])
+    differences = (positives.float()[:, None, :] - negatives.float()[None, :, :]).reshape(-1, positives.shape[1])
+    margins = flat @ differences.to(flat.dtype).T  # [P, Q * C]
+    closest = margins.reshape(flat.shape[0], positives.shape[0], negatives.shape[0]).amin(dim=-1)
+    score = torch.sigmoid(temperature * closest.float()).T
     return score.reshape(positives.shape[0], *embeddings.shape[:-1])
 
 

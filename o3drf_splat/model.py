@@ -38,7 +38,7 @@ from nerfstudio.viewer.viewer_elements import ViewerText
 
 from o3drf_nerfstudio.offline import deferred_lpips
 from o3drf_nerfstudio.queries import QueryTexts
-from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES
+from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES, relevancy
 from o3drf_nerfstudio.surface_query import SurfacePoints, select_relevant
 from o3drf_splat.init_points import InitialGaussians, nearest_neighbour_scales
 from o3drf_splat.language_features import (
@@ -384,9 +384,14 @@ class O3DRFSplatModel(SplatfactoModel):
     ) -> Float[torch.Tensor, "Q N"]:
         """Paper eq. 3 on the baked feature at each selected centre, in the configured feature mode."""
         positives, negatives = self.texts.encode_now(queries, self.device)
-        # Scoring every centre and picking columns beats gathering a [N, D] copy of the features first.
-        channels = self.float_render_channels()
-        scores = feature_relevancy(self.config.feature_render_mode, channels, self.feature_basis, positives, negatives)
+        if self.config.feature_render_mode == "exact":
+            # The stored features are F(x), unit-norm: score them as they are stored (fp16 on CUDA takes
+            # relevancy's margin path, with no float32 copy of a 1M x 512 table).
+            scores = relevancy(self.baked_language, positives, negatives)
+        else:
+            # Scoring every centre and picking columns beats gathering a copy of the channels first.
+            channels = self.float_render_channels()
+            scores = feature_relevancy(self.config.feature_render_mode, channels, self.feature_basis, positives, negatives)
         return scores[:, indices.to(scores.device)]
 
     @torch.no_grad()

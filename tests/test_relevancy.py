@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from o3drf_nerfstudio.relevancy import parse_queries, relevancy
+from o3drf_nerfstudio.relevancy import parse_queries, relevancy, relevancy_by_margins
 
 
 def test_relevancy_by_hand():
@@ -46,3 +46,15 @@ def test_relevancy_of_no_query_is_empty_and_needs_a_negative():
 def test_parse_queries():
     assert parse_queries(" mug; spoon ;; ") == ["mug", "spoon"]
     assert parse_queries("  ;  ") == []
+
+
+def test_margin_form_equals_the_reference():
+    torch.manual_seed(1)
+    embeddings = torch.nn.functional.normalize(torch.randn(500, 16), dim=-1)
+    queries = torch.nn.functional.normalize(torch.randn(3, 16), dim=-1)
+    canonical = torch.nn.functional.normalize(torch.randn(4, 16), dim=-1)
+    reference = relevancy(embeddings, queries, canonical)
+    assert torch.allclose(relevancy_by_margins(embeddings, queries, canonical), reference, atol=1e-6)
+    # in half precision (the baked features' storage) it stays within the 3D query's 1e-3
+    half = relevancy_by_margins(embeddings.half(), queries, canonical)
+    assert half.dtype == torch.float32 and torch.allclose(half, reference, atol=1e-3)
