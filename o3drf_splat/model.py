@@ -65,12 +65,13 @@ class O3DRFSplatModelConfig(SplatfactoModelConfig):
     _target: Type = field(default_factory=lambda: O3DRFSplatModel)
     rasterizer: RasterBackend = "auto"
     """``auto``: gsplat on CUDA, the pure-torch reference rasterizer elsewhere; or force one."""
-    feature_render_mode: FeatureRenderMode = "exact"
-    """``exact``: render the D-d baked features; ``subspace``: their coefficients in the exact span of the
-    language field's final linear layer (same relevancy, k = its rank channels); ``pca``: ``pca_components``
-    uncentred-PCA coefficients (approximate)."""
+    feature_render_mode: FeatureRenderMode = "subspace"
+    """``exact``: render the D-d baked features; ``subspace`` (default): their coefficients in the exact span of
+    the language field's final linear layer (the same relevancy to ~1e-5, k = its rank channels: 257 passes'
+    worth for the paper's 256-wide head, 32 = one gsplat pass when the NeRF has ``language_bottleneck_dim`` 31);
+    ``pca``: ``pca_components`` uncentred-PCA coefficients (approximate). BENCHMARKS.md has their speed/error."""
     pca_components: int = 32
-    """k of the ``pca`` mode."""
+    """k of the ``pca`` mode (32: one gsplat pass; at 1280x720 no faster than 24 and more accurate)."""
     baked_dtype: Literal["float16", "float32"] = "float16"
     """Storage of the baked features and coefficients (fp16 halves memory; its rounding moves relevancy by ~1e-3)."""
     bake_chunk_size: int = 1 << 18

@@ -56,7 +56,9 @@ def splat_run(nerf_config, tmp_path_factory) -> Path:
     """A CPU smoke train of o3drf-splat through ns-train's main; returns the saved config.yml."""
     from nerfstudio.scripts.train import main
 
-    config = tiny_splat_config(nerf_config, tmp_path_factory.mktemp("splat_out"), steps=STEPS)
+    config = tiny_splat_config(
+        nerf_config, tmp_path_factory.mktemp("splat_out"), steps=STEPS, feature_render_mode="exact"
+    )
     main(config)
     return config.get_base_dir() / "config.yml"
 
