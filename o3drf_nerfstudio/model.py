@@ -13,7 +13,6 @@ from nerfstudio.cameras.rays import RayBundle, RaySamples
 from nerfstudio.field_components.field_heads import FieldHeadNames
 from nerfstudio.model_components.losses import scale_gradients_by_distance_squared
 from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
-from nerfstudio.utils import colormaps
 from nerfstudio.viewer.viewer_elements import ViewerText
 
 from o3drf_nerfstudio.encoders.base import ImageTextEncoder
@@ -25,7 +24,7 @@ from o3drf_nerfstudio.losses import (
     rendered_language_loss,
 )
 from o3drf_nerfstudio.offline import deferred_lpips
-from o3drf_nerfstudio.queries import QueryTexts
+from o3drf_nerfstudio.queries import QueryTexts, relevancy_images, relevancy_outputs
 from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES, relevancy
 from o3drf_nerfstudio.widths import read_widths
 
@@ -167,13 +166,7 @@ class O3DRFModel(NerfactoModel):
         if encoded is None:
             return {}
         positives, negatives = encoded
-        scores = relevancy(embedding, positives, negatives)  # [Q, R]
-        result = {f"relevancy_{i}": scores[i][:, None] for i in range(scores.shape[0])}
-        best = scores.max(dim=0).values[:, None]
-        heat = colormaps.apply_colormap(best, colormaps.ColormapOptions(colormap="turbo"))
-        dimmed = outputs["rgb"] * 0.3
-        result["composited"] = torch.where(best > self.config.composite_threshold, 0.5 * outputs["rgb"] + 0.5 * heat, dimmed)
-        return result
+        return relevancy_outputs(relevancy(embedding, positives, negatives), outputs["rgb"], self.config.composite_threshold)
 
     # ------------------------------------------------------------------------------------------------ loss
     def get_loss_dict(self, outputs, batch, metrics_dict=None):
@@ -201,8 +194,7 @@ class O3DRFModel(NerfactoModel):
 
     def get_image_metrics_and_images(self, outputs, batch):
         metrics, images = super().get_image_metrics_and_images(outputs, batch)
-        for name in [n for n in outputs if n.startswith("relevancy_")]:
-            images[name] = colormaps.apply_colormap(outputs[name], colormaps.ColormapOptions(colormap="turbo"))
+        images.update(relevancy_images(outputs))
         return metrics, images
 
     # -------------------------------------------------------------------------------------------- 3D query
@@ -235,4 +227,4 @@ class O3DRFModel(NerfactoModel):
         """Each query's segmented surface points from a ``query_pool`` (see ``surface_query``)."""
         from o3drf_nerfstudio.surface_query import segment_queries
 
-        return segment_queries(self, pool, queries, **kwargs)
+        return segment_queries(lambda texts: self.relevancy_at_points(pool.points, texts), pool, queries, **kwargs)

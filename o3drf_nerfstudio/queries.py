@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import logging
 import threading
-from typing import Callable, Optional, Sequence, Tuple
+from typing import Callable, Dict, Optional, Sequence, Tuple
 
 import torch
+from jaxtyping import Float
 
 from o3drf_nerfstudio.encoders.base import ImageTextEncoder
 from o3drf_nerfstudio.relevancy import parse_queries
@@ -72,3 +73,28 @@ class QueryTexts:
         if not queries:
             return None
         return self.encode_now(queries, device)
+
+
+def relevancy_outputs(
+    scores: Float[torch.Tensor, "Q *pixels"], rgb: Float[torch.Tensor, "*pixels 3"], composite_threshold: float
+) -> Dict[str, torch.Tensor]:
+    """The camera outputs both methods show for a set of queries: ``relevancy_<i>`` per query and ``composited``
+    (the image dimmed, with a turbo heat map where the best query's relevancy exceeds the threshold)."""
+    from nerfstudio.utils import colormaps
+
+    result = {f"relevancy_{i}": scores[i][..., None] for i in range(scores.shape[0])}
+    best = scores.max(dim=0).values[..., None]
+    heat = colormaps.apply_colormap(best, colormaps.ColormapOptions(colormap="turbo"))
+    result["composited"] = torch.where(best > composite_threshold, 0.5 * rgb + 0.5 * heat, rgb * 0.3)
+    return result
+
+
+def relevancy_images(outputs: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+    """Turbo-coloured ``relevancy_<i>`` outputs, for the evaluation images nerfstudio logs."""
+    from nerfstudio.utils import colormaps
+
+    return {
+        name: colormaps.apply_colormap(value, colormaps.ColormapOptions(colormap="turbo"))
+        for name, value in outputs.items()
+        if name.startswith("relevancy_")
+    }

@@ -100,16 +100,17 @@ def select_relevant(
 
 @torch.no_grad()
 def segment_queries(
-    model,
+    score: Callable[[Sequence[str]], Float[torch.Tensor, "Q N"]],
     pool: SurfacePoints,
     queries: Sequence[str],
     threshold: float = PAPER_NERF_THRESHOLD,
     num_points: int = 30000,
     seed: int = 0,
 ) -> Dict[str, SurfacePoints]:
-    """Each query's segmented surface points, all queries scored in one batched relevancy call."""
+    """Each query's segmented points of ``pool``; ``score(queries)`` gives all queries' relevancy at the pool's
+    points in one batched call (the field at surface points for a NeRF, the baked features for a splat)."""
     queries = [q.strip() for q in queries]
     if not queries or not all(queries):
         raise ValueError("Empty query: give the text of each object to segment")
-    scores = model.relevancy_at_points(pool.points, queries)  # [Q, N]
+    scores = score(queries)  # [Q, N]
     return {q: select_relevant(pool, scores[i], threshold, num_points, seed) for i, q in enumerate(queries)}

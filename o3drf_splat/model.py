@@ -32,14 +32,13 @@ from nerfstudio.models.splatfacto import (
     num_sh_bases,
     random_quat_tensor,
 )
-from nerfstudio.utils import colormaps
 from nerfstudio.utils.colors import get_color
 from nerfstudio.viewer.viewer_elements import ViewerText
 
 from o3drf_nerfstudio.offline import deferred_lpips
-from o3drf_nerfstudio.queries import QueryTexts
+from o3drf_nerfstudio.queries import QueryTexts, relevancy_images, relevancy_outputs
 from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES, relevancy
-from o3drf_nerfstudio.surface_query import SurfacePoints, select_relevant
+from o3drf_nerfstudio.surface_query import SurfacePoints, segment_queries
 from o3drf_splat.init_points import InitialGaussians, nearest_neighbour_scales
 from o3drf_splat.language_features import (
     MODE_CODES,
@@ -366,16 +365,11 @@ class O3DRFSplatModel(SplatfactoModel):
         positives, negatives = encoded
         rendered, _, _ = rasterize(self.backend, colors=channels, channel_chunk=self.config.feature_channel_chunk, **geometry)
         scores = feature_relevancy(self.config.feature_render_mode, rendered[0], self.feature_basis, positives, negatives)
-        result = {f"relevancy_{i}": scores[i][..., None] for i in range(scores.shape[0])}
-        best = scores.max(dim=0).values[..., None]
-        heat = colormaps.apply_colormap(best, colormaps.ColormapOptions(colormap="turbo"))
-        result["composited"] = torch.where(best > self.config.composite_threshold, 0.5 * rgb + 0.5 * heat, rgb * 0.3)
-        return result
+        return relevancy_outputs(scores, rgb, self.config.composite_threshold)
 
     def get_image_metrics_and_images(self, outputs, batch):
         metrics, images = super().get_image_metrics_and_images(outputs, batch)
-        for name in [n for n in outputs if n.startswith("relevancy_")]:
-            images[name] = colormaps.apply_colormap(outputs[name], colormaps.ColormapOptions(colormap="turbo"))
+        images.update(relevancy_images(outputs))
         return metrics, images
 
     # -------------------------------------------------------------------------------------------- 3D query
@@ -434,10 +428,7 @@ class O3DRFSplatModel(SplatfactoModel):
         seed: int = 0,
     ) -> Dict[str, SurfacePoints]:
         """Each query's segmented centres from a ``query_pool``, all queries scored in one batched call."""
-        queries = [q.strip() for q in queries]
-        if not queries or not all(queries):
-            raise ValueError("Empty query: give the text of each object to segment")
         if pool.indices is None:
             raise ValueError("the pool holds no Gaussian indices: build it with this model's query_pool")
-        scores = self.relevancy_of_gaussians(pool.indices, queries)
-        return {q: select_relevant(pool, scores[i], threshold, num_points, seed) for i, q in enumerate(queries)}
+        return segment_queries(lambda texts: self.relevancy_of_gaussians(pool.indices, texts), pool, queries,
+                               threshold=threshold, num_points=num_points, seed=seed)
