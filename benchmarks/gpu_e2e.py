@@ -11,8 +11,6 @@ queries) against the RGB render of the same model, all in this one run. Meshing 
 from __future__ import annotations
 
 import argparse
-import copy
-import dataclasses
 import json
 import time
 from pathlib import Path
@@ -32,20 +30,9 @@ def train_nerf(scene: Path, out: Path, steps: int, bottleneck: int) -> Path:
 
 
 def train_splat(nerf_config: Path, out: Path, steps: int, num_gaussians: int) -> Path:
-    from nerfstudio.scripts.train import main
-    from o3drf_splat.splat_config import o3drf_splat_config
+    from o3drf_splat.training import splat_config_from_nerf, train_splat as run
 
-    config = dataclasses.replace(copy.deepcopy(o3drf_splat_config()), load_nerf=nerf_config)
-    config.output_dir = out
-    config.max_num_iterations = steps
-    config.steps_per_save = steps
-    config.steps_per_eval_image = steps + 1
-    config.steps_per_eval_all_images = steps + 1
-    config.vis = "tensorboard"
-    config.pipeline.num_gaussians = num_gaussians
-    config.pipeline.init_num_rays = 1 << 20
-    main(config)
-    return config.get_base_dir() / "config.yml"
+    return run(splat_config_from_nerf(nerf_config, out, steps, num_gaussians, init_num_rays=1 << 20, device="cuda"))
 
 
 def splat_timings(splat_config: Path, classes: list[str], repeats: int) -> dict:

@@ -55,7 +55,15 @@ class DemoArgs:
     pitch: float = DEFAULT_PITCH
     radius: float = DEFAULT_RADIUS
     load_config: Optional[Path] = None
-    """Skip training and score this trained run instead."""
+    """Skip training and score this trained o3drf-nerf run instead."""
+    splat: bool = True
+    """Also transfer the NeRF to o3drf-splat and score it (a "splat" section in the report)."""
+    splat_steps: Optional[int] = None
+    """o3drf-splat iterations; default 300 on the CPU (reference rasterizer), 5000 on a GPU."""
+    num_gaussians: Optional[int] = None
+    """Gaussians initialised from the NeRF; default 20K on the CPU, 300K on a GPU."""
+    splat_threshold: float = 0.6
+    """3D relevancy threshold for the splat (the paper's for 3DGS on Replica)."""
 
 
 class Timer:
@@ -87,18 +95,20 @@ def evaluated_classes(scene_dir: Path) -> Dict[str, Path]:
     return {c["name"]: scene_dir / c["mesh"] for c in labels["classes"] if c.get("evaluate", True)}
 
 
-def score_classes(scene, classes: Dict[str, Path], args: DemoArgs, mesh_dir: Path, num_rays: int) -> Dict[str, dict]:
+def score_classes(
+    scene, classes: Dict[str, Path], args: DemoArgs, mesh_dir: Path, num_rays: int, threshold: float
+) -> Dict[str, dict]:
     """Segment every class in one batched query, mesh, write, and score against its GT mesh."""
     from o3drf_eval.export import write_segmented
 
-    segmented = scene.segment_many(list(classes), threshold=args.threshold, num_points=args.num_points,
+    segmented = scene.segment_many(list(classes), threshold=threshold, num_points=args.num_points,
                                    num_rays=num_rays, seed=args.seed)
     per_class = {}
     for name, gt_mesh in classes.items():
         part = segmented[name]
         written = write_segmented(part, mesh_dir)
         if part.mesh is None:
-            LOGGER.warning("'%s': %d points above %.2f, too few for a mesh; F1 = 0", name, len(part.points), args.threshold)
+            LOGGER.warning("'%s': %d points above %.2f, too few for a mesh; F1 = 0", name, len(part.points), threshold)
             score = {"precision": 0.0, "recall": 0.0, "f1": 0.0}
         else:
             result = volume_f1(part.mesh, gt_mesh, pitch=args.pitch, radius=args.radius)
@@ -126,28 +136,56 @@ def write_relevancy_pngs(scene, classes: List[str], out: Path) -> List[str]:
     return written
 
 
-def write_report(report: dict, out: Path, method: str = "nerf") -> None:
-    section = report[method]
+METHODS = ("nerf", "splat")
+
+
+def write_report(report: dict, out: Path) -> None:
     lines = [f"# o3drf demo: synthetic scene (seed {report['seed']})", "",
-             f"Method o3drf-{method}, threshold {section['threshold']}, volume F1 at pitch {report['pitch']} m, "
-             f"radius {report['radius']} m.", "", "| class | precision | recall | F1 | points |", "|---|---|---|---|---|"]
-    for name, s in section["per_class"].items():
-        lines.append(f"| {name} | {s['precision']:.3f} | {s['recall']:.3f} | {s['f1']:.3f} | {s['num_points']} |")
-    lines += [f"| **mean** | | | **{section['mean_f1']:.3f}** | |", "", "Timings (s): " +
-              ", ".join(f"{k} {v}" for k, v in report["timings"].items())]
+             f"Volume F1 at pitch {report['pitch']} m, radius {report['radius']} m.", ""]
+    for method in (m for m in METHODS if m in report):
+        section = report[method]
+        lines += [f"## o3drf-{method} (threshold {section['threshold']})", "",
+                  "| class | precision | recall | F1 | points |", "|---|---|---|---|---|"]
+        for name, s in section["per_class"].items():
+            lines.append(f"| {name} | {s['precision']:.3f} | {s['recall']:.3f} | {s['f1']:.3f} | {s['num_points']} |")
+        lines += [f"| **mean** | | | **{section['mean_f1']:.3f}** | |", ""]
+    lines += ["Timings (s): " + ", ".join(f"{k} {v}" for k, v in report["timings"].items())]
     (out / "report.md").write_text("\n".join(lines) + "\n")
     tmp = out / ".report.json.tmp"
     tmp.write_text(json.dumps(report, indent=2))
     os.replace(tmp, out / "report.json")
 
 
-def print_table(section: dict) -> None:
-    table = Table(title=f"volume F1 (mean {section['mean_f1']:.3f})")
+def print_table(section: dict, method: str) -> None:
+    table = Table(title=f"o3drf-{method} volume F1 (mean {section['mean_f1']:.3f})")
     for column in ("class", "precision", "recall", "F1", "points"):
         table.add_column(column)
     for name, s in section["per_class"].items():
         table.add_row(name, f"{s['precision']:.3f}", f"{s['recall']:.3f}", f"{s['f1']:.3f}", str(s["num_points"]))
     CONSOLE.print(table)
+
+
+def _section(per_class: Dict[str, dict], threshold: float, **extra) -> dict:
+    mean_f1 = float(np.mean([s["f1"] for s in per_class.values()]))
+    return {"per_class": per_class, "mean_f1": mean_f1, "threshold": threshold, **extra}
+
+
+def run_splat(nerf_config: Path, classes: Dict[str, Path], args: DemoArgs, out: Path, device: str, small: bool,
+              timer: Timer) -> dict:
+    """o3drf-splat from the trained NeRF, scored the same way."""
+    from o3drf_eval.export import LoadedScene
+    from o3drf_splat.training import splat_config_from_nerf, train_splat
+
+    steps = args.splat_steps if args.splat_steps is not None else (300 if small else 5000)
+    num_gaussians = args.num_gaussians if args.num_gaussians is not None else (20_000 if small else 300_000)
+    config = splat_config_from_nerf(nerf_config, out / "outputs", steps, num_gaussians,
+                                    init_num_rays=max(4 * num_gaussians, 1 << 16), device=device, seed=args.seed)
+    with timer("splat_train"):
+        splat_config = train_splat(config)
+    with timer("splat_query_mesh_score"):
+        scene = LoadedScene.load(splat_config)
+        per_class = score_classes(scene, classes, args, out / "meshes_splat", 0, args.splat_threshold)
+    return _section(per_class, args.splat_threshold, steps=steps, num_gaussians=num_gaussians, config=str(splat_config))
 
 
 def run(args: DemoArgs) -> dict:
@@ -177,10 +215,9 @@ def run(args: DemoArgs) -> dict:
     with timer("load"):
         scene = LoadedScene.load(config_path)
     with timer("query_mesh_score"):
-        per_class = score_classes(scene, classes, args, out / "meshes", num_rays)
+        per_class = score_classes(scene, classes, args, out / "meshes", num_rays, args.threshold)
     with timer("relevancy_maps"):
         pngs = write_relevancy_pngs(scene, list(classes)[:3], out)
-    mean_f1 = float(np.mean([s["f1"] for s in per_class.values()]))
     report = {
         "seed": args.seed,
         "device": device,
@@ -188,13 +225,15 @@ def run(args: DemoArgs) -> dict:
         "config": str(config_path),
         "pitch": args.pitch,
         "radius": args.radius,
-        "nerf": {"per_class": per_class, "mean_f1": mean_f1, "threshold": args.threshold,
-                 "language_loss": args.language_loss},
+        "nerf": _section(per_class, args.threshold, language_loss=args.language_loss),
         "relevancy_maps": pngs,
         "timings": timer.seconds,
     }
+    if args.splat:
+        report["splat"] = run_splat(config_path, classes, args, out, device, small, timer)
     write_report(report, out)
-    print_table(report["nerf"])
+    for method in (m for m in METHODS if m in report):
+        print_table(report[method], method)
     CONSOLE.print(f"[bold green]report: {out / 'report.json'}, {out / 'report.md'}")
     return report
 

@@ -1,0 +1,42 @@
+"""Training o3drf-splat from Python (the demo, the GPU benchmark), through the same code path as ``ns-train``."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from pathlib import Path
+
+from o3drf_splat.splat_config import O3DRFSplatTrainerConfig, o3drf_splat_config
+
+
+def splat_config_from_nerf(
+    nerf_config: Path,
+    output_dir: Path,
+    steps: int,
+    num_gaussians: int,
+    init_num_rays: int,
+    device: str = "cpu",
+    seed: int = 42,
+) -> O3DRFSplatTrainerConfig:
+    """``ns-train o3drf-splat --load-nerf nerf_config`` with the given size, no viewer, one save at the end."""
+    config = dataclasses.replace(copy.deepcopy(o3drf_splat_config()), load_nerf=Path(nerf_config))
+    config.output_dir = Path(output_dir)
+    config.max_num_iterations = steps
+    config.steps_per_save = steps
+    config.steps_per_eval_batch = 0
+    config.steps_per_eval_image = steps + 1
+    config.steps_per_eval_all_images = steps + 1
+    config.vis = "tensorboard"
+    config.machine.device_type = device
+    config.machine.seed = seed
+    config.pipeline.num_gaussians = num_gaussians
+    config.pipeline.init_num_rays = init_num_rays
+    return config
+
+
+def train_splat(config: O3DRFSplatTrainerConfig) -> Path:
+    """Run ``ns-train``'s main on ``config``; return the saved ``config.yml``."""
+    from nerfstudio.scripts.train import main
+
+    main(config)
+    return config.get_base_dir() / "config.yml"
