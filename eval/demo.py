@@ -59,7 +59,8 @@ class DemoArgs:
     splat: bool = True
     """Also transfer the NeRF to o3drf-splat and score it (a "splat" section in the report)."""
     splat_steps: Optional[int] = None
-    """o3drf-splat iterations; default 300 on the CPU (reference rasterizer), 5000 on a GPU."""
+    """o3drf-splat iterations; default 100 on the CPU (the reference rasterizer is slow; the 3D query depends
+    mostly on the frozen centres and baked features, only the opacity filter on these iterations), 5000 on a GPU."""
     num_gaussians: Optional[int] = None
     """Gaussians initialised from the NeRF; default 20K on the CPU, 300K on a GPU."""
     splat_threshold: float = 0.6
@@ -176,7 +177,7 @@ def run_splat(nerf_config: Path, classes: Dict[str, Path], args: DemoArgs, out: 
     from o3drf_eval.export import LoadedScene
     from o3drf_splat.training import splat_config_from_nerf, train_splat
 
-    steps = args.splat_steps if args.splat_steps is not None else (300 if small else 5000)
+    steps = args.splat_steps if args.splat_steps is not None else (100 if small else 5000)
     num_gaussians = args.num_gaussians if args.num_gaussians is not None else (20_000 if small else 300_000)
     config = splat_config_from_nerf(nerf_config, out / "outputs", steps, num_gaussians,
                                     init_num_rays=max(4 * num_gaussians, 1 << 16), device=device, seed=args.seed)
