@@ -9,9 +9,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import sys
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Dict, Optional, Protocol
@@ -21,6 +19,7 @@ from rich.console import Console
 from rich.table import Table
 
 from o3drf_eval import eval2d, replica_eval
+from o3drf_eval.atomic import write_text_atomic
 from o3drf_eval.volume import DEFAULT_PITCH, DEFAULT_RADIUS, MeshInputError, volume_f1
 
 EXIT_BAD_INPUT = 2
@@ -73,7 +72,7 @@ class VolumeF1Command:
         if self.json_path is not None:
             record = {"pred": str(self.pred), "gt": str(self.gt), "pitch": self.pitch, "radius": self.radius}
             record.update(result._asdict())
-            _write_text_atomically(self.json_path, json.dumps(record, indent=2) + "\n")
+            write_text_atomic(self.json_path, json.dumps(record, indent=2) + "\n")
         return 0
 
 
@@ -91,18 +90,6 @@ COMMANDS: Dict[str, type] = {
 def _bad_input(message: str) -> int:
     Console(stderr=True).print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
     return EXIT_BAD_INPUT
-
-
-def _write_text_atomically(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    descriptor, temp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(descriptor, "w") as stream:
-            stream.write(text)
-        os.replace(temp_name, path)
-    except BaseException:
-        Path(temp_name).unlink(missing_ok=True)
-        raise
 
 
 def entrypoint() -> None:

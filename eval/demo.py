@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import sys
 import time
 from contextlib import contextmanager
@@ -22,6 +21,7 @@ import tyro
 from rich.console import Console
 from rich.table import Table
 
+from o3drf_eval.atomic import write_text_atomic
 from o3drf_eval.volume import DEFAULT_PITCH, DEFAULT_RADIUS, volume_f1
 
 CONSOLE = Console()
@@ -151,10 +151,8 @@ def write_report(report: dict, out: Path) -> None:
             lines.append(f"| {name} | {s['precision']:.3f} | {s['recall']:.3f} | {s['f1']:.3f} | {s['num_points']} |")
         lines += [f"| **mean** | | | **{section['mean_f1']:.3f}** | |", ""]
     lines += ["Timings (s): " + ", ".join(f"{k} {v}" for k, v in report["timings"].items())]
-    (out / "report.md").write_text("\n".join(lines) + "\n")
-    tmp = out / ".report.json.tmp"
-    tmp.write_text(json.dumps(report, indent=2))
-    os.replace(tmp, out / "report.json")
+    write_text_atomic(out / "report.md", "\n".join(lines) + "\n")
+    write_text_atomic(out / "report.json", json.dumps(report, indent=2))
 
 
 def print_table(section: dict, method: str) -> None:

@@ -17,6 +17,7 @@ import numpy as np
 import trimesh
 import tyro
 
+from o3drf_eval.atomic import write_bytes_atomic
 from o3drf_eval.frames import DataparserTransform, to_original_frame
 from o3drf_eval.meshing import poisson_mesh, write_points_ply
 from o3drf_eval.thresholds import paper_threshold
@@ -155,10 +156,7 @@ def write_segmented(segmented: Segmented, output_dir: Path) -> dict:
     written = {"query": query, "threshold": segmented.threshold, "num_points": int(len(segmented.points))}
     written["points"] = str(write_points_ply(output_dir / f"{slug}_points.ply", segmented.points, segmented.colors))
     if segmented.mesh is not None:
-        mesh_path = output_dir / f"{slug}_mesh.ply"
-        tmp = mesh_path.with_name(f".{mesh_path.name}.tmp.ply")
-        segmented.mesh.export(tmp)
-        tmp.replace(mesh_path)
+        mesh_path = write_bytes_atomic(output_dir / f"{slug}_mesh.ply", trimesh.exchange.ply.export_ply(segmented.mesh))
         written["mesh"] = str(mesh_path)
     return written
 

@@ -6,8 +6,8 @@ open3d is imported inside :func:`poisson_mesh` only: the GPU machines do not hav
 
 from __future__ import annotations
 
+import io
 import os
-import tempfile
 import warnings
 from pathlib import Path
 from typing import NamedTuple
@@ -16,6 +16,8 @@ import numpy as np
 import trimesh
 from jaxtyping import Float, UInt8
 from plyfile import PlyData, PlyElement
+
+from o3drf_eval.atomic import write_bytes_atomic
 
 MIN_POISSON_POINTS = 4
 NORMAL_NEIGHBOURS = 30
@@ -170,15 +172,9 @@ def write_points_ply(
     if colors is not None:
         for channel, name in enumerate(("red", "green", "blue")):
             vertex[name] = colors[:, channel]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    descriptor, temp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(descriptor, "wb") as stream:
-            PlyData([PlyElement.describe(vertex, "vertex")], text=False).write(stream)
-        os.replace(temp_name, path)
-    except BaseException:
-        Path(temp_name).unlink(missing_ok=True)
-        raise
+    buffer = io.BytesIO()
+    PlyData([PlyElement.describe(vertex, "vertex")], text=False).write(buffer)
+    write_bytes_atomic(path, buffer.getvalue())
     return path
 
 

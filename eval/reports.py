@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Sequence
 
 from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
+
+from o3drf_eval.atomic import write_text_atomic
 
 EXIT_BAD_INPUT = 2
 
@@ -69,22 +69,9 @@ def _json_safe(value):
     return value
 
 
-def write_text_atomically(path: Path, text: str) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(descriptor, "w", encoding="utf-8") as stream:
-            stream.write(text)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-
-
 def write_report(folder: Path, stem: str, markdown: str, record: dict) -> tuple[Path, Path]:
     """``<folder>/<stem>.md`` and ``<folder>/<stem>.json``."""
     markdown_path, json_path = Path(folder) / f"{stem}.md", Path(folder) / f"{stem}.json"
-    write_text_atomically(markdown_path, markdown.rstrip() + "\n")
-    write_text_atomically(json_path, json.dumps(_json_safe(record), indent=2) + "\n")
+    write_text_atomic(markdown_path, markdown.rstrip() + "\n")
+    write_text_atomic(json_path, json.dumps(_json_safe(record), indent=2) + "\n")
     return markdown_path, json_path

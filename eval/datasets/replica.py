@@ -20,9 +20,7 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import re
-import tempfile
 from collections import Counter
 from pathlib import Path
 
@@ -30,6 +28,8 @@ import numpy as np
 import trimesh
 from jaxtyping import Float, Int
 from plyfile import PlyData
+
+from o3drf_eval.atomic import write_bytes_atomic
 
 logger = logging.getLogger(__name__)
 
@@ -237,17 +237,6 @@ def _slug(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("_") or "class"
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "wb") as file:
-            file.write(data)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-
-
 def write_class_meshes(meshes: dict[str, trimesh.Trimesh], folder: Path) -> Path:
     """``<folder>/<class>.ply`` per class plus ``classes.json`` ({class name: file name}); returns the index."""
     folder = Path(folder)
@@ -259,10 +248,10 @@ def write_class_meshes(meshes: dict[str, trimesh.Trimesh], folder: Path) -> Path
             suffix += 1
             stem = f"{_slug(name)}_{suffix}"
         used.add(stem.lower())
-        _atomic_write_bytes(folder / f"{stem}.ply", trimesh.exchange.ply.export_ply(mesh, encoding="binary"))
+        write_bytes_atomic(folder / f"{stem}.ply", trimesh.exchange.ply.export_ply(mesh, encoding="binary"))
         index[name] = f"{stem}.ply"
     index_path = folder / _CLASS_INDEX_FILE
-    _atomic_write_bytes(index_path, json.dumps(index, indent=2, sort_keys=True).encode("utf-8"))
+    write_bytes_atomic(index_path, json.dumps(index, indent=2, sort_keys=True).encode("utf-8"))
     return index_path
 
 

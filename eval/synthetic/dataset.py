@@ -15,9 +15,7 @@ Layout of the output folder::
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Any, Dict, List
 
@@ -27,6 +25,7 @@ import trimesh
 from rich.console import Console
 from rich.progress import track
 
+from o3drf_eval.atomic import write_bytes_atomic
 from o3drf_eval.synthetic.render import (
     CAMERA_DISTANCE,
     ELEVATION_RANGE_DEG,
@@ -48,19 +47,6 @@ CONSOLE = Console()
 
 class SceneFolderError(RuntimeError):
     """The output folder holds something other than a complete scene with the requested parameters."""
-
-
-def write_bytes_atomic(path: Path, data: bytes) -> None:
-    """Write via a temporary file in the same folder, so a reader never sees a partial file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            stream.write(data)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
 
 
 def _png_bytes(image: np.ndarray) -> bytes:
