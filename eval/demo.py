@@ -39,7 +39,8 @@ class DemoArgs:
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """auto: CUDA when available. On the CPU the small config is used."""
     steps: Optional[int] = None
-    """Training iterations; default 1500 with the small CPU config, 5000 on a GPU."""
+    """Training iterations; default 1200 with the small CPU config (the demo stays within 15 minutes on 2
+    cores), 5000 on a GPU."""
     num_views: int = 64
     width: int = 160
     height: int = 120
@@ -51,7 +52,7 @@ class DemoArgs:
     num_points: int = 30000
     """At most this many segmented points per class (the paper exports 30K)."""
     num_rays: Optional[int] = None
-    """Rays for the surface-point pool; default 2^18 on the CPU, 2^20 on a GPU."""
+    """Rays for the surface-point pool; default 2^17 on the CPU, 2^20 on a GPU."""
     pitch: float = DEFAULT_PITCH
     radius: float = DEFAULT_RADIUS
     load_config: Optional[Path] = None
@@ -192,8 +193,8 @@ def run(args: DemoArgs) -> dict:
 
     device = _device(args.device)
     small = device == "cpu"
-    steps = args.steps if args.steps is not None else (1500 if small else 5000)
-    num_rays = args.num_rays if args.num_rays is not None else (1 << 18 if small else 1 << 20)
+    steps = args.steps if args.steps is not None else (1200 if small else 5000)
+    num_rays = args.num_rays if args.num_rays is not None else (1 << 17 if small else 1 << 20)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     timer = Timer()
