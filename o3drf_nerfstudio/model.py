@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, Dict, List, Literal, Optional, Sequence, Tuple, Type
+from typing import Callable, Dict, List, Literal, Sequence, Tuple, Type
 
 import torch
 from jaxtyping import Float
@@ -13,7 +13,6 @@ from nerfstudio.cameras.rays import RayBundle, RaySamples
 from nerfstudio.field_components.field_heads import FieldHeadNames
 from nerfstudio.model_components.losses import scale_gradients_by_distance_squared
 from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
-from nerfstudio.viewer.viewer_elements import ViewerText
 
 from o3drf_nerfstudio.encoders.base import ImageTextEncoder
 from o3drf_nerfstudio.language_field import LanguageField
@@ -24,7 +23,7 @@ from o3drf_nerfstudio.losses import (
     rendered_language_loss,
 )
 from o3drf_nerfstudio.offline import deferred_lpips
-from o3drf_nerfstudio.queries import QueryTexts, relevancy_images, relevancy_outputs
+from o3drf_nerfstudio.queries import QueryTexts, relevancy_images, relevancy_outputs, viewer_text_boxes
 from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES, relevancy
 from o3drf_nerfstudio.widths import read_widths
 
@@ -83,14 +82,7 @@ class O3DRFModel(NerfactoModel):
             implementation=self.config.implementation,
         )
         self.texts = QueryTexts(canonical=self.config.canonical_phrases)
-        self.query_box = ViewerText(
-            name="Queries (;-separated)", default_value="", cb_hook=lambda el: self.texts.set_queries(el.value),
-            hint="e.g. mug; spoon",
-        )
-        self.canonical_box = ViewerText(
-            name="Canonical phrases (;-separated)", default_value="; ".join(self.config.canonical_phrases),
-            cb_hook=lambda el: self.texts.set_canonical(el.value),
-        )
+        self.query_box, self.canonical_box = viewer_text_boxes(self.texts)
 
     # ----------------------------------------------------------------------------------------------- texts
     def set_text_encoder_factory(self, factory: Callable[[], ImageTextEncoder]) -> None:

@@ -98,3 +98,19 @@ def relevancy_images(outputs: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor
         for name, value in outputs.items()
         if name.startswith("relevancy_")
     }
+
+
+def viewer_text_boxes(texts: QueryTexts):
+    """The viewer's two text boxes (queries, canonical phrases) bound to ``texts``; a model keeps them as
+    attributes, where nerfstudio's viewer finds them."""
+    from nerfstudio.viewer.viewer_elements import ViewerText
+
+    query_box = ViewerText(
+        name="Queries (;-separated)", default_value="", cb_hook=lambda el: texts.set_queries(el.value),
+        hint="e.g. mug; spoon",
+    )
+    canonical_box = ViewerText(
+        name="Canonical phrases (;-separated)", default_value="; ".join(texts.canonical),
+        cb_hook=lambda el: texts.set_canonical(el.value),
+    )
+    return query_box, canonical_box

@@ -33,10 +33,9 @@ from nerfstudio.models.splatfacto import (
     random_quat_tensor,
 )
 from nerfstudio.utils.colors import get_color
-from nerfstudio.viewer.viewer_elements import ViewerText
 
 from o3drf_nerfstudio.offline import deferred_lpips
-from o3drf_nerfstudio.queries import QueryTexts, relevancy_images, relevancy_outputs
+from o3drf_nerfstudio.queries import QueryTexts, relevancy_images, relevancy_outputs, viewer_text_boxes
 from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES, relevancy
 from o3drf_nerfstudio.surface_query import SurfacePoints, segment_queries
 from o3drf_splat.init_points import InitialGaussians, nearest_neighbour_scales
@@ -160,14 +159,7 @@ class O3DRFSplatModel(SplatfactoModel):
             )
 
         self.texts = QueryTexts(canonical=self.config.canonical_phrases)
-        self.query_box = ViewerText(
-            name="Queries (;-separated)", default_value="", cb_hook=lambda el: self.texts.set_queries(el.value),
-            hint="e.g. mug; spoon",
-        )
-        self.canonical_box = ViewerText(
-            name="Canonical phrases (;-separated)", default_value="; ".join(self.config.canonical_phrases),
-            cb_hook=lambda el: self.texts.set_canonical(el.value),
-        )
+        self.query_box, self.canonical_box = viewer_text_boxes(self.texts)
         if initial is not None:
             self._set_language_buffers(self._bake(means))
 
