@@ -11,7 +11,7 @@ import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import trimesh
@@ -21,6 +21,7 @@ from o3drf_eval.atomic import write_bytes_atomic
 from o3drf_eval.frames import DataparserTransform, to_original_frame
 from o3drf_eval.meshing import poisson_mesh, write_points_ply
 from o3drf_eval.thresholds import paper_threshold
+from o3drf_nerfstudio.point_cleanup import CleanupConfig
 
 PAPER_NUM_POINTS = 30000
 DEFAULT_NUM_RAYS = 1 << 20
@@ -31,6 +32,33 @@ MIN_MESH_POINTS = 16
 def slugify(text: str) -> str:
     slug = re.sub(r"[^a-z0-9]+", "_", text.strip().lower()).strip("_")
     return slug or "query"
+
+
+@dataclass(frozen=True)
+class CropBox:
+    """An oriented box in the model's (dataparser) frame, given as ``ns-export pointcloud --obb-*`` takes it."""
+
+    center: Tuple[float, float, float]
+    rotation: Tuple[float, float, float]
+    """Roll, pitch, yaw in radians."""
+    scale: Tuple[float, float, float]
+    """Side lengths."""
+
+    def oriented_box(self):
+        from nerfstudio.data.scene_box import OrientedBox
+
+        return OrientedBox.from_params(self.center, self.rotation, self.scale)
+
+    @classmethod
+    def from_flags(cls, center, rotation, scale) -> Optional["CropBox"]:
+        given = [value is not None for value in (center, rotation, scale)]
+        if not any(given):
+            return None
+        if not all(given):
+            raise ValueError("--obb-center, --obb-rotation and --obb-scale go together: give all three or none")
+        if any(not s > 0 for s in scale):
+            raise ValueError(f"--obb-scale must be positive side lengths, got {scale}")
+        return cls(tuple(map(float, center)), tuple(map(float, rotation)), tuple(map(float, scale)))
 
 
 @dataclass
@@ -81,11 +109,18 @@ class LoadedScene:
         num_rays: int = DEFAULT_NUM_RAYS,
         seed: int = 0,
         mesh: bool = True,
+        cleanup: bool = True,
+        crop: Optional[CropBox] = None,
     ) -> Dict[str, Segmented]:
-        """Each query's segmented points and (``mesh``) Poisson mesh; the queries are scored in one batched call."""
+        """Each query's segmented points and (``mesh``) Poisson mesh; the queries are scored in one batched call.
+
+        ``cleanup`` removes each query's stray points before meshing (``o3drf_nerfstudio.point_cleanup``; off is
+        the paper's protocol). ``crop`` bounds the candidates by an oriented box in the model's frame.
+        """
         threshold = self.default_threshold if threshold is None else float(threshold)
-        found = self.model.segment_queries(self._pool(num_rays, seed), queries, threshold=threshold,
-                                           num_points=num_points, seed=seed)
+        found = self.model.segment_queries(self._pool(num_rays, seed, crop), queries, threshold=threshold,
+                                           num_points=num_points, seed=seed,
+                                           cleanup=CleanupConfig() if cleanup else None)
         result = {}
         for query, part in found.items():
             points = self._to_original(part.points.numpy())
@@ -101,12 +136,13 @@ class LoadedScene:
             raise ValueError("Empty query: give the text of the object to segment")
         return self.segment_many([query], threshold, num_points, num_rays, seed)[query.strip()]
 
-    def _pool(self, num_rays: int, seed: int):
+    def _pool(self, num_rays: int, seed: int, crop: Optional[CropBox] = None):
         """The query-independent surface points (NeRF) or Gaussian centres (splat), computed once."""
-        key = (num_rays, seed)
+        key = (num_rays, seed, crop)
         if key not in self._pools:
             cameras = self.pipeline.datamanager.train_dataset.cameras
-            self._pools[key] = self.model.query_pool(cameras, num_rays=num_rays, seed=seed)
+            box = None if crop is None else crop.oriented_box()
+            self._pools[key] = self.model.query_pool(cameras, num_rays=num_rays, seed=seed, crop=box)
         return self._pools[key]
 
     def _to_original(self, points: np.ndarray) -> np.ndarray:
@@ -176,6 +212,15 @@ class ExportArgs:
     """At most this many segmented points per query (the paper exports 30K)."""
     num_rays: int = DEFAULT_NUM_RAYS
     """NeRF: rays cast over the training cameras for the surface-point pool."""
+    cleanup: bool = True
+    """Remove each query's stray points before meshing (statistical outliers, negligible clusters);
+    --no-cleanup is the paper's protocol."""
+    obb_center: Optional[Tuple[float, float, float]] = None
+    """Optional crop box centre, in the model's frame (as ns-export pointcloud --obb-center)."""
+    obb_rotation: Optional[Tuple[float, float, float]] = None
+    """Crop box rotation (roll, pitch, yaw in radians)."""
+    obb_scale: Optional[Tuple[float, float, float]] = None
+    """Crop box side lengths."""
 
 
 def main(args: ExportArgs) -> List[dict]:
@@ -187,9 +232,12 @@ def main(args: ExportArgs) -> List[dict]:
     queries = parse_queries(args.query)
     if not queries:
         raise ValueError("--query is empty: give the text of the object to segment, e.g. --query 'chair'")
+    crop = CropBox.from_flags(args.obb_center, args.obb_rotation, args.obb_scale)
     scene = LoadedScene.load(args.load_config)
     results = []
-    for query, segmented in scene.segment_many(queries, args.threshold, args.num_points, args.num_rays).items():
+    segmented_all = scene.segment_many(queries, args.threshold, args.num_points, args.num_rays,
+                                       cleanup=args.cleanup, crop=crop)
+    for query, segmented in segmented_all.items():
         result = write_segmented(segmented, args.output_dir)
         if "mesh" not in result:
             console.print(f"[yellow]'{query}': only {result['num_points']} points above {result['threshold']}; no mesh")

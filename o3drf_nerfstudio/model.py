@@ -209,14 +209,16 @@ class O3DRFModel(NerfactoModel):
         positives, negatives = self.texts.encode_now(queries, self.device)
         return relevancy(self.language_at_points(points), positives, negatives)
 
-    def query_pool(self, cameras, num_rays: int = 1 << 20, seed: int = 0):
-        """The query-independent candidates of a 3D query: surface points over ``cameras``."""
+    def query_pool(self, cameras, num_rays: int = 1 << 20, seed: int = 0, crop=None):
+        """The query-independent candidates of a 3D query: median-depth surface points over ``cameras``, inside
+        the optional oriented box ``crop`` (dataparser frame)."""
         from o3drf_nerfstudio.surface_query import surface_points
 
-        return surface_points(self, cameras, num_rays=num_rays, seed=seed)
+        return surface_points(self, cameras, num_rays=num_rays, seed=seed, crop=crop)
 
     def segment_queries(self, pool, queries: Sequence[str], **kwargs):
-        """Each query's segmented surface points from a ``query_pool`` (see ``surface_query``)."""
+        """Each query's segmented surface points from a ``query_pool`` (see ``surface_query.segment_queries``
+        for ``threshold``, ``num_points``, ``seed`` and ``cleanup``)."""
         from o3drf_nerfstudio.surface_query import segment_queries
 
         return segment_queries(lambda texts: self.relevancy_at_points(pool.points, texts), pool, queries, **kwargs)

@@ -1,24 +1,31 @@
-"""3D query of a NeRF: segmented surface points of a text over the training cameras (DESIGN.md).
+"""3D query of a NeRF: segmented surface points of a text over the training cameras (docs/DESIGN.md).
 
-Rays are sampled uniformly over the training cameras' pixels; each ray's surface point is its expected-depth
-point (one point per ray, as ``ns-export pointcloud``), kept when the ray is opaque and the point lies in the
-model's scene box (``ns-export pointcloud``'s default bounding box too: beyond it nerfacto's contracted space
-holds the background, where no target supervised the language field). F(x) is evaluated at those points and the ones whose
-relevancy exceeds the threshold are the segmented volume's surface. The surface pool does not depend on the
-query, so it is computed once and any number of queries are scored against it in one batched call.
+Rays are sampled uniformly over the training cameras' pixels; each ray's surface point is its MEDIAN-depth point
+(nerfacto's ``depth`` output: where the accumulated weight reaches 0.5), one point per ray, kept when the ray is
+opaque (accumulation > 0.5): what ``ns-export pointcloud`` does. Expected depth would put points in empty space
+at object edges and behind walls, where the weight splits between two surfaces. There is no crop to the
+dataparser's scene box (``ns-export`` has none by default either: in a room scanned from inside, most walls and
+furniture lie outside the box around the cameras); an optional user box (``crop``, as ``ns-export --obb-*``)
+bounds the pool. F(x) is evaluated at the pool's points and the ones whose relevancy exceeds the threshold are the
+segmented volume's surface, cleaned of stray points (``point_cleanup``) before at most ``num_points`` are kept. The
+pool does not depend on the query, so it is computed once and any number of queries are scored against it in one
+batched call.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, Optional, Sequence
+from typing import Callable, Dict, Optional, Sequence
 
 import torch
 from jaxtyping import Float, Int
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.data.scene_box import OrientedBox
 from nerfstudio.model_components.ray_generators import RayGenerator
+
+from o3drf_nerfstudio.point_cleanup import CleanupConfig, clean_points
 
 PAPER_NERF_THRESHOLD = 0.55
 
@@ -59,13 +66,23 @@ def surface_points(
     rays_per_batch: int = 1 << 14,
     min_accumulation: float = 0.5,
     seed: int = 0,
+    crop: Optional[OrientedBox] = None,
     progress: bool = True,
 ) -> SurfacePoints:
-    """Expected-depth surface points of ``num_rays`` random training rays that hit something opaque."""
+    """Median-depth surface points of ``num_rays`` random training rays that hit something opaque.
+
+    Args:
+        model: a trained o3drf-nerf (nerfacto) model; put in eval mode for the duration.
+        cameras: the cameras to cast rays from (the training cameras: the pool covers what they saw).
+        num_rays: rays cast; fewer points come back (transparent rays and points outside ``crop`` are dropped).
+        min_accumulation: a ray's point is kept when its accumulated weight exceeds this (``ns-export``'s 0.5).
+        crop: optional oriented box in the model's (dataparser) frame, as ``ns-export pointcloud --obb-*``.
+    """
+    if num_rays < 1:
+        raise ValueError(f"num_rays must be >= 1, got {num_rays}")
     device = model.device
     generator = torch.Generator().manual_seed(seed)
     ray_generator = RayGenerator(cameras.to(device)).to(device)  # its pixel-coordinate buffer starts on the CPU
-    aabb = model.scene_box.aabb.to(device)
     parts: list[SurfacePoints] = []
     was_training = model.training
     model.eval()
@@ -77,10 +94,11 @@ def surface_points(
                 count = min(rays_per_batch, num_rays - start)
                 ray_bundle = ray_generator(sample_pixel_indices(cameras, count, generator).to(device))
                 outputs = model.get_outputs(model.collider(ray_bundle))  # geometry only: no query is set here
-                points = ray_bundle.origins + ray_bundle.directions * outputs["expected_depth"]
-                inside = ((points >= aabb[0]) & (points <= aabb[1])).all(dim=-1)
-                solid = (outputs["accumulation"][:, 0] > min_accumulation) & inside
-                parts.append(SurfacePoints(points[solid].cpu(), outputs["rgb"][solid].cpu(), ray_bundle.origins[solid].cpu()))
+                points = ray_bundle.origins + ray_bundle.directions * outputs["depth"]
+                keep = outputs["accumulation"][:, 0] > min_accumulation
+                if crop is not None:
+                    keep &= crop.within(points)
+                parts.append(SurfacePoints(points[keep].cpu(), outputs["rgb"][keep].cpu(), ray_bundle.origins[keep].cpu()))
                 bar.update(task, advance=count)
     finally:
         model.train(was_training)
@@ -88,10 +106,22 @@ def surface_points(
 
 
 def select_relevant(
-    pool: SurfacePoints, scores: Float[torch.Tensor, "N"], threshold: float, num_points: int, seed: int = 0
+    pool: SurfacePoints,
+    scores: Float[torch.Tensor, "N"],
+    threshold: float,
+    num_points: int,
+    seed: int = 0,
+    cleanup: Optional[CleanupConfig] = None,
 ) -> SurfacePoints:
-    """Points above ``threshold``, at most ``num_points`` of them (a seeded random subset when there are more)."""
+    """Points above ``threshold``, cleaned of stray points (``cleanup``; None keeps them all, the paper's
+    protocol), then at most ``num_points`` of them (a seeded random subset when there are more).
+
+    Cleanup runs before the cap: it judges strays against every above-threshold point, not a random subset.
+    """
     keep = torch.nonzero(scores.cpu() > threshold)[:, 0]
+    if cleanup is not None and len(keep) > 0:
+        inliers = clean_points(pool.points[keep].numpy(), cleanup)
+        keep = keep[torch.from_numpy(inliers)]
     if len(keep) > num_points:
         generator = torch.Generator().manual_seed(seed)
         keep = keep[torch.randperm(len(keep), generator=generator)[:num_points]]
@@ -106,11 +136,18 @@ def segment_queries(
     threshold: float = PAPER_NERF_THRESHOLD,
     num_points: int = 30000,
     seed: int = 0,
+    cleanup: Optional[CleanupConfig] = None,
 ) -> Dict[str, SurfacePoints]:
     """Each query's segmented points of ``pool``; ``score(queries)`` gives all queries' relevancy at the pool's
     points in one batched call (the field at surface points for a NeRF, the baked features for a splat)."""
     queries = [q.strip() for q in queries]
     if not queries or not all(queries):
         raise ValueError("Empty query: give the text of each object to segment")
+    if not 0.0 <= threshold < 1.0:
+        raise ValueError(
+            f"threshold must lie in [0, 1) (relevancy is a probability; 0 keeps every candidate), got {threshold}"
+        )
+    if num_points < 1:
+        raise ValueError(f"num_points must be >= 1, got {num_points}")
     scores = score(queries)  # [Q, N]
-    return {q: select_relevant(pool, scores[i], threshold, num_points, seed) for i, q in enumerate(queries)}
+    return {q: select_relevant(pool, scores[i], threshold, num_points, seed, cleanup) for i, q in enumerate(queries)}

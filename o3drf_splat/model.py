@@ -35,6 +35,7 @@ from nerfstudio.models.splatfacto import (
 from nerfstudio.utils.colors import get_color
 
 from o3drf_nerfstudio.offline import deferred_lpips
+from o3drf_nerfstudio.point_cleanup import CleanupConfig
 from o3drf_nerfstudio.queries import QueryTexts, relevancy_images, relevancy_outputs, viewer_text_boxes
 from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES, relevancy
 from o3drf_nerfstudio.surface_query import SurfacePoints, segment_queries
@@ -394,14 +395,18 @@ class O3DRFSplatModel(SplatfactoModel):
         return self.relevancy_of_gaussians(torch.as_tensor(nearest, dtype=torch.long), queries)
 
     @torch.no_grad()
-    def query_pool(self, cameras=None, num_rays: int = 0, seed: int = 0) -> SurfacePoints:
-        """The query-independent candidates of a 3D query: the centres at least ``query_min_opacity`` opaque.
+    def query_pool(self, cameras=None, num_rays: int = 0, seed: int = 0, crop=None) -> SurfacePoints:
+        """The query-independent candidates of a 3D query: the centres at least ``query_min_opacity`` opaque,
+        inside the optional oriented box ``crop`` (dataparser frame).
 
         ``cameras``, ``num_rays`` and ``seed`` are the NeRF's pool arguments (its pool is cast rays); a splat's
         pool is its Gaussians, so they do not change it.
         """
         opacity = torch.sigmoid(self.opacities.detach()[:, 0])
-        indices = torch.nonzero(opacity >= self.config.query_min_opacity)[:, 0]
+        candidate = opacity >= self.config.query_min_opacity
+        if crop is not None:
+            candidate &= crop.within(self.means.detach()).to(candidate.device)
+        indices = torch.nonzero(candidate)[:, 0]
         colors = self.colors.detach().clamp(0, 1)
         return SurfacePoints(
             points=self.means.detach()[indices].cpu(),
@@ -418,9 +423,11 @@ class O3DRFSplatModel(SplatfactoModel):
         threshold: float = PAPER_SPLAT_THRESHOLD,
         num_points: int = 30000,
         seed: int = 0,
+        cleanup: Optional[CleanupConfig] = None,
     ) -> Dict[str, SurfacePoints]:
-        """Each query's segmented centres from a ``query_pool``, all queries scored in one batched call."""
+        """Each query's segmented centres from a ``query_pool``, all queries scored in one batched call (see
+        ``surface_query.segment_queries``)."""
         if pool.indices is None:
             raise ValueError("the pool holds no Gaussian indices: build it with this model's query_pool")
         return segment_queries(lambda texts: self.relevancy_of_gaussians(pool.indices, texts), pool, queries,
-                               threshold=threshold, num_points=num_points, seed=seed)
+                               threshold=threshold, num_points=num_points, seed=seed, cleanup=cleanup)

@@ -1,0 +1,101 @@
+"""The NeRF 3D query's surface pool: median depth, no scene-box crop, the optional box, cleanup before the cap."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from nerfstudio.cameras.cameras import Cameras, CameraType
+from nerfstudio.data.scene_box import OrientedBox
+
+from o3drf_nerfstudio.point_cleanup import CleanupConfig
+from o3drf_nerfstudio.surface_query import SurfacePoints, segment_queries, select_relevant, surface_points
+
+MEDIAN_DEPTH = 4.0
+EXPECTED_DEPTH = 2.5
+
+
+class _Model:
+    """What ``surface_points`` reads of a nerfacto model: every ray has median depth 4 and expected depth 2.5;
+    rays with a positive x direction are opaque, the others transparent."""
+
+    device = torch.device("cpu")
+    training = True
+
+    def eval(self):
+        self.training = False
+
+    def train(self, mode: bool = True):
+        self.training = mode
+
+    def collider(self, ray_bundle):
+        return ray_bundle
+
+    def get_outputs(self, ray_bundle):
+        count = ray_bundle.origins.shape[0]
+        opaque = (ray_bundle.directions[:, 0] > 0).float()[:, None]
+        return {
+            "depth": torch.full((count, 1), MEDIAN_DEPTH),
+            "expected_depth": torch.full((count, 1), EXPECTED_DEPTH),
+            "accumulation": 0.2 + 0.7 * opaque,
+            "rgb": torch.full((count, 3), 0.5),
+        }
+
+
+def _camera_at_origin_looking_down_minus_z() -> Cameras:
+    return Cameras(
+        camera_to_worlds=torch.eye(4)[None, :3, :], fx=20.0, fy=20.0, cx=16.0, cy=12.0, width=32, height=24,
+        camera_type=CameraType.PERSPECTIVE,
+    )
+
+
+def test_pool_points_sit_at_the_median_depth_of_opaque_rays_without_a_scene_box_crop():
+    model = _Model()
+    pool = surface_points(model, _camera_at_origin_looking_down_minus_z(), num_rays=2000, rays_per_batch=512,
+                          progress=False)
+    assert model.training  # restored
+    distances = pool.points.norm(dim=-1)  # the camera sits at the origin, directions are unit
+    torch.testing.assert_close(distances, torch.full_like(distances, MEDIAN_DEPTH))
+    # Opaque rays only: the right half of the image (positive x direction) is kept, about half of the rays.
+    assert (pool.points[:, 0] > 0).all() and 800 < len(pool) < 1200
+    # Every point lies 4 m away, far outside a [-1, 1]^3 scene box: nothing is cropped by default.
+    assert (pool.points[:, 2] < -1).all()
+    assert torch.equal(pool.origins, torch.zeros_like(pool.origins))
+
+
+def test_pool_keeps_only_points_inside_the_optional_box():
+    box = OrientedBox(R=torch.eye(3), T=torch.tensor([0.0, 0.0, -4.0]), S=torch.tensor([4.0, 1.0, 4.0]))
+    pool = surface_points(_Model(), _camera_at_origin_looking_down_minus_z(), num_rays=2000, progress=False,
+                          crop=box)
+    assert len(pool) > 0
+    assert (pool.points[:, 1].abs() < 0.5).all()  # the box's 1 m side along y
+    unbounded = surface_points(_Model(), _camera_at_origin_looking_down_minus_z(), num_rays=2000, progress=False)
+    assert len(pool) < len(unbounded)
+
+
+def _pool(points: np.ndarray) -> SurfacePoints:
+    tensor = torch.from_numpy(points).float()
+    return SurfacePoints(tensor, torch.zeros_like(tensor), torch.zeros_like(tensor))
+
+
+def test_cleanup_runs_on_every_point_above_the_threshold_before_the_cap():
+    rng = np.random.default_rng(0)
+    blob = rng.normal(0.0, 0.02, size=(4000, 3))
+    strays = rng.uniform(2.0, 3.0, size=(60, 3))
+    pool = _pool(np.concatenate([blob, strays, rng.normal(5.0, 0.02, size=(500, 3))]))
+    scores = torch.cat([torch.full((4060,), 0.9), torch.full((500,), 0.1)])  # the last blob is below threshold
+    cleaned = select_relevant(pool, scores, threshold=0.5, num_points=1000, cleanup=CleanupConfig())
+    assert len(cleaned) == 1000 and (cleaned.points.norm(dim=-1) < 0.2).all()
+    raw = select_relevant(pool, scores, threshold=0.5, num_points=10_000)  # the paper's protocol: no cleanup
+    assert len(raw) == 4060
+
+
+def test_segment_queries_rejects_thresholds_outside_the_unit_interval():
+    pool = _pool(np.zeros((3, 3)))
+    for threshold in (-1.0, -1e-9, 1.0, 2.0, float("nan")):
+        try:
+            segment_queries(lambda texts: torch.ones(len(texts), 3), pool, ["chair"], threshold=threshold)
+        except ValueError as error:
+            assert "threshold" in str(error)
+        else:
+            raise AssertionError(f"threshold {threshold} was accepted")
