@@ -2,7 +2,8 @@
 
 ``--pipeline.backends.segmenter sam|labels``, ``--pipeline.backends.image-text-encoder openclip|labels`` and
 ``--pipeline.backends.dense-features dino|none``. The vision backends (SAM, OpenCLIP, DINO) are the method;
-the label backends are ground-truth stand-ins for the synthetic scene (no weights needed).
+the label backends are ground-truth stand-ins for the synthetic scene (no weights needed), with exact
+(``--pipeline.backends.label-supervision clean``) or SAM + CLIP-like (``realistic``) supervision.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from typing import Literal, Optional
 
 from o3drf_nerfstudio.encoders.base import DenseFeatureExtractor, ImageTextEncoder, Segmenter
 from o3drf_nerfstudio.encoders.dino import DINOExtractorConfig
-from o3drf_nerfstudio.encoders.labels import LabelEncoderConfig, LabelSegmenterConfig
+from o3drf_nerfstudio.encoders.labels import LabelEncoderConfig, LabelSegmenterConfig, Supervision
 from o3drf_nerfstudio.encoders.openclip import OpenCLIPEncoderConfig
 from o3drf_nerfstudio.encoders.sam import SAMSegmenterConfig
 
@@ -40,6 +41,10 @@ class BackendsConfig:
     dino: DINOExtractorConfig = field(default_factory=DINOExtractorConfig)
     label_segmenter: LabelSegmenterConfig = field(default_factory=LabelSegmenterConfig)
     label_encoder: LabelEncoderConfig = field(default_factory=LabelEncoderConfig)
+    label_supervision: Supervision = "clean"
+    """The label backends' supervision: ``clean`` (exact masks, one exact vector per class) or ``realistic``
+    (SAM-like mask errors and CLIP-like embeddings, tuned by the ``label-segmenter.*`` / ``label-encoder.*``
+    knobs). A backend's own ``supervision`` overrides it."""
 
     def make_segmenter(self, device: str, data: Path) -> Segmenter:
         if self.segmenter == "sam":
@@ -47,10 +52,13 @@ class BackendsConfig:
         labels = self.label_segmenter
         if labels.scene_root is None:  # the dataset being trained is the synthetic scene
             labels = replace(labels, scene_root=Path(data))
-        return labels.setup(device=device)
+        return replace(labels, supervision=labels.supervision or self.label_supervision).setup(device=device)
 
     def make_image_text_encoder(self, device: str) -> ImageTextEncoder:
-        return (self.openclip if self.image_text_encoder == "openclip" else self.label_encoder).setup(device=device)
+        if self.image_text_encoder == "openclip":
+            return self.openclip.setup(device=device)
+        labels = self.label_encoder
+        return replace(labels, supervision=labels.supervision or self.label_supervision).setup(device=device)
 
     def make_dense_extractor(self, device: str) -> Optional[DenseFeatureExtractor]:
         return self.dino.setup(device=device) if self.dense_features == "dino" else None

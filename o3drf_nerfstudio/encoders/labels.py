@@ -6,6 +6,11 @@ embedding of its class name's text. With them the whole pipeline (targets, langu
 relevancy, 3D query, evaluation) runs offline on the synthetic scene, with supervision that is correct by
 construction: a failure there is a failure of the pipeline, not of a vision model.
 
+Both backends have a second, ``realistic`` supervision mode (``--pipeline.backends.label-supervision
+realistic``) that imitates what SAM + CLIP give instead of the truth: SAM-like mask errors (``label_masks``) and
+CLIP-like embeddings (``label_space``), deterministic per config seed and image content. ``clean`` (the
+default) is the exact supervision above, unchanged.
+
 Files (written by ``o3drf-synth``): for an image ``<root>/images/<stem>.png`` the instance map is
 ``<root>/instances/<stem>.png`` (uint16, 0 = background) and ``<root>/labels.json`` names the ids.
 """
@@ -14,9 +19,9 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Tuple, Type
+from typing import Any, Dict, List, Literal, Optional, Sequence, Tuple, Type
 
 import cv2
 import numpy as np
@@ -25,12 +30,26 @@ from jaxtyping import Float, UInt8
 from nerfstudio.configs.base_config import InstantiateConfig
 
 from o3drf_nerfstudio.encoders.base import ImageTextEncoder, Segmentation, Segmenter
+from o3drf_nerfstudio.encoders.label_masks import REGION_PREFIX, MaskErrors, RegionLabel, imperfect_masks
+from o3drf_nerfstudio.encoders.label_space import (
+    GENERIC_SEED_NAME,
+    RegionNoise,
+    TextSpace,
+    image_rng,
+    mixed_embedding,
+    object_region_embedding,
+    parse_word_concepts,
+    part_embedding,
+    seeded_unit,
+)
 from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES
 
 LABELS_FILE = "labels.json"
 SCENE_FILE = "scene.json"
 INSTANCES_FOLDER = "instances"
 PRODUCED_BY = "it is produced by `o3drf-synth --out <root>` (o3drf_eval.synthetic.generate_scene)"
+
+Supervision = Literal["clean", "realistic"]
 
 
 def _sha256_of_file(path: Path) -> str:
@@ -43,12 +62,27 @@ def read_class_names(labels_path: Path) -> Dict[int, str]:
         raise FileNotFoundError(f"labels file '{labels_path}' not found; {PRODUCED_BY}")
     try:
         classes = json.loads(labels_path.read_text())["classes"]
-        return {int(entry["id"]): str(entry["name"]) for entry in classes}
+        names = {int(entry["id"]): str(entry["name"]) for entry in classes}
     except (ValueError, KeyError, TypeError) as error:
         raise ValueError(
             f"'{labels_path}' is not a labels file of the form "
             f'{{"classes": [{{"id": 1, "name": "floor", ...}}, ...]}} ({error!r}); {PRODUCED_BY}'
         ) from error
+    reserved = [name for name in names.values() if name.startswith(REGION_PREFIX)]
+    if reserved:
+        raise ValueError(f"class names {reserved} in '{labels_path}' start with {REGION_PREFIX!r}, which marks "
+                         "merged and part masks; rename those classes")
+    return names
+
+
+def _sha256_of_folder(folder: Path) -> Optional[str]:
+    """One hash of every file's name and bytes (sorted), or None when the folder does not exist."""
+    if not folder.is_dir():
+        return None
+    digest = hashlib.sha256()
+    for path in sorted(p for p in folder.iterdir() if p.is_file()):
+        digest.update(path.name.encode("utf-8") + b"\0" + hashlib.sha256(path.read_bytes()).digest())
+    return digest.hexdigest()
 
 
 @dataclass
@@ -58,19 +92,54 @@ class LabelSegmenterConfig(InstantiateConfig):
     _target: Type = field(default_factory=lambda: LabelSegmenter)
     scene_root: Optional[Path] = None
     """The ``o3drf-synth`` output folder. Needed for ``settings()`` (the target-cache key hashes its labels.json
-    and scene.json); images segmented must lie in its ``images/`` folder."""
+    and scene.json, not its location); images segmented must lie in its ``images/`` folder."""
+    supervision: Optional[Supervision] = None
+    """``clean``: the exact instance masks. ``realistic``: SAM-like errors on them (the knobs below). None
+    follows ``--pipeline.backends.label-supervision`` (clean when this config is built on its own)."""
+    seed: int = 0
+    """Realistic supervision: seeds the errors, together with each image's pixels."""
+    miss_probability: float = 0.1
+    """Realistic supervision: chance that an object's mask is missing from a view."""
+    boundary_shift_px: Tuple[int, int] = (-2, 2)
+    """Realistic supervision: each mask's boundary moves by a whole number of pixels drawn uniformly from this
+    inclusive range per mask and view (negative erodes, positive dilates, by a disc)."""
+    merge_probability: float = 0.3
+    """Realistic supervision: chance that two touching masks of similar size are one mask in a view."""
+    merge_gap_px: int = 1
+    """Realistic supervision: masks closer than this many pixels count as touching."""
+    merge_min_area_ratio: float = 0.1
+    """Realistic supervision: only masks whose areas are within this ratio merge (an object does not merge with
+    the floor it stands on)."""
+    part_probability: float = 0.2
+    """Realistic supervision: chance that an object also gets a part mask in a view (a smaller, extra mask)."""
+    part_area_fraction: Tuple[float, float] = (0.2, 0.5)
+    """Realistic supervision: a part mask holds this share of its object's pixels, drawn uniformly."""
+
+    def mask_errors(self) -> MaskErrors:
+        return MaskErrors(
+            miss_probability=self.miss_probability,
+            boundary_shift_px=tuple(self.boundary_shift_px),  # type: ignore[arg-type]
+            merge_probability=self.merge_probability,
+            merge_gap_px=self.merge_gap_px,
+            merge_min_area_ratio=self.merge_min_area_ratio,
+            part_probability=self.part_probability,
+            part_area_fraction=tuple(self.part_area_fraction),  # type: ignore[arg-type]
+        )
 
 
 class LabelSegmenter(Segmenter):
     """Reads the rendered instance map of an image and returns one mask per instance id present, with its name.
 
     A ground-truth stand-in for SAM on synthetic data, not a vision model: the masks are exact, one per object,
-    background (id 0) excluded. Masks are ordered by instance id.
+    background (id 0) excluded. Masks are ordered by instance id. With realistic supervision they then get
+    SAM-like errors (``label_masks.imperfect_masks``) and merged or part masks carry a ``RegionLabel`` text.
     """
 
     def __init__(self, config: LabelSegmenterConfig, device: str = "cpu") -> None:
         del device  # masks are read from disk; the parameter keeps the constructor common to all backends
         self.config = config
+        self.realistic = config.supervision == "realistic"
+        self.errors = config.mask_errors() if self.realistic else None
 
     @staticmethod
     def scene_root_of(image_path: Path) -> Path:
@@ -90,12 +159,18 @@ class LabelSegmenter(Segmenter):
             )
         root = Path(self.config.scene_root)
         scene_file = root / SCENE_FILE
-        return {
-            "scene_root": str(root.resolve()),
-            "labels_sha256": _sha256_of_file(self._labels_path(root)),
-            # The labels can be the same for two seeds; scene.json records the seed and resolution.
-            "scene_sha256": _sha256_of_file(scene_file) if scene_file.is_file() else None,
-        }
+        # Content, not location: a copied or moved scene keeps its cache. The labels can be the same for two
+        # seeds; scene.json records the seed and resolution, and without it the instance maps themselves count.
+        settings: Dict[str, Any] = {"labels_sha256": _sha256_of_file(self._labels_path(root))}
+        if scene_file.is_file():
+            settings["scene_sha256"] = _sha256_of_file(scene_file)
+        else:
+            settings["instances_sha256"] = _sha256_of_folder(root / INSTANCES_FOLDER)
+        settings["supervision"] = "realistic" if self.realistic else "clean"
+        if self.realistic:
+            settings["seed"] = self.config.seed
+            settings["errors"] = asdict(self.errors)
+        return settings
 
     @staticmethod
     def _labels_path(root: Path) -> Path:
@@ -131,7 +206,12 @@ class LabelSegmenter(Segmenter):
         if unknown:
             raise ValueError(f"instance ids {unknown} in '{instance_path}' are not in '{root / LABELS_FILE}'")
         masks = np.stack([instance == i for i in ids]) if ids else np.zeros((0, *instance.shape), dtype=bool)
-        return Segmentation(masks=masks, labels=[names[i] for i in ids])
+        labels = [names[i] for i in ids]
+        if not self.realistic:
+            return Segmentation(masks=masks, labels=labels)
+        rng = image_rng(self.config.seed, image, "label-segmenter")
+        masks, regions = imperfect_masks(masks, labels, self.errors, rng)
+        return Segmentation(masks=masks, labels=[region.text() for region in regions])
 
 
 def normalise_class_name(name: str) -> str:
@@ -142,17 +222,8 @@ def normalise_class_name(name: str) -> str:
     return normalised
 
 
-GENERIC_SEED_NAME = "<o3drf generic direction>"
-"""Seeds the direction every label vector shares (not a class name: it has no normalised form)."""
 GENERIC_PHRASE_OFFSET = 0.1
 """Generic phrases sit this close to the shared direction (a small own part keeps them distinct)."""
-
-
-def _seeded_unit(seed_text: str, embedding_dim: int) -> Float[np.ndarray, " D"]:
-    """``sha256(seed_text)`` as a big-endian integer seeds ``numpy.random.default_rng``; standard normal, unit norm."""
-    digest = hashlib.sha256(seed_text.encode("utf-8")).digest()
-    vector = np.random.default_rng(int.from_bytes(digest, "big")).standard_normal(embedding_dim)
-    return vector / np.linalg.norm(vector)
 
 
 def label_vector(
@@ -163,7 +234,7 @@ def label_vector(
 ) -> Float[np.ndarray, " D"]:
     """The fixed unit vector of a class name: ``normalize(shared_weight * g + r_name)``.
 
-    ``r_name`` is the name's own direction (``_seeded_unit`` of the normalised name), ``g`` a direction every
+    ``r_name`` is the name's own direction (``seeded_unit`` of the normalised name), ``g`` a direction every
     vector shares. Generic phrases (LERF's canonical phrases by default) are ``normalize(g + 0.1 r_name)``: they
     sit at the centre of the label space, close to every object, as generic words do in CLIP. LERF's relevancy
     needs exactly that: an object's embedding must be closer to "object" than to an unrelated object's name.
@@ -173,11 +244,23 @@ def label_vector(
     another's.
     """
     normalised = normalise_class_name(name)
-    own = _seeded_unit(normalised, embedding_dim)
-    shared = _seeded_unit(GENERIC_SEED_NAME, embedding_dim)
+    own = seeded_unit(normalised, embedding_dim)
+    shared = seeded_unit(GENERIC_SEED_NAME, embedding_dim)
     generic = {normalise_class_name(p) for p in generic_phrases}
     vector = shared + GENERIC_PHRASE_OFFSET * own if normalised in generic else shared_weight * shared + own
     return vector / np.linalg.norm(vector)
+
+
+DEFAULT_WORD_CONCEPTS = (
+    "sphere=round", "ball=round", "marble=round", "marble=glass", "vase=glass", "torus=round", "ring=round",
+    "cylinder=tube", "pillar=tube", "pencil=tube", "capsule=tube", "capsule=round", "cone=tube",
+    "red=warm", "orange=warm", "yellow=warm", "blue=cool", "purple=cool", "grey=dull",
+    "wall=surface", "floor=surface", "ceiling=surface",
+    "chair=seat", "sofa=seat", "chair=furniture", "sofa=furniture", "table=furniture", "cabinet=furniture",
+    "book=paper",
+)  # fmt: skip
+"""A small hand-written lexicon of related words (``word=concept``), so that e.g. a marble's text is closer to
+a sphere's than to a box's, as in CLIP."""
 
 
 @dataclass
@@ -190,14 +273,60 @@ class LabelEncoderConfig(InstantiateConfig):
     generic_phrases: Tuple[str, ...] = DEFAULT_CANONICAL_PHRASES
     """Texts placed at the centre of the label space (see ``label_vector``): the relevancy's canonical phrases."""
     shared_weight: float = 1.0
-    """Weight of the direction all class vectors share."""
+    """Clean supervision: weight of the direction all class vectors share."""
+    supervision: Optional[Supervision] = None
+    """``clean``: a region's embedding is its class's text vector. ``realistic``: CLIP-like text vectors and
+    region embeddings (``label_space``; the knobs below). None follows ``--pipeline.backends.label-supervision``
+    (clean when this config is built on its own)."""
+    seed: int = 0
+    """Realistic supervision: seeds the per-class and per-view offsets, together with each image's pixels."""
+    clip_shared_weight: float = 2.4
+    """Realistic supervision: weight of the generic direction in a class's text vector (CLIP's texts sit in a
+    narrow cone)."""
+    clip_word_weight: float = 1.3
+    """Realistic supervision: weight of the class's words (their mean direction) in its text vector; classes
+    that share a word or a concept are correlated through it."""
+    clip_own_weight: float = 0.5
+    """Realistic supervision: weight of the direction of the whole name in its text vector."""
+    clip_concept_weight: float = 1.0
+    """Realistic supervision: weight of a word's concepts (``word_concepts``) in the word's direction."""
+    clip_generic_phrase_offset: float = 0.3
+    """Realistic supervision: generic phrases are ``normalize(g + offset r_phrase)``, near the generic direction."""
+    word_concepts: Tuple[str, ...] = DEFAULT_WORD_CONCEPTS
+    """Realistic supervision: ``word=concept`` pairs; words sharing a concept get correlated directions."""
+    object_gap: float = 0.5
+    """Realistic supervision: norm of a fixed per-class offset of its regions from its text (the same in every
+    view: CLIP's image-text gap)."""
+    view_noise: float = 0.4
+    """Realistic supervision: expected norm of the per-view Gaussian offset of a region's embedding."""
+    view_generic: float = 0.3
+    """Realistic supervision: scale of the per-view pull of a region towards the generic direction
+    (``beta = view_generic * |N(0, 1)|``)."""
+    part_noise: float = 0.5
+    """Realistic supervision: expected norm of a part mask's extra offset from its object's embedding."""
+
+    def text_space(self) -> TextSpace:
+        return TextSpace(
+            embedding_dim=self.embedding_dim,
+            shared_weight=self.clip_shared_weight,
+            word_weight=self.clip_word_weight,
+            own_weight=self.clip_own_weight,
+            concept_weight=self.clip_concept_weight,
+            generic_phrase_offset=self.clip_generic_phrase_offset,
+            word_concepts=parse_word_concepts(self.word_concepts),
+        )
+
+    def region_noise(self) -> RegionNoise:
+        return RegionNoise(self.seed, self.object_gap, self.view_noise, self.view_generic, self.part_noise)
 
 
 class LabelEncoder(ImageTextEncoder):
     """Maps a class name to a fixed unit vector (see ``label_vector``); a region is encoded as its label's vector.
 
     A ground-truth stand-in for CLIP on synthetic data, not a vision model: text and regions share one exact
-    embedding space, so the text query "red box" matches exactly the pixels labelled "red box".
+    embedding space, so the text query "red box" matches exactly the pixels labelled "red box". With realistic
+    supervision the texts are CLIP-like (correlated through shared words) and a region's embedding strays from
+    its text by a per-class gap and per-view noise (``label_space``).
     """
 
     def __init__(self, config: LabelEncoderConfig, device: str = "cpu") -> None:
@@ -206,23 +335,36 @@ class LabelEncoder(ImageTextEncoder):
         self.config = config
         self.device = device
         self.embedding_dim = config.embedding_dim
+        self.realistic = config.supervision == "realistic"
+        self.text_space = config.text_space() if self.realistic else None
+        self.region_noise = config.region_noise() if self.realistic else None
+        self.generic = {normalise_class_name(p) for p in config.generic_phrases}
 
     def settings(self) -> Dict[str, Any]:
-        return {
+        settings: Dict[str, Any] = {
             "embedding_dim": self.embedding_dim,
             "scheme": "shared+own/sha256-normalised-name/numpy-default_rng/normal",
-            "generic_phrases": sorted(normalise_class_name(p) for p in self.config.generic_phrases),
-            "shared_weight": self.config.shared_weight,
+            "generic_phrases": sorted(self.generic),
+            "supervision": "realistic" if self.realistic else "clean",
         }
+        if self.realistic:
+            space = asdict(self.text_space)
+            space["word_concepts"] = {word: list(c) for word, c in sorted(self.text_space.word_concepts.items())}
+            settings.update(text_space=space, region_noise=asdict(self.region_noise))
+        else:
+            settings["shared_weight"] = self.config.shared_weight
+        return settings
+
+    def _text_vector(self, text: str) -> Float[np.ndarray, " D"]:
+        if self.text_space is None:
+            return label_vector(text, self.embedding_dim, self.config.generic_phrases, self.config.shared_weight)
+        normalised = normalise_class_name(text)
+        return self.text_space.text_vector(normalised, normalised in self.generic)
 
     def encode_text(self, texts: Sequence[str]) -> Float[torch.Tensor, "N D"]:
         if isinstance(texts, str):
             raise TypeError("encode_text takes a sequence of strings; wrap a single query in a list")
-        vectors = np.stack(
-            [label_vector(t, self.embedding_dim, self.config.generic_phrases, self.config.shared_weight) for t in texts]
-        ) if len(texts) else np.zeros(
-            (0, self.embedding_dim)
-        )
+        vectors = np.stack([self._text_vector(t) for t in texts]) if len(texts) else np.zeros((0, self.embedding_dim))
         return torch.from_numpy(vectors.astype(np.float32)).to(self.device)
 
     def encode_regions(
@@ -234,4 +376,27 @@ class LabelEncoder(ImageTextEncoder):
                 "the label encoder needs a ground-truth segmenter such as LabelSegmenter: this Segmentation has no "
                 "labels (SAM masks carry none); use a CLIP encoder with SAM"
             )
-        return self.encode_text(labels)
+        regions = [RegionLabel.parse(label) for label in labels]
+        if not self.realistic and all(len(r.components) == 1 and not r.part for r in regions):
+            return self.encode_text(labels)
+        rng = image_rng(self.config.seed, image, "label-encoder") if self.realistic else None
+        in_this_view: Dict[str, np.ndarray] = {}
+
+        def object_embedding(name: str) -> np.ndarray:
+            """A class's embedding in this view, drawn once per view and shared by its masks and parts."""
+            if name not in in_this_view:
+                text = self._text_vector(name)
+                in_this_view[name] = (
+                    text if rng is None
+                    else object_region_embedding(text, normalise_class_name(name), self.region_noise, rng)
+                )  # fmt: skip
+            return in_this_view[name]
+
+        vectors = []
+        for region in regions:
+            names, shares = zip(*region.components)
+            vector = mixed_embedding([object_embedding(name) for name in names], shares)
+            if region.part and rng is not None:
+                vector = part_embedding(vector, self.region_noise, rng)
+            vectors.append(vector)
+        return torch.from_numpy(np.stack(vectors).astype(np.float32)).to(self.device)
