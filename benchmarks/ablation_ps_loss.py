@@ -1,113 +1,191 @@
-"""Ablation of the point-wise semantic loss (paper table 5): the demo trained twice, point-wise vs rendered.
+"""The point-wise vs rendered language loss study (paper table 5), in stages that run on different machines.
 
-    python benchmarks/ablation_ps_loss.py --out ablation_ps_loss.json                      # CPU: 2 x o3drf-demo
-    python benchmarks/ablation_ps_loss.py --steps 3 --num-views 4 --width 32 --height 24 --num-rays 4096 \
-        --num-points 2000 --work-dir /tmp/ablation_smoke --out smoke.json                   # smoke (~30 s)
+{point-wise, rendered} x {clean, realistic supervision} x {tabletop, room} x 3 seeds = 24 o3drf-nerf runs.
 
-Both runs use the same synthetic scene (generated once under ``--work-dir``, default ``outputs/ablation_ps_loss``;
-each run's ``scene`` links to it; a folder holding a scene of other sizes is refused, so give the smoke its own),
-the same seed, steps and settings; only ``language_loss`` differs. Each run is ``o3drf_eval.demo.run``: train,
-query every class in 3D, mesh, volume F1 against the ground-truth mesh. The paper's claim: point-wise 0.1532 vs
-rendered 0.0537 mean F1 on Replica; the target here is point-wise >= 1.5x rendered.
+- ``prepare`` (needs embree: this machine, or the GPU machine with the embreex wheel): the synthetic scenes,
+  ``<work-dir>/scenes/<layout>_seed<k>``.
+- ``train`` (GPU): every job in priority order through a pool of ``--workers`` processes on one GPU; each trains,
+  segments every evaluated class on one surface pool WITHOUT cleanup, scores 2D IoU/AP on the held-out views and
+  measures the off-surface relevancy diagnostic, and is written at once into at most ``--bundles`` compact
+  ``study_bundle_<k>.npz`` files plus ``study_jobs.json`` under ``--out`` (points as uint16 over the job's
+  bounds: see ``ps_study_storage``). Jobs not started ``--deadline`` seconds after the start are skipped.
+- ``score`` (CPU, open3d + libigl): cleanup off and on -> Poisson mesh -> volume F1 (``replica_eval.score_scene``)
+  against the scenes' GT meshes (``prepare`` them here with the same sizes: the fingerprints are checked);
+  mean +- std over seeds, per class, the point-wise / rendered ratio; JSON and a markdown table for BENCHMARKS.md.
+
+The exact commands (the GPU calls fit the 600 s limit of one command; the first holds the highest-priority
+jobs, the second the rest; each call's ``study_jobs.json`` records per-job wall times, so check the first
+before launching the second)::
+
+    # GPU machine, call 1 (source .gpu/bootstrap.sh first; embreex wheel installed for prepare)
+    python benchmarks/ablation_ps_loss.py prepare --work-dir /tmp/study --num-views 96 --width 320 --height 240
+    python benchmarks/ablation_ps_loss.py train --work-dir /tmp/study --out $OUT --jobs 0-11 --workers 4 \\
+        --deadline 420 --steps 2000 --model full
+    # GPU machine, call 2 (a fresh machine needs `prepare` again: it is deterministic)
+    python benchmarks/ablation_ps_loss.py train --work-dir /tmp/study --out $OUT --jobs 12- --workers 4 \\
+        --deadline 420 --steps 2000 --model full
+    # CPU, with both calls' $OUT folders copied back
+    python benchmarks/ablation_ps_loss.py prepare --work-dir outputs/study --num-views 96 --width 320 --height 240
+    python benchmarks/ablation_ps_loss.py score --work-dir outputs/study --results out1 out2 \\
+        --out study.json --markdown study.md
+
+    # CPU smoke of every stage (about a minute)
+    python benchmarks/ablation_ps_loss.py prepare --work-dir /tmp/study_smoke --layouts tabletop --seeds 0 \\
+        --num-views 12 --width 48 --height 36
+    python benchmarks/ablation_ps_loss.py train --work-dir /tmp/study_smoke --out /tmp/study_smoke/out \\
+        --layouts tabletop --seeds 0 --supervisions clean --device cpu --model small --steps 3 --num-rays 4096 \\
+        --num-points 2000 --diagnostic-rays 256 --workers 0
+    python benchmarks/ablation_ps_loss.py score --work-dir /tmp/study_smoke --results /tmp/study_smoke/out \\
+        --cleanup off --out /tmp/study_smoke/study.json
+
+The paper's claim: point-wise 0.1532 vs rendered 0.0537 mean F1 on Replica; the target is point-wise >= 1.5x
+rendered where the paper's conditions hold.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
+import json
+import sys
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
 import torch
-from _timing import environment, print_table, write_json
+from _timing import environment, write_json
+from ps_study_jobs import LAYOUTS, LOSSES, SEEDS, SUPERVISIONS, as_json_ready, prepare, select_jobs, study_jobs
+from ps_study_score import CLEANUP_MODES, aggregate, diagnostic_rows, markdown, score_job
+from ps_study_storage import read_bundles
+from ps_study_train import TrainSettings, run_jobs
 
-from o3drf_eval.demo import DemoArgs, run
-from o3drf_eval.synthetic.dataset import generate_scene
+from o3drf_eval.atomic import write_text_atomic
+from o3drf_eval.volume import DEFAULT_PITCH, DEFAULT_RADIUS
 
-LOSSES = ("pointwise", "rendered")
 TARGET_RATIO = 1.5
 PAPER_MEAN_F1 = {"pointwise": 0.1532, "rendered": 0.0537, "dataset": "Replica (table 5)"}
 
 
+def _add_job_selection(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--layouts", nargs="+", default=list(LAYOUTS), choices=LAYOUTS)
+    parser.add_argument("--supervisions", nargs="+", default=list(SUPERVISIONS), choices=SUPERVISIONS)
+    parser.add_argument("--losses", nargs="+", default=list(LOSSES), choices=LOSSES)
+    parser.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS))
+
+
 def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
-    defaults = DemoArgs()
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--out", type=Path, help="write the results as JSON to this path")
-    parser.add_argument("--work-dir", type=Path, default=Path("outputs/ablation_ps_loss"),
-                        help="the shared scene and both runs go here")  # fmt: skip
-    parser.add_argument("--steps", type=int, default=defaults.steps, help="training iterations (demo default)")
-    parser.add_argument("--seed", type=int, default=defaults.seed)
-    parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default=defaults.device)
-    parser.add_argument("--num-views", type=int, default=defaults.num_views)
-    parser.add_argument("--width", type=int, default=defaults.width)
-    parser.add_argument("--height", type=int, default=defaults.height)
-    parser.add_argument("--num-rays", type=int, default=defaults.num_rays, help="surface-point pool (demo default)")
-    parser.add_argument("--num-points", type=int, default=defaults.num_points)
-    return parser.parse_args(argv)
+    stages = parser.add_subparsers(dest="stage", required=True)
+
+    prep = stages.add_parser("prepare", help="generate the scenes (needs embree)")
+    prep.add_argument("--work-dir", type=Path, required=True)
+    prep.add_argument("--layouts", nargs="+", default=list(LAYOUTS), choices=LAYOUTS)
+    prep.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS))
+    prep.add_argument("--num-views", type=int, default=96)
+    prep.add_argument("--width", type=int, default=320)
+    prep.add_argument("--height", type=int, default=240)
+
+    train = stages.add_parser("train", help="train and segment every job (GPU)")
+    train.add_argument("--work-dir", type=Path, required=True, help="the prepared scenes; runs go to runs/")
+    train.add_argument("--out", type=Path, required=True, help="bundles and study_jobs.json go here")
+    _add_job_selection(train)
+    train.add_argument("--jobs", default=None, help="indices into the priority order: '0-11', '12-', '3,5'")
+    train.add_argument("--workers", type=int, default=4,
+                       help="concurrent jobs on the one GPU (0: one after another in this process)")  # fmt: skip
+    train.add_argument("--deadline", type=float, default=420.0, help="seconds after which no job starts")
+    train.add_argument("--bundles", type=int, default=7, help="result files besides study_jobs.json (<= 7)")
+    train.add_argument("--dry-run", action="store_true", help="list the selected jobs in order and stop")
+    defaults = TrainSettings(work_dir=Path("."))
+    train.add_argument("--steps", type=int, default=defaults.steps)
+    train.add_argument("--model", choices=("full", "small"), default=defaults.model)
+    train.add_argument("--implementation", choices=("torch", "tcnn"), default=defaults.implementation)
+    train.add_argument("--embedding-dim", type=int, default=defaults.embedding_dim)
+    train.add_argument("--rays-per-batch", type=int, default=None, help="default 4096 (full) / 1024 (small)")
+    train.add_argument("--device", default=defaults.device)
+    train.add_argument("--num-rays", type=int, default=defaults.num_rays, help="surface-pool rays per job")
+    train.add_argument("--num-points", type=int, default=defaults.num_points, help="stored points per class")
+    train.add_argument("--threshold", type=float, default=defaults.threshold)
+    train.add_argument("--diagnostic-rays", type=int, default=defaults.diagnostic_rays)
+    train.add_argument("--max-heldout-views", type=int, default=defaults.max_heldout_views)
+    train.add_argument("--keep-runs", action="store_true", help="keep each job's checkpoints under runs/")
+
+    score = stages.add_parser("score", help="mesh, volume F1, aggregate (CPU)")
+    score.add_argument("--work-dir", type=Path, required=True, help="the same scenes, prepared on this machine")
+    score.add_argument("--results", type=Path, nargs="+", required=True, help="the train stage's --out folders")
+    score.add_argument("--cleanup", nargs="+", default=list(CLEANUP_MODES), choices=CLEANUP_MODES)
+    score.add_argument("--pitch", type=float, default=DEFAULT_PITCH)
+    score.add_argument("--radius", type=float, default=DEFAULT_RADIUS)
+    score.add_argument("--out", type=Path, help="write the aggregated results as JSON here")
+    score.add_argument("--markdown", type=Path, help="write the tables for BENCHMARKS.md here")
+    args = parser.parse_args(argv)
+    if args.stage == "train" and not 1 <= args.bundles <= 7:
+        parser.error("--bundles must lie in 1..7 (results come back as at most 8 files)")
+    return args
 
 
-def demo_args(args: argparse.Namespace, language_loss: str) -> DemoArgs:
-    return DemoArgs(
-        out=args.work_dir / language_loss, seed=args.seed, device=args.device, steps=args.steps,
-        num_views=args.num_views, width=args.width, height=args.height, language_loss=language_loss,
-        num_points=args.num_points, num_rays=args.num_rays,
+def run_prepare(args: argparse.Namespace) -> Dict[str, Any]:
+    fingerprints = prepare(args.work_dir, args.layouts, args.seeds, args.num_views, args.width, args.height)
+    for name in fingerprints:
+        print(f"[study] scene {name} ready under {args.work_dir / 'scenes'}")
+    return {"stage": "prepare", "scenes": fingerprints}
+
+
+def run_train(args: argparse.Namespace) -> Dict[str, Any]:
+    jobs = select_jobs(study_jobs(args.layouts, args.supervisions, args.losses, args.seeds), args.jobs)
+    if args.dry_run:
+        for k, job in enumerate(jobs):
+            print(f"{k:3d} {job.name}")
+        return {"stage": "train", "jobs": [job.name for job in jobs]}
+    settings = TrainSettings(
+        work_dir=args.work_dir, steps=args.steps, model=args.model, implementation=args.implementation,
+        embedding_dim=args.embedding_dim, rays_per_batch=args.rays_per_batch, device=args.device,
+        num_rays=args.num_rays, num_points=args.num_points, threshold=args.threshold,
+        diagnostic_rays=args.diagnostic_rays, max_heldout_views=args.max_heldout_views, keep_runs=args.keep_runs,
     )  # fmt: skip
+    device = torch.device(args.device if args.device != "cuda" or torch.cuda.is_available() else "cpu")
+    header = {"benchmark": "ablation_ps_loss/train", "environment": environment(device), "argv": sys.argv[1:],
+              "workers": args.workers, "deadline_s": args.deadline}  # fmt: skip
+    records = run_jobs(jobs, settings, args.out, args.workers, args.deadline, args.bundles, header)
+    counts = {status: sum(r["status"] == status for r in records.values()) for status in ("done", "skipped", "failed")}
+    print(f"[study] {counts} -> {args.out}")
+    return {"stage": "train", "counts": counts, "records": records}
 
 
-def share_scene(args: argparse.Namespace) -> Path:
-    """Generate the scene once; each run's ``<run>/scene`` is a link to it (the demo reuses a complete scene)."""
-    scene = generate_scene(args.work_dir / "scene", seed=args.seed, num_views=args.num_views, width=args.width,
-                           height=args.height)  # fmt: skip
-    for loss in LOSSES:
-        link = args.work_dir / loss / "scene"
-        link.parent.mkdir(parents=True, exist_ok=True)
-        if not link.exists():
-            os.symlink(os.path.relpath(scene, link.parent), link, target_is_directory=True)
-    return scene
-
-
-def compare(reports: Dict[str, Dict[str, Any]]) -> Dict[str, Any]:
-    """Per-class F1 of both runs, their means and the ratio (None when the rendered run scores 0)."""
-    sections = {loss: reports[loss]["nerf"] for loss in LOSSES}
-    classes = list(sections["pointwise"]["per_class"])
-    per_class = {name: {loss: sections[loss]["per_class"][name]["f1"] for loss in LOSSES} for name in classes}
-    means = {loss: sections[loss]["mean_f1"] for loss in LOSSES}
-    ratio = means["pointwise"] / means["rendered"] if means["rendered"] > 0 else None
-    return {"per_class_f1": per_class, "mean_f1": means, "ratio_pointwise_over_rendered": ratio}
-
-
-def print_comparison(comparison: Dict[str, Any]) -> None:
-    rows = [[name, scores["pointwise"], scores["rendered"]] for name, scores in comparison["per_class_f1"].items()]
-    means = comparison["mean_f1"]
-    rows.append(["**mean**", means["pointwise"], means["rendered"]])
-    ratio = comparison["ratio_pointwise_over_rendered"]
-    print_table("3D volume F1: point-wise vs rendered language loss", ["class", "point-wise", "rendered"], rows)
-    print(f"point-wise / rendered mean F1: {'undefined (rendered 0)' if ratio is None else f'{ratio:.2f}'} "
-          f"(target >= {TARGET_RATIO}; paper {PAPER_MEAN_F1['pointwise']} vs {PAPER_MEAN_F1['rendered']})")  # fmt: skip
+def run_score(args: argparse.Namespace) -> Dict[str, Any]:
+    jobs = read_bundles(args.results)
+    records = {name: record for name, (record, _) in jobs.items()}
+    scored = {}
+    for name, (record, points) in jobs.items():
+        if record.get("status") == "done" and points is not None:
+            scored[name] = score_job(record, points, args.work_dir, args.cleanup, args.pitch, args.radius)
+    rows = aggregate(scored, records, args.cleanup)
+    diagnostics = diagnostic_rows(records)
+    skipped = sorted(n for n, r in records.items() if r.get("status") == "skipped")
+    failed = sorted(n for n, r in records.items() if r.get("status") == "failed")
+    table = markdown(rows, diagnostics, skipped, failed)
+    print(table)
+    payload = {
+        "benchmark": "ablation_ps_loss/score",
+        "environment": environment(torch.device("cpu")),
+        "settings": {"pitch": args.pitch, "radius": args.radius, "cleanup": args.cleanup,
+                     "results": [str(p) for p in args.results]},  # fmt: skip
+        "target_ratio": TARGET_RATIO,
+        "paper_mean_f1": PAPER_MEAN_F1,
+        "conditions": rows,
+        "diagnostics": diagnostics,
+        "jobs": {name: {"record": {k: v for k, v in records[name].items() if k != "config_yml"},
+                        "scores": scored.get(name)} for name in records},  # fmt: skip
+        "skipped": skipped,
+        "failed": failed,
+    }
+    payload = as_json_ready(payload)
+    write_json(args.out, payload)
+    if args.markdown is not None:
+        write_text_atomic(args.markdown, table)
+    return payload
 
 
 def main(argv: Optional[List[str]] = None) -> Dict[str, Any]:
     args = parse_args(argv)
-    share_scene(args)
-    reports = {loss: run(demo_args(args, loss)) for loss in LOSSES}
-    comparison = compare(reports)
-    print_comparison(comparison)
-    ratio = comparison["ratio_pointwise_over_rendered"]
-    device = torch.device(reports["pointwise"]["device"])
-    payload = {
-        "benchmark": "ablation_ps_loss",
-        "environment": environment(device),
-        "settings": {key: str(value) if isinstance(value, Path) else value for key, value in vars(args).items()},
-        "steps": reports["pointwise"]["steps"],
-        **comparison,
-        "target_ratio": TARGET_RATIO,
-        "within_target": ratio is not None and ratio >= TARGET_RATIO,
-        "paper_mean_f1": PAPER_MEAN_F1,
-        "runs": {loss: {"nerf": reports[loss]["nerf"], "timings": reports[loss]["timings"],
-                        "config": reports[loss]["config"]} for loss in LOSSES},  # fmt: skip
-    }
-    write_json(args.out, payload)
-    return payload
+    return {"prepare": run_prepare, "train": run_train, "score": run_score}[args.stage](args)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """The benchmark scripts' CPU smoke modes, run in-process: they complete, write the JSON they promise, and what
 they report agrees with facts known without them (which losses each model sums, the exact-span identity, the
-DINO patch grid of a 64 x 48 image, a ratio worked by hand)."""
+DINO patch grid of a 64 x 48 image). The point-wise vs rendered study has its own tests (test_ps_study.py)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,6 @@ import pytest
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 sys.path.insert(0, str(BENCHMARKS))
 
-import ablation_ps_loss  # noqa: E402
 import bake_query  # noqa: E402
 import nerf_iteration  # noqa: E402
 import preprocess_throughput  # noqa: E402
@@ -101,32 +100,3 @@ def test_render_speed_check_subspace_is_exact(tmp_path):
             assert row["error_10_queries"]["max_abs_error"] < 1e-4, row["mode"]
             assert row["error_10_queries"]["iou_0.5"] == 1.0 and row["error_10_queries"]["iou_0.6"] == 1.0
     assert result["subspace_failures"] == []
-
-
-def test_ablation_compares_two_runs_on_one_scene(tmp_path):
-    out = tmp_path / "ablation.json"
-    argv = ["--steps", "3", "--num-views", "4", "--width", "32", "--height", "24", "--num-rays", "4096",
-            "--num-points", "2000", "--device", "cpu", "--work-dir", str(tmp_path / "runs"), "--out", str(out)]
-    result = load(out, ablation_ps_loss.main(argv))
-    assert result["runs"]["pointwise"]["nerf"]["language_loss"] == "pointwise"
-    assert result["runs"]["rendered"]["nerf"]["language_loss"] == "rendered"
-    assert (tmp_path / "runs/pointwise/scene").resolve() == (tmp_path / "runs/rendered/scene").resolve()
-    classes = result["per_class_f1"]
-    assert classes and all(0.0 <= f1 <= 1.0 for scores in classes.values() for f1 in scores.values())
-    for loss in ("pointwise", "rendered"):
-        mean = sum(scores[loss] for scores in classes.values()) / len(classes)
-        assert result["mean_f1"][loss] == pytest.approx(mean)
-
-
-def test_ablation_ratio_on_a_hand_made_report():
-    def report(f1s):
-        per_class = {name: {"precision": 1.0, "recall": 1.0, "f1": f1} for name, f1 in f1s.items()}
-        return {"nerf": {"per_class": per_class, "mean_f1": sum(f1s.values()) / len(f1s)}}
-
-    reports = {"pointwise": report({"mug": 0.8, "spoon": 0.4}), "rendered": report({"mug": 0.2, "spoon": 0.2})}
-    comparison = ablation_ps_loss.compare(reports)
-    assert comparison["per_class_f1"] == {"mug": {"pointwise": 0.8, "rendered": 0.2},
-                                          "spoon": {"pointwise": 0.4, "rendered": 0.2}}  # fmt: skip
-    assert comparison["ratio_pointwise_over_rendered"] == pytest.approx(0.6 / 0.2)
-    reports["rendered"] = report({"mug": 0.0, "spoon": 0.0})
-    assert ablation_ps_loss.compare(reports)["ratio_pointwise_over_rendered"] is None

@@ -1,0 +1,263 @@
+"""The study's ``score`` stage (CPU): mesh every job's stored points, with the per-query cleanup off and on, score
+volume F1 through the Replica evaluator's ``score_scene`` against the scene's ground-truth meshes, and aggregate
+mean +- std over seeds, per class and per condition, with the point-wise / rendered ratio.
+
+Besides F1, each class's raw points are located against the ground truth: the share within ``radius`` of the
+class's own surface, and the share farther than ``radius`` from every surface of the scene (stray points,
+floaters), which is what drives a class's F1 to ~0 without cleanup.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+import trimesh
+from ps_study_jobs import LOSSES, SUPERVISIONS, check_fingerprint, evaluated_classes, scene_dir
+from ps_study_storage import JobPoints
+from scipy.spatial import cKDTree
+
+from o3drf_eval.export import MIN_MESH_POINTS
+from o3drf_eval.meshing import poisson_mesh
+
+CLEANUP_MODES = ("off", "on")
+SURFACE_SPACING = 0.004
+"""Spacing (m) of the points sampled on the ground-truth surfaces to measure distances to them."""
+MAX_SURFACE_SAMPLES = 2_000_000
+
+
+class CleanupUnavailable(RuntimeError):
+    """The per-query cleanup is not in this checkout."""
+
+
+def cleanup_keep_mask(points: np.ndarray) -> np.ndarray:
+    """The per-query cleanup's keep mask (``o3drf_nerfstudio.point_cleanup.clean_points``, its defaults)."""
+    try:
+        from o3drf_nerfstudio.point_cleanup import clean_points
+    except ImportError as error:
+        raise CleanupUnavailable(
+            "the per-query cleanup (o3drf_nerfstudio.point_cleanup.clean_points) is not in this checkout: score "
+            "with --cleanup off, or on a checkout that has it"
+        ) from error
+    keep = np.asarray(clean_points(points), dtype=bool).reshape(-1)
+    if keep.shape[0] != len(points):
+        raise ValueError(f"clean_points returned {keep.shape[0]} flags for {len(points)} points")
+    return keep
+
+
+class StoredScene:
+    """One job's stored points as the ``SegmentingScene`` that ``replica_eval.score_scene`` segments."""
+
+    method = "nerf"
+
+    def __init__(self, points: JobPoints, cleanup: bool) -> None:
+        from o3drf_eval.replica_eval import class_query
+
+        self.points = points
+        self.cleanup = cleanup
+        self.class_of_query = {class_query(name): name for name in points.points}
+        self.class_of_query.update({name: name for name in points.points})
+        self.kept: Dict[str, int] = {}
+
+    def segment(self, query: str, threshold: Optional[float] = None, num_points: int = 0) -> SimpleNamespace:
+        del threshold, num_points  # applied on the GPU machine when the points were selected
+        name = self.class_of_query[query]
+        points, views = self.points.points[name], self.points.view_points(name)
+        if self.cleanup and len(points):
+            keep = cleanup_keep_mask(points)
+            points, views = points[keep], views[keep]
+        self.kept[name] = int(len(points))
+        mesh = poisson_mesh(points, view_points=views) if len(points) >= MIN_MESH_POINTS else trimesh.Trimesh()
+        return SimpleNamespace(points=points, mesh=mesh)
+
+
+def ground_truth(scene: Path) -> Dict[str, trimesh.Trimesh]:
+    """Each evaluated class's mesh (the instances of a class joined)."""
+    meshes = {}
+    for name, paths in evaluated_classes(scene).items():
+        parts = [trimesh.load(path, force="mesh", process=False) for path in paths]
+        meshes[name] = parts[0] if len(parts) == 1 else trimesh.util.concatenate(parts)
+    return meshes
+
+
+def _surface_tree(meshes: Sequence[trimesh.Trimesh], seed: int = 0) -> cKDTree:
+    samples = []
+    for mesh in meshes:
+        count = int(min(MAX_SURFACE_SAMPLES, max(1000, mesh.area / SURFACE_SPACING**2)))
+        samples.append(trimesh.sample.sample_surface(mesh, count, seed=seed)[0])
+    return cKDTree(np.concatenate(samples))
+
+
+def point_locations(points: JobPoints, scene: Path, radius: float) -> Dict[str, Dict[str, float]]:
+    """Per class: share of its raw points within ``radius`` of its own surface / beyond ``radius`` of every one."""
+    import json
+
+    entries = json.loads((scene / "labels.json").read_text())["classes"]
+    every_surface = _surface_tree([trimesh.load(scene / e["mesh"], force="mesh", process=False) for e in entries])
+    own = ground_truth(scene)
+    result = {}
+    for name, class_points in points.points.items():
+        if not len(class_points):
+            result[name] = {"points": 0}
+            continue
+        own_distance = _surface_tree([own[name]]).query(class_points)[0]
+        any_distance = every_surface.query(class_points)[0]
+        result[name] = {"points": int(len(class_points)), "on_own_surface": float((own_distance <= radius).mean()),
+                        "off_every_surface": float((any_distance > radius).mean())}  # fmt: skip
+    return result
+
+
+def score_job(record: dict, points: JobPoints, work_dir: Path, cleanup_modes: Sequence[str], pitch: float,
+              radius: float) -> Dict[str, object]:  # fmt: skip
+    """F1 per class for each cleanup mode, plus where the raw points lie."""
+    from o3drf_eval.replica_eval import score_scene
+
+    job = record["job"]
+    scene = scene_dir(work_dir, job["layout"], job["seed"])
+    check_fingerprint(scene, record["scene"])
+    truth = ground_truth(scene)
+    classes = [name for name in truth if name in points.points]
+    scored: Dict[str, object] = {"locations": point_locations(points, scene, radius)}
+    for mode in cleanup_modes:
+        stored = StoredScene(points, cleanup=mode == "on")
+        result = score_scene(stored, truth, classes, record["name"], record["settings"]["threshold"], pitch=pitch,
+                             radius=radius)  # fmt: skip
+        scored[f"cleanup_{mode}"] = {
+            "per_class": {c.class_name: {"f1": c.f1, "precision": c.precision, "recall": c.recall,
+                                         "points": stored.kept.get(c.class_name, 0), "note": c.note}
+                          for c in result.classes},
+            "mean_f1": result.mean("f1"),
+        }  # fmt: skip
+    return scored
+
+
+# ------------------------------------------------------------------------------------------------ aggregation
+
+
+def mean_std(values: Sequence[float]) -> Dict[str, object]:
+    """Mean and sample standard deviation (ddof 1; 0 for a single value) over seeds, NaNs left out."""
+    finite = [float(v) for v in values if v is not None and math.isfinite(v)]
+    if not finite:
+        return {"n": 0, "mean": None, "std": None, "values": []}
+    std = float(np.std(finite, ddof=1)) if len(finite) > 1 else 0.0
+    return {"n": len(finite), "mean": float(np.mean(finite)), "std": std, "values": finite}
+
+
+@dataclass(frozen=True)
+class Condition:
+    layout: str
+    supervision: str
+    cleanup: str
+
+    @property
+    def label(self) -> str:
+        return f"{self.layout} / {self.supervision} / cleanup {self.cleanup}"
+
+
+def aggregate(scored: Dict[str, dict], records: Dict[str, dict], cleanup_modes: Sequence[str]) -> List[dict]:
+    """One row per (layout, supervision, cleanup): each loss's mean F1 and 2D mIoU over seeds, per-class F1,
+    the ratio of the point-wise mean to the rendered mean, and the per-seed paired ratios."""
+    rows = []
+    layouts = sorted({records[n]["job"]["layout"] for n in scored}, key=lambda x: ("tabletop", "room").index(x))
+    for layout in layouts:
+        for supervision in SUPERVISIONS:
+            for mode in cleanup_modes:
+                condition = Condition(layout, supervision, mode)
+                by_loss: Dict[str, Dict[int, str]] = {loss: {} for loss in LOSSES}
+                for name, record in records.items():
+                    job = record["job"]
+                    if name in scored and (job["layout"], job["supervision"]) == (layout, supervision):
+                        by_loss[job["loss"]][job["seed"]] = name
+                if not any(by_loss.values()):
+                    continue
+                row: Dict[str, object] = {"condition": condition.__dict__, "label": condition.label, "losses": {}}
+                for loss, names in by_loss.items():
+                    sections = [scored[n][f"cleanup_{mode}"] for n in names.values()]
+                    classes = sorted({c for s in sections for c in s["per_class"]})
+                    row["losses"][loss] = {
+                        "seeds": sorted(names),
+                        "mean_f1": mean_std([s["mean_f1"] for s in sections]),
+                        "miou_2d": mean_std([records[n]["heldout_2d"]["miou"] for n in names.values()]),
+                        "per_class_f1": {c: mean_std([s["per_class"][c]["f1"] for s in sections if c in s["per_class"]])
+                                         for c in classes},
+                    }  # fmt: skip
+                pw, rd = (row["losses"][loss]["mean_f1"]["mean"] for loss in LOSSES)
+                row["ratio_pointwise_over_rendered"] = pw / rd if pw is not None and rd else None
+                paired = [scored[by_loss["pointwise"][s]][f"cleanup_{mode}"]["mean_f1"]
+                          / scored[by_loss["rendered"][s]][f"cleanup_{mode}"]["mean_f1"]
+                          for s in sorted(set(by_loss["pointwise"]) & set(by_loss["rendered"]))
+                          if scored[by_loss["rendered"][s]][f"cleanup_{mode}"]["mean_f1"] > 0]  # fmt: skip
+                row["paired_ratios"] = paired
+                rows.append(row)
+    return rows
+
+
+def diagnostic_rows(records: Dict[str, dict]) -> List[dict]:
+    """Per (layout, supervision, loss): the off-surface relevancy diagnostic, mean over seeds of each entry's mean
+    relevancy and share above the threshold."""
+    groups: Dict[tuple, List[dict]] = {}
+    for record in records.values():
+        if record.get("status") == "done" and "diagnostic" in record:
+            job = record["job"]
+            groups.setdefault((job["layout"], job["supervision"], job["loss"]), []).append(record["diagnostic"])
+    rows = []
+    for (layout, supervision, loss), diagnostics in sorted(groups.items()):
+        entries = {}
+        for key in ("surface", "front_low_weight", "front_weighted", "behind_0.02m", "behind_0.05m", "median_depth",
+                    "median_depth_off_surface"):  # fmt: skip
+            present = [d[key] for d in diagnostics if d.get(key, {}).get("count")]
+            entries[key] = {"mean": mean_std([p["mean"] for p in present]),
+                            "above_threshold": mean_std([p["above_threshold"] for p in present])}  # fmt: skip
+        entries["share_median_off_surface"] = mean_std(
+            [d["median_depth_error_m"].get("share_off_surface") for d in diagnostics if d.get("median_depth_error_m")]
+        )
+        rows.append({"layout": layout, "supervision": supervision, "loss": loss, "seeds": len(diagnostics), **entries})
+    return rows
+
+
+def _pm(stats: Dict[str, object], digits: int = 3) -> str:
+    if not stats or stats.get("mean") is None:
+        return "n/a"
+    return f"{stats['mean']:.{digits}f} ± {stats['std']:.{digits}f} ({stats['n']})"
+
+
+def _relevancy_cell(entry: Dict[str, Dict[str, object]]) -> str:
+    mean, share = entry["mean"], entry["above_threshold"]
+    if mean.get("mean") is None:
+        return "n/a"
+    return f"{mean['mean']:.2f}±{mean['std']:.2f} ({100 * share['mean']:.0f}%)"
+
+
+def markdown(rows: List[dict], diagnostics: List[dict], skipped: List[str], failed: List[str]) -> str:
+    lines = ["| condition | point-wise F1 | rendered F1 | ratio | paired ratios | point-wise 2D mIoU | rendered 2D mIoU |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for row in rows:
+        pw, rd = row["losses"]["pointwise"], row["losses"]["rendered"]
+        ratio = row["ratio_pointwise_over_rendered"]
+        paired = ", ".join(f"{r:.2f}" for r in row["paired_ratios"]) or "n/a"
+        lines.append(f"| {row['label']} | {_pm(pw['mean_f1'])} | {_pm(rd['mean_f1'])} | "
+                     f"{'n/a' if ratio is None else f'{ratio:.2f}'} | {paired} | {_pm(pw['miou_2d'])} | "
+                     f"{_pm(rd['miou_2d'])} |")  # fmt: skip
+    lines += ["", "Mean ± sample std over seeds (number of seeds). Per-class volume F1:", ""]
+    for row in rows:
+        pw, rd = row["losses"]["pointwise"]["per_class_f1"], row["losses"]["rendered"]["per_class_f1"]
+        lines += [f"**{row['label']}**", "", "| class | point-wise | rendered |", "|---|---|---|"]
+        lines += [f"| {c} | {_pm(pw.get(c, {}), 2)} | {_pm(rd.get(c, {}), 2)} |" for c in sorted(set(pw) | set(rd))]
+        lines.append("")
+    lines += ["Relevancy of the ray's true class: mean ± std over seeds (share above the threshold):", "",
+              "| layout / supervision / loss | GT surface | front, weight < eps | front, weighted | 2 cm behind | "
+              "5 cm behind | median-depth point | median point off surface | share of median points off surface |",
+              "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for d in diagnostics:
+        cells = [_relevancy_cell(d[k]) for k in
+                 ("surface", "front_low_weight", "front_weighted", "behind_0.02m", "behind_0.05m", "median_depth",
+                  "median_depth_off_surface")]  # fmt: skip
+        lines.append(f"| {d['layout']} / {d['supervision']} / {d['loss']} | " + " | ".join(cells)
+                     + f" | {_pm(d['share_median_off_surface'], 2)} |")
+    if skipped or failed:
+        lines += ["", f"Skipped (deadline): {', '.join(skipped) or 'none'}. Failed: {', '.join(failed) or 'none'}."]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,272 @@
+"""The study's ``train`` stage: each job trains o3drf-nerf and keeps what the CPU needs to score it.
+
+One job (in its own process): train o3drf-nerf on the job's scene with the label backends in the job's supervision
+mode and the job's language loss; build the surface pool once and segment every evaluated class WITHOUT cleanup
+(raw points and the camera each was seen from); render the held-out views and score the relevancy maps against
+the rendered instance masks (2D IoU / AP, ``o3drf_eval.eval2d``); measure the off-surface relevancy diagnostic.
+Jobs run in a pool of ``workers`` processes on one GPU, highest priority first; a job not started before the
+deadline is skipped (recorded as such); every finished job is written at once (``ps_study_storage``).
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+import shutil
+import sys
+import time
+import traceback
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+from ps_study_jobs import Job, as_json_ready, class_ids, depth_scale, evaluated_classes, frame_files, scene_dir
+from ps_study_jobs import scene_fingerprint
+from ps_study_storage import JobPoints, bundle_of, bundle_path, pack, write_bundle
+
+from o3drf_eval.atomic import write_text_atomic
+
+LOGGER = logging.getLogger(__name__)
+SUMMARY_FILE = "study_jobs.json"
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """What every job of one ``train`` call shares."""
+
+    work_dir: Path
+    steps: int = 2000
+    model: str = "full"
+    """``full``: nerfacto's sizes (4096 rays); ``small``: the CPU demo's."""
+    implementation: str = "torch"
+    embedding_dim: int = 512
+    rays_per_batch: Optional[int] = None
+    device: str = "cuda"
+    num_rays: int = 1 << 19
+    """Rays of the surface pool the 3D query scores."""
+    num_points: int = 30000
+    threshold: float = 0.55
+    diagnostic_rays: int = 4096
+    max_heldout_views: int = 16
+    keep_runs: bool = False
+    """Keep each job's nerfstudio run folder (checkpoints) under ``work_dir/runs``."""
+
+
+def _raw_segmentation(scene, queries: Sequence[str], settings: TrainSettings, seed: int) -> Dict[str, object]:
+    """``LoadedScene.segment_many`` without meshing and without the per-query cleanup (the score stage applies
+    it, on and off), on one surface pool for every query."""
+    import inspect
+
+    extra = {"cleanup": False} if "cleanup" in inspect.signature(scene.segment_many).parameters else {}
+    return scene.segment_many(list(queries), threshold=settings.threshold, num_points=settings.num_points,
+                              num_rays=settings.num_rays, seed=seed, mesh=False, **extra)  # fmt: skip
+
+
+def _heldout_views(scene, scene_root: Path, names: Dict[int, str], limit: int) -> List[object]:
+    """The eval split's views with a ground-truth mask per evaluated class present in them."""
+    import cv2
+
+    from o3drf_eval.eval2d import LabelledView
+
+    dataset = scene.pipeline.datamanager.eval_dataset
+    frames = frame_files(scene_root)
+    views = []
+    for filename in list(dataset._dataparser_outputs.image_filenames)[:limit]:
+        instance = cv2.imread(str(frames[Path(filename).stem]["instances"]), cv2.IMREAD_UNCHANGED)
+        masks: Dict[str, np.ndarray] = {}
+        for instance_id, name in names.items():
+            mask = instance == instance_id
+            if mask.any():
+                masks[name] = masks.get(name, np.zeros_like(mask)) | mask
+        if masks:
+            views.append(LabelledView(Path(filename).stem, masks))
+    return views
+
+
+def _two_d_scores(samples) -> Dict[str, object]:
+    by_class: Dict[str, Dict[str, List[float]]] = {}
+    for sample in samples:
+        entry = by_class.setdefault(sample.query, {"iou": [], "ap": []})
+        entry["iou"].append(sample.iou)
+        entry["ap"].append(sample.ap)
+    mean = lambda values: float(np.nanmean(values)) if np.isfinite(values).any() else float("nan")  # noqa: E731
+    return {
+        "miou": mean([s.iou for s in samples]),
+        "map": mean([s.ap for s in samples]),
+        "samples": len(samples),
+        "per_class": {name: {"iou": mean(v["iou"]), "ap": mean(v["ap"]), "views": len(v["iou"])}
+                      for name, v in by_class.items()},  # fmt: skip
+    }
+
+
+def _device_name(device: str) -> str:
+    import torch
+
+    if device.startswith("cuda") and torch.cuda.is_available():
+        return torch.cuda.get_device_name(torch.device(device))
+    return f"cpu ({os.cpu_count()} cores)"
+
+
+def _forget_earlier_runs_writers() -> None:
+    """nerfstudio 1.1.5 keeps its event writers in module globals that every run appends to; in one process the
+    next run would also log into the previous run's (deleted) folder."""
+    from nerfstudio.utils import writer
+
+    for event_writer in writer.EVENT_WRITERS:
+        tensorboard = getattr(event_writer, "tb_writer", None)
+        if tensorboard is not None:
+            tensorboard.close()
+    writer.EVENT_WRITERS.clear()
+    writer.EVENT_STORAGE.clear()
+    writer.GLOBAL_BUFFER.clear()
+
+
+def run_job(job: Job, settings: TrainSettings, deadline: float) -> tuple:
+    """One job in a worker process: (record, JobPoints or None). Never raises: failures are recorded."""
+    record: Dict[str, object] = {"job": job.as_dict(), "name": job.name}
+    if time.time() > deadline:
+        return {**record, "status": "skipped", "reason": "not started before the deadline"}, None
+    start = time.perf_counter()
+    timings: Dict[str, float] = {}
+    try:
+        import torch
+
+        threads = int(os.environ.get("O3DRF_STUDY_THREADS", "0"))
+        if threads > 0:
+            torch.set_num_threads(threads)
+        from o3drf_eval.eval2d import score_views
+        from o3drf_eval.export import LoadedScene
+        from o3drf_nerfstudio.training import synthetic_config, train
+        from ps_study_diagnostic import off_surface_relevancy
+
+        root = scene_dir(settings.work_dir, job.layout, job.seed)
+        if not (root / "scene.json").is_file():
+            raise FileNotFoundError(f"no scene at '{root}': run the study's `prepare` stage with the same --work-dir")
+        small = settings.model == "small"
+        run_dir = Path(settings.work_dir) / "runs" / job.name
+        config = synthetic_config(root, run_dir, steps=settings.steps, device=settings.device, small=small,
+                                  embedding_dim=settings.embedding_dim, language_loss=job.loss,
+                                  rays_per_batch=settings.rays_per_batch, seed=job.seed)  # fmt: skip
+        config.pipeline.model.implementation = settings.implementation  # type: ignore[assignment]
+        backends = config.pipeline.backends
+        backends.label_supervision = job.supervision  # type: ignore[assignment]
+        backends.label_segmenter.seed = backends.label_encoder.seed = job.seed
+        record.update(status="running", device=_device_name(settings.device), steps=settings.steps,
+                      settings=as_json_ready(asdict(settings)), scene=scene_fingerprint(root))  # fmt: skip
+        phase = time.perf_counter()
+        _forget_earlier_runs_writers()
+        config_path = train(config)
+        timings["train_s"] = time.perf_counter() - phase
+        record["config_yml"] = config_path.read_text()
+
+        phase = time.perf_counter()
+        scene = LoadedScene.load(config_path)
+        classes = list(evaluated_classes(root))
+        segmented = _raw_segmentation(scene, classes, settings, job.seed)
+        timings["segment_s"] = time.perf_counter() - phase
+        points = JobPoints.from_view_points({q: s.points for q, s in segmented.items()},
+                                            {q: s.view_points for q, s in segmented.items()})  # fmt: skip
+        record["num_points"] = {q: int(len(s.points)) for q, s in segmented.items()}
+
+        phase = time.perf_counter()
+        names = class_ids(root)
+        views = _heldout_views(scene, root, names, settings.max_heldout_views)
+        record["heldout_2d"] = _two_d_scores(score_views(scene, views, settings.threshold, "held-out views"))
+        timings["heldout_2d_s"] = time.perf_counter() - phase
+
+        phase = time.perf_counter()
+        dataset = scene.pipeline.datamanager.train_dataset
+        outputs = dataset._dataparser_outputs
+        record["diagnostic"] = off_surface_relevancy(
+            scene.model, dataset.cameras, [Path(f).stem for f in outputs.image_filenames], frame_files(root),
+            depth_scale(root), float(outputs.dataparser_scale), names, settings.threshold,
+            num_rays=settings.diagnostic_rays, seed=job.seed,
+        )  # fmt: skip
+        timings["diagnostic_s"] = time.perf_counter() - phase
+        record["status"] = "done"
+        if not settings.keep_runs:
+            shutil.rmtree(run_dir, ignore_errors=True)
+    except Exception as error:  # a failed job must not take the others with it
+        record.update(status="failed", error=f"{type(error).__name__}: {error}",
+                      traceback=traceback.format_exc()[-4000:])  # fmt: skip
+        points = None
+    timings["total_s"] = time.perf_counter() - start
+    record["timings"] = timings
+    return as_json_ready(record), (points if record["status"] == "done" else None)
+
+
+class ResultWriter:
+    """Keeps each bundle's arrays and rewrites a bundle (and the summary) as soon as one of its jobs ends."""
+
+    def __init__(self, out_dir: Path, jobs: Sequence[Job], num_bundles: int, header: dict) -> None:
+        self.out_dir = Path(out_dir)
+        self.positions = {job.name: k for k, job in enumerate(jobs)}
+        self.num_jobs, self.num_bundles = len(jobs), num_bundles
+        self.bundles: Dict[int, Dict[str, np.ndarray]] = {}
+        self.records: Dict[str, dict] = {job.name: {"name": job.name, "job": job.as_dict(), "status": "pending"}
+                                         for job in jobs}  # fmt: skip
+        self.header = header
+        self.sizes: Dict[int, int] = {}
+
+    def add(self, record: dict, points: Optional[JobPoints]) -> None:
+        name = record["name"]
+        self.records[name] = record
+        bundle = bundle_of(self.positions[name], self.num_jobs, self.num_bundles)
+        arrays = self.bundles.setdefault(bundle, {})
+        arrays.update(pack(name, record, points))
+        self.sizes[bundle] = write_bundle(bundle_path(self.out_dir, bundle), arrays)
+        if self.sizes[bundle] > 15 * 1024 * 1024:
+            LOGGER.warning("bundle %d is %.1f MiB, near the 16 MiB a returned file may hold: lower --num-points "
+                           "or raise --bundles", bundle, self.sizes[bundle] / 2**20)  # fmt: skip
+        self.write_summary()
+
+    def write_summary(self) -> None:
+        import json
+
+        summary = {**self.header, "bundle_bytes": self.sizes, "jobs": list(self.records.values())}
+        write_text_atomic(self.out_dir / SUMMARY_FILE, json.dumps(as_json_ready(summary), indent=1))
+
+
+def _report(job: Job, record: dict) -> None:
+    seconds = record.get("timings", {}).get("total_s", 0)
+    print(f"[study] {job.name}: {record['status']} ({seconds:.0f} s)", file=sys.stderr, flush=True)
+
+
+def run_jobs(jobs: Sequence[Job], settings: TrainSettings, out_dir: Path, workers: int, deadline_s: float,
+             num_bundles: int, header: dict) -> Dict[str, dict]:  # fmt: skip
+    """All jobs through a pool of ``workers`` fresh processes (spawned: CUDA needs it; one job per process, so no
+    nerfstudio state leaks between runs), or one after another in this process when ``workers`` is 0 (CPU smoke
+    runs: no start-up per job); returns each job's record."""
+    deadline = time.time() + deadline_s
+    writer = ResultWriter(out_dir, jobs, num_bundles, header)
+    writer.write_summary()
+    if workers == 0:
+        for job in jobs:
+            record, points = run_job(job, settings, deadline)
+            writer.add(record, points)
+            _report(job, record)
+        return writer.records
+    os.environ.setdefault("O3DRF_STUDY_THREADS", str(max(1, (os.cpu_count() or 1) // max(1, workers))))
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context, max_tasks_per_child=1) as pool:
+        pending: Dict[Future, Job] = {pool.submit(run_job, job, settings, deadline): job for job in jobs}
+        while pending:
+            done, _ = wait(pending, timeout=max(1.0, min(30.0, deadline - time.time())), return_when=FIRST_COMPLETED)
+            if time.time() > deadline:
+                for future in [f for f in pending if f.cancel()]:
+                    job = pending.pop(future)
+                    writer.add({"name": job.name, "job": job.as_dict(), "status": "skipped",
+                                "reason": "not started before the deadline"}, None)  # fmt: skip
+            for future in done:
+                job = pending.pop(future)
+                try:
+                    record, points = future.result()
+                except Exception as error:  # the worker process itself died (out of memory, CUDA fault)
+                    record, points = {"name": job.name, "job": job.as_dict(), "status": "failed",
+                                      "error": f"{type(error).__name__}: {error}"}, None  # fmt: skip
+                writer.add(record, points)
+                _report(job, record)
+    return writer.records
