@@ -11,7 +11,9 @@ the canonical phrases:
   target are counted apart, as ``no target``);
 - **related** / **unrelated**: the same pixels' relevancy for each other class that shares a word or a concept
   with it (``word_concepts``) / that shares neither;
-- **masks**: per view, how many object masks were missed, merged or given a part.
+- **masks**: per view, how many object masks were missed, merged or given a part;
+- **text pairs**: the relevancy of one class's TEXT vector for another class's name (no region noise), for the
+  scene's classes and ``--extra-names``: the confusions the embedding space builds in.
 
 The 3D query keeps a point when its relevancy exceeds 0.55 (the paper's NeRF threshold), so the share of pixels
 above it says how much of an object its own name finds, and how much of it another name takes.
@@ -51,6 +53,7 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
     parser.add_argument("--width", type=int, default=160)
     parser.add_argument("--height", type=int, default=120)
     parser.add_argument("--embedding-dim", type=int, default=512)
+    parser.add_argument("--extra-names", nargs="*", default=[], help="more class names for the text-pair table")
     return parser.parse_args(argv)
 
 
@@ -124,10 +127,27 @@ def measure(scene: Path, mode: str, seed: int, embedding_dim: int) -> Dict[str, 
     }
 
 
+def text_pairs(mode: str, names: List[str], embedding_dim: int) -> Dict[str, Any]:
+    """Per name, its own text relevancy and the three other names whose relevancy on its text is highest."""
+    backends = BackendsConfig(image_text_encoder="labels", label_supervision=mode)  # type: ignore[arg-type]
+    backends.label_encoder.embedding_dim = embedding_dim
+    encoder = backends.make_image_text_encoder("cpu")
+    texts = encoder.encode_text(names)
+    scores = relevancy(texts, texts, encoder.encode_text(list(DEFAULT_CANONICAL_PHRASES))).numpy()  # [query, text]
+    result = {}
+    for k, name in enumerate(names):
+        others = sorted((float(scores[j, k]), names[j]) for j in range(len(names)) if j != k)[::-1][:3]
+        result[name] = {"own": float(scores[k, k]), "closest": [[other, score] for score, other in others]}
+    return result
+
+
 def main(argv: Optional[List[str]] = None) -> Dict[str, Any]:
     args = parse_args(argv)
     scene = generate_scene(args.scene, seed=args.seed, num_views=args.num_views, width=args.width, height=args.height)
     results = {mode: measure(scene, mode, args.seed, args.embedding_dim) for mode in MODES}
+    names = list(dict.fromkeys([*sorted(set(read_class_names(scene / "labels.json").values())), *args.extra_names]))
+    for mode in MODES:
+        results[mode]["text_pairs"] = text_pairs(mode, names, args.embedding_dim)
     rows = []
     for mode, result in results.items():
         for kind in ("own", "related", "unrelated"):
@@ -136,6 +156,10 @@ def main(argv: Optional[List[str]] = None) -> Dict[str, Any]:
                          s.get("p90"), s.get("above_threshold")])  # fmt: skip
     print_table(f"pixel relevancy of the targets ({args.embedding_dim}-d, threshold {THRESHOLD})",
                 ["mode", "pair", "pixels", "mean", "std", "p10", "median", "p90", f"> {THRESHOLD}"], rows)  # fmt: skip
+    pair_rows = [[name, pairs["own"], *(f"{other} {score:.2f}" for other, score in pairs["closest"])]
+                 for name, pairs in results["realistic"]["text_pairs"].items()]  # fmt: skip
+    print_table("realistic text vectors: own relevancy and the closest other names",
+                ["text", "own", "1st", "2nd", "3rd"], pair_rows)  # fmt: skip
     for mode, result in results.items():
         print(f"{mode}: no target on {100 * result['no_target_share']:.1f}% of object pixels; masks {result['masks']}")
     payload = {"benchmark": "label_relevancy", "environment": environment(torch.device("cpu")),
