@@ -58,7 +58,6 @@ from ps_study_storage import read_bundles
 from ps_study_train import TrainSettings, run_jobs
 
 from o3drf_eval.atomic import write_text_atomic
-from o3drf_eval.volume import DEFAULT_PITCH, DEFAULT_RADIUS
 
 TARGET_RATIO = 1.5
 PAPER_MEAN_F1 = {"pointwise": 0.1532, "rendered": 0.0537, "dataset": "Replica (table 5)"}
@@ -111,8 +110,9 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
     score.add_argument("--work-dir", type=Path, required=True, help="the same scenes, prepared on this machine")
     score.add_argument("--results", type=Path, nargs="+", required=True, help="the train stage's --out folders")
     score.add_argument("--cleanup", nargs="+", default=list(CLEANUP_MODES), choices=CLEANUP_MODES)
-    score.add_argument("--pitch", type=float, default=DEFAULT_PITCH)
-    score.add_argument("--radius", type=float, default=DEFAULT_RADIUS)
+    # None: volume F1's metric defaults (1 cm / 2 cm); o3drf_eval.volume imports libigl, which the GPU lacks.
+    score.add_argument("--pitch", type=float, default=None, help="volume F1 grid spacing (default 0.01 m)")
+    score.add_argument("--radius", type=float, default=None, help="volume F1 match radius (default 0.02 m)")
     score.add_argument("--out", type=Path, help="write the aggregated results as JSON here")
     score.add_argument("--markdown", type=Path, help="write the tables for BENCHMARKS.md here")
     args = parser.parse_args(argv)
@@ -150,6 +150,10 @@ def run_train(args: argparse.Namespace) -> Dict[str, Any]:
 
 
 def run_score(args: argparse.Namespace) -> Dict[str, Any]:
+    from o3drf_eval.volume import DEFAULT_PITCH, DEFAULT_RADIUS
+
+    args.pitch = DEFAULT_PITCH if args.pitch is None else args.pitch
+    args.radius = DEFAULT_RADIUS if args.radius is None else args.radius
     jobs = read_bundles(args.results)
     records = {name: record for name, (record, _) in jobs.items()}
     scored = {}

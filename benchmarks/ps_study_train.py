@@ -110,9 +110,9 @@ def _device_name(device: str) -> str:
     return f"cpu ({os.cpu_count()} cores)"
 
 
-def _forget_earlier_runs_writers() -> None:
-    """nerfstudio 1.1.5 keeps its event writers in module globals that every run appends to; in one process the
-    next run would also log into the previous run's (deleted) folder."""
+def _close_nerfstudio_writers() -> None:
+    """nerfstudio 1.1.5 keeps its event writers in module globals that every run appends to: whatever trains next
+    in this process would also log into this run's (deleted) folder."""
     from nerfstudio.utils import writer
 
     for event_writer in writer.EVENT_WRITERS:
@@ -157,7 +157,7 @@ def run_job(job: Job, settings: TrainSettings, deadline: float) -> tuple:
         record.update(status="running", device=_device_name(settings.device), steps=settings.steps,
                       settings=as_json_ready(asdict(settings)), scene=scene_fingerprint(root))  # fmt: skip
         phase = time.perf_counter()
-        _forget_earlier_runs_writers()
+        _close_nerfstudio_writers()
         config_path = train(config)
         timings["train_s"] = time.perf_counter() - phase
         record["config_yml"] = config_path.read_text()
@@ -187,12 +187,14 @@ def run_job(job: Job, settings: TrainSettings, deadline: float) -> tuple:
         )  # fmt: skip
         timings["diagnostic_s"] = time.perf_counter() - phase
         record["status"] = "done"
-        if not settings.keep_runs:
-            shutil.rmtree(run_dir, ignore_errors=True)
     except Exception as error:  # a failed job must not take the others with it
         record.update(status="failed", error=f"{type(error).__name__}: {error}",
                       traceback=traceback.format_exc()[-4000:])  # fmt: skip
         points = None
+    finally:
+        _close_nerfstudio_writers()
+        if not settings.keep_runs:
+            shutil.rmtree(Path(settings.work_dir) / "runs" / job.name, ignore_errors=True)
     timings["total_s"] = time.perf_counter() - start
     record["timings"] = timings
     return as_json_ready(record), (points if record["status"] == "done" else None)

@@ -376,3 +376,14 @@ def test_one_preset_switches_both_backends_and_each_knob_is_documented(scene: Pa
         for name in names:
             assert f"--{prefix}.{name.replace('_', '-')}" in help_text, name
     assert help_text.count("Realistic supervision:") >= len(REALISTIC_SEGMENTER_KNOBS) + len(REALISTIC_ENCODER_KNOBS)
+
+
+@pytest.mark.parametrize(
+    ("knob", "value", "message"),
+    [("miss_probability", 1.5, "miss_probability must lie in"), ("boundary_shift_px", (2, -2), "low <= high"),
+     ("part_area_fraction", (0.5, 1.0), "0 < low <= high < 1"), ("merge_gap_px", -1, "merge_gap_px must be")],
+)  # fmt: skip
+def test_out_of_range_error_knobs_are_refused_when_the_segmenter_is_built(knob, value, message) -> None:
+    with pytest.raises(ValueError, match=message):
+        LabelSegmenterConfig(supervision="realistic", **{knob: value}).setup()
+    LabelSegmenterConfig(supervision="clean", **{knob: value}).setup()  # clean never reads them

@@ -32,8 +32,18 @@ from o3drf_eval.synthetic import generate_scene  # noqa: E402
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory) -> Path:
+    """The study's ``prepare`` stage, tabletop seed 0 at a smoke size."""
     work = tmp_path_factory.mktemp("study")
-    return generate_scene(jobs_module.scene_dir(work, "tabletop", 0), seed=0, num_views=12, width=48, height=36)
+    prepared = ablation_ps_loss.main(["prepare", "--work-dir", str(work), "--layouts", "tabletop", "--seeds", "0",
+                                      "--num-views", "12", "--width", "48", "--height", "36"])  # fmt: skip
+    root = jobs_module.scene_dir(work, "tabletop", 0)
+    fingerprint = prepared["scenes"]["tabletop_seed0"]
+    assert {"labels.json", "scene.json", "meshes/red_box.ply"} <= set(fingerprint)
+    assert fingerprint["labels.json"] == jobs_module.sha256_of(root / "labels.json")
+    # Deterministic: the scoring machine regenerates the same ground truth.
+    again = generate_scene(work / "again", seed=0, num_views=12, width=48, height=36)
+    assert jobs_module.scene_fingerprint(again) == fingerprint
+    return root
 
 
 # ------------------------------------------------------------------------------------------------------ jobs
@@ -213,6 +223,18 @@ def test_aggregation_means_stds_and_ratios_worked_by_hand() -> None:
 
 
 # ------------------------------------------------------------------------------------------------ train stage
+
+
+def test_the_gpu_stages_import_without_open3d_libigl_or_embree() -> None:
+    """The GPU machine has none of them: the script and everything a train job imports must load without."""
+    import subprocess
+
+    code = ("import sys\n"
+            "for name in ('igl', 'open3d', 'embreex', 'pyembree'): sys.modules[name] = None\n"
+            "import ablation_ps_loss, ps_study_train, ps_study_diagnostic\n"
+            "import o3drf_eval.eval2d, o3drf_eval.export, o3drf_nerfstudio.training\n")  # fmt: skip
+    result = subprocess.run([sys.executable, "-c", code], cwd=BENCHMARKS, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
 
 
 def test_jobs_not_started_before_the_deadline_are_recorded_as_skipped(tmp_path: Path) -> None:

@@ -81,15 +81,19 @@ class MaskErrors:
         for name in ("miss_probability", "merge_probability", "part_probability", "merge_min_area_ratio"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
-                raise ValueError(f"{name} must lie in [0, 1], got {value}")
+                raise ValueError(f"label segmenter: {name} must lie in [0, 1], got {value}")
         low, high = self.boundary_shift_px
         if low > high:
-            raise ValueError(f"boundary_shift_px must be (low, high) with low <= high, got {self.boundary_shift_px}")
+            raise ValueError(
+                f"label segmenter: boundary_shift_px must be (low, high) with low <= high, got {self.boundary_shift_px}"
+            )
         low, high = self.part_area_fraction
         if not 0.0 < low <= high < 1.0:
-            raise ValueError(f"part_area_fraction must be (low, high) with 0 < low <= high < 1, got {(low, high)}")
+            raise ValueError(
+                f"label segmenter: part_area_fraction must be (low, high) with 0 < low <= high < 1, got {(low, high)}"
+            )
         if self.merge_gap_px < 0:
-            raise ValueError(f"merge_gap_px must be >= 0, got {self.merge_gap_px}")
+            raise ValueError(f"label segmenter: merge_gap_px must be >= 0, got {self.merge_gap_px}")
 
 
 def _disc(radius: int) -> np.ndarray:

@@ -108,8 +108,8 @@ class LabelSegmenterConfig(InstantiateConfig):
     merge_gap_px: int = 1
     """Realistic supervision: masks closer than this many pixels count as touching."""
     merge_min_area_ratio: float = 0.1
-    """Realistic supervision: only masks whose areas are within this ratio merge (an object does not merge with
-    the floor it stands on)."""
+    """Realistic supervision: two masks merge only when the smaller's area is at least this share of the larger's
+    (an object does not merge with the floor it stands on)."""
     part_probability: float = 0.2
     """Realistic supervision: chance that an object also gets a part mask in a view (a smaller, extra mask)."""
     part_area_fraction: Tuple[float, float] = (0.2, 0.5)
