@@ -2,23 +2,30 @@
 
 Targets are built (or read from the cache) only when training (``test_mode == "val"``): the viewer and the
 evaluation tools load a trained model with ``test_mode`` "test"/"inference" and never touch SAM, CLIP or DINO.
+The dataset folder is checked as soon as it is set on the config: ``ns-train`` sets ``--data`` on it
+before it writes the run's ``config.yml``, so a wrong folder leaves no run folder behind.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, Literal, Optional, Tuple, Type, Union
+from pathlib import Path
+from typing import Any, Dict, Literal, Optional, Tuple, Type, Union
 
+import numpy as np
+import numpy.typing as npt
 import torch
 import tyro
 
 from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManager, VanillaDataManagerConfig
+from nerfstudio.data.datasets.base_dataset import InputDataset
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from o3drf_nerfstudio.backends import BackendsConfig
 from o3drf_nerfstudio.pixel_targets import PixelTargets
-from o3drf_nerfstudio.targets.builder import build_dense_targets, build_image_targets
+from o3drf_nerfstudio.targets.builder import IMAGE_DECODE_ERRORS, build_dense_targets, build_image_targets
+from o3drf_nerfstudio.training_inputs import check_training_data, dataparser_default_data, unreadable_image_error
 from o3drf_nerfstudio.widths import METADATA_KEY, widths_metadata
 
 
@@ -28,8 +35,35 @@ class O3DRFDataManagerConfig(VanillaDataManagerConfig):
     backends: tyro.conf.Suppress[Optional[BackendsConfig]] = None
     """Set by the pipeline from ``--pipeline.backends``; not a flag of its own."""
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        # The dataparser's own default (nerfstudio's: the working directory) is no user's choice: nerfstudio
+        # reports it later if nothing else is given.
+        data = self.data
+        if data is None and self.dataparser.data != dataparser_default_data(self.dataparser):
+            data = self.dataparser.data
+        if data is not None:
+            check_training_data(self.dataparser, data)
 
-class O3DRFDataManager(VanillaDataManager):
+    def __setattr__(self, name: str, value: Any) -> None:
+        # ns-train's main() copies --data here before it saves the config; the dataclass __init__ sets it before
+        # the dataparser exists, and __post_init__ checks that case. yaml/deepcopy restore __dict__ directly.
+        if name == "data" and value is not None and "dataparser" in self.__dict__:
+            check_training_data(self.dataparser, value)
+        super().__setattr__(name, value)
+
+
+class O3DRFInputDataset(InputDataset):
+    """nerfstudio's dataset, naming the training image it cannot decode (PIL's message names no file)."""
+
+    def get_numpy_image(self, image_idx: int) -> npt.NDArray[np.uint8]:
+        try:
+            return super().get_numpy_image(image_idx)
+        except IMAGE_DECODE_ERRORS as error:
+            raise unreadable_image_error(Path(self._dataparser_outputs.image_filenames[image_idx]), error) from error
+
+
+class O3DRFDataManager(VanillaDataManager[O3DRFInputDataset]):
     config: O3DRFDataManagerConfig
 
     def __init__(
@@ -45,6 +79,7 @@ class O3DRFDataManager(VanillaDataManager):
             raise ValueError("O3DRFDataManager needs backends; build it through O3DRFPipelineConfig")
         self.backends = config.backends
         self.pixel_targets: Optional[PixelTargets] = None
+        check_training_data(config.dataparser, config.data if config.data is not None else config.dataparser.data)
         super().__init__(config, device, test_mode, world_size, local_rank, **kwargs)
         # The model is built from the dataset's metadata: it needs the widths, never the backends' weights.
         self.train_dataset.metadata[METADATA_KEY] = widths_metadata(self.backends.embedding_dim, self.backends.dense_dim)

@@ -29,6 +29,7 @@ from o3drf_nerfstudio.targets.cache import (
     save_image_targets,
     write_entry,
 )
+from o3drf_nerfstudio.training_inputs import TrainingImageError
 
 EMBEDDING_DIM = 4
 
@@ -403,5 +404,5 @@ def test_backend_faults_raise_clear_errors_and_write_nothing(images, tmp_path):
         build_image_targets(images, HalvesSegmenter(), MeanColourEncoder(), cache, "median", progress=False)
     not_an_image = tmp_path / "notes.png"
     not_an_image.write_text("hello")
-    with pytest.raises(ValueError, match="cannot read image .*notes.png"):
+    with pytest.raises(TrainingImageError, match="cannot read training image .*notes.png.*cannot identify it as an"):
         build_image_targets([not_an_image], HalvesSegmenter(), MeanColourEncoder(), cache, progress=False)

@@ -35,9 +35,12 @@ from o3drf_nerfstudio.targets.cache import (
     validate_dense_targets,
     validate_image_targets,
 )
+from o3drf_nerfstudio.training_inputs import unreadable_image_error
 
 LOGGER = logging.getLogger(__name__)
 MAX_LISTED_IMAGES = 10
+IMAGE_DECODE_ERRORS = (OSError, SyntaxError, ValueError)
+"""What PIL raises for a damaged file (truncated: OSError; a broken PNG chunk: SyntaxError)."""
 
 PathLike = Union[str, Path]
 EntryT = TypeVar("EntryT")
@@ -48,8 +51,8 @@ def load_rgb(data: bytes, path: Path) -> UInt8[np.ndarray, "H W 3"]:
     try:
         with Image.open(io.BytesIO(data)) as image:
             return np.asarray(image.convert("RGB"), dtype=np.uint8)
-    except (OSError, ValueError) as error:
-        raise ValueError(f"cannot decode image '{path}': {error}") from error
+    except IMAGE_DECODE_ERRORS as error:
+        raise unreadable_image_error(path, error) from error
 
 
 def image_size(data: bytes, path: Path) -> Tuple[int, int]:
@@ -57,8 +60,8 @@ def image_size(data: bytes, path: Path) -> Tuple[int, int]:
     try:
         with Image.open(io.BytesIO(data)) as image:
             return int(image.height), int(image.width)
-    except (OSError, ValueError) as error:
-        raise ValueError(f"cannot read image '{path}': {error}") from error
+    except IMAGE_DECODE_ERRORS as error:
+        raise unreadable_image_error(path, error) from error
 
 
 def _progress_bar(enabled: bool) -> Progress:
