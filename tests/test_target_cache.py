@@ -194,11 +194,22 @@ def test_entry_files_round_trip_exactly_including_an_empty_table(tmp_path):
 # ------------------------------------------------------------------------------------------- bad entries
 
 
-def _damage(path: Path, how: str) -> None:
+def _damage(path: Path, how: str, other: Path) -> None:
+    """Damage the entry at ``path``; ``other`` is another image's valid entry."""
     key = path.stem
     good = np.load(path)
     ids, table = good["mask_ids"], good["table"]
-    if how == "truncated":
+    if how == "empty":
+        path.write_bytes(b"")
+    elif how == "another_images":
+        path.write_bytes(other.read_bytes())
+    elif how == "wrong_map_width":
+        write_entry(path, key, {"mask_ids": ids[:, :-1], "table": table})
+    elif how == "wrong_embedding_width":
+        narrow = table.astype(np.float32)[:, :3]
+        write_entry(path, key, {"mask_ids": ids, "table": (narrow / np.linalg.norm(narrow, axis=1, keepdims=True))
+                                .astype(np.float16)})
+    elif how == "truncated":
         path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     elif how == "garbage":
         path.write_bytes(b"this is not a zip file at all" * 10)
@@ -220,8 +231,8 @@ def _damage(path: Path, how: str) -> None:
 
 @pytest.mark.parametrize(
     "how",
-    ["truncated", "garbage", "wrong_shape", "id_out_of_range", "wrong_dtype", "not_unit_norm", "missing_table",
-     "stale_key"],
+    ["truncated", "garbage", "empty", "another_images", "wrong_shape", "wrong_map_width", "wrong_embedding_width",
+     "id_out_of_range", "wrong_dtype", "not_unit_norm", "missing_table", "stale_key"],
 )
 def test_a_bad_entry_is_warned_about_once_deleted_and_recomputed(images, tmp_path, caplog, how):
     cache = tmp_path / "cache"
@@ -236,7 +247,7 @@ def test_a_bad_entry_is_warned_about_once_deleted_and_recomputed(images, tmp_pat
     )
     damaged = cache / LANGUAGE_KIND / f"{key}.npz"
     assert damaged in files
-    _damage(damaged, how)
+    _damage(damaged, how, other=next(path for path in files if path != damaged))
 
     with caplog.at_level(logging.WARNING):
         rebuilt = build_image_targets(images, segmenter, encoder, cache, progress=False)
@@ -332,6 +343,115 @@ def test_an_interrupted_build_keeps_finished_images_and_the_rerun_does_only_the_
     assert (segmenter.calls, encoder.calls) == (3, 3)
     for path, targets in zip(images, resumed):
         np.testing.assert_array_equal(targets.table, expected_targets(path).table)
+
+
+KILLED_WORKER = """
+import os, sys, time
+from pathlib import Path
+import numpy as np
+from tests.test_target_cache import HalvesSegmenter, MeanColourEncoder
+from o3drf_nerfstudio.targets.builder import build_image_targets
+
+images, cache, stall_write = [Path(p) for p in sys.argv[3:]], Path(sys.argv[1]), int(sys.argv[2])
+fsync = os.fsync
+writes = []
+
+def stalling_fsync(descriptor):  # the kill then lands inside an atomic write, its temp file on disk
+    writes.append(descriptor)
+    if len(writes) == stall_write:
+        time.sleep(600)
+    fsync(descriptor)
+
+encode_regions = MeanColourEncoder.encode_regions
+
+def slow_encode_regions(self, image, segmentation):  # same class, same cache key, time to be killed
+    time.sleep(0.05)
+    return encode_regions(self, image, segmentation)
+
+os.fsync = stalling_fsync
+MeanColourEncoder.encode_regions = slow_encode_regions
+build_image_targets(images, HalvesSegmenter(), MeanColourEncoder(), cache, progress=False)
+"""
+
+
+def _run_until_killed(images: List[Path], cache: Path, stall_write: int, until) -> None:
+    """Start a build in another process and SIGKILL it once ``until(cache folder, its PID)`` holds."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
+    args = [sys.executable, "-c", KILLED_WORKER, str(cache), str(stall_write), *map(str, images)]
+    worker = subprocess.Popen(args, cwd=root, env=env, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 300
+    try:
+        while not until(cache / LANGUAGE_KIND, worker.pid):
+            assert worker.poll() is None, f"the worker ended before the kill: {worker.stderr.read().decode()[-2000:]}"
+            assert time.monotonic() < deadline, "the worker made no progress"
+            time.sleep(0.05)
+    finally:
+        worker.send_signal(signal.SIGKILL)
+        worker.wait()
+    assert worker.returncode == -signal.SIGKILL
+
+
+def test_builds_killed_with_sigkill_resume_to_entries_equal_to_fresh_ones(tmp_path):
+    folder = tmp_path / "images"
+    folder.mkdir()
+    images = write_images(folder, [(6, 8), (5, 7), (8, 4)] * 4)
+    cache = tmp_path / "cache"
+    # Killed between two entries, then killed in the middle of writing one (its temp file left behind).
+    _run_until_killed(images, cache, stall_write=0, until=lambda kind, pid: len(entries(kind)) >= 3)
+    _run_until_killed(images, cache, stall_write=2, until=lambda kind, pid: any(kind.glob(f".*-{pid}.*.tmp")))
+    finished = len(entries(cache / LANGUAGE_KIND))
+    assert 4 <= finished < len(images)
+    assert len(list((cache / LANGUAGE_KIND).glob(".*.tmp"))) in (1, 2)  # the first kill may have hit a write too
+
+    segmenter, encoder = HalvesSegmenter(), MeanColourEncoder()
+    resumed = build_image_targets(images, segmenter, encoder, cache, progress=False)
+    assert encoder.calls == len(images) - finished  # only the unfinished images are computed
+    assert not list((cache / LANGUAGE_KIND).glob(".*.tmp"))  # the dead writer's temp file is gone
+    fresh = build_image_targets(images, HalvesSegmenter(), MeanColourEncoder(), tmp_path / "fresh", progress=False)
+    assert len(entries(cache / LANGUAGE_KIND)) == len(images)
+    for path, a, b in zip(images, resumed, fresh):
+        np.testing.assert_array_equal(a.mask_ids, b.mask_ids)
+        np.testing.assert_array_equal(a.table, b.table)
+        np.testing.assert_array_equal(b.table, expected_targets(path).table)
+
+
+def test_stale_temp_files_go_when_the_cache_is_opened_and_live_writers_keep_theirs(images, tmp_path):
+    import subprocess
+    import sys
+
+    cache = tmp_path / "cache"
+    build_image_targets(images, HalvesSegmenter(), MeanColourEncoder(), cache, progress=False)
+    folder = cache / LANGUAGE_KIND
+    dead_pid = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                                  text=True, check=True).stdout)
+    name = entries(folder)[0].name
+    hour_ago = cache_module.time.time() - cache_module.STALE_TEMP_AGE_S - 60
+    temps = {
+        "dead writer": (f".{name}.{cache_module.HOST}-{dead_pid}.abc12345.tmp", None),
+        "live writer (this process)": (f".{name}.{cache_module.HOST}-{os.getpid()}.abc12345.tmp", None),
+        "another host, fresh": (f".{name}.otherhost-{dead_pid}.abc12345.tmp", None),
+        "another host, an hour old": (f".{name}.otherhost-{dead_pid}.def12345.tmp", hour_ago),
+        "unnamed writer, fresh": (f".{name[:-4]}.xyz789ab.tmp", None),
+        "unnamed writer, an hour old": (f".{name[:-4]}.xyz000ab.tmp", hour_ago),
+    }
+    for file_name, mtime in temps.values():
+        (folder / file_name).write_bytes(b"half an entry")
+        if mtime is not None:
+            os.utime(folder / file_name, (mtime, mtime))
+    segmenter = HalvesSegmenter()
+    build_image_targets(images, segmenter, MeanColourEncoder(), cache, progress=False)  # opens the cache
+    assert segmenter.calls == 0
+    kept = {path.name for path in folder.glob(".*.tmp")}
+    expected = {temps[k][0] for k in ("live writer (this process)", "another host, fresh", "unnamed writer, fresh")}
+    assert kept == expected
+    assert len(entries(folder)) == 3
+    assert cache_module.remove_stale_temp_files(tmp_path / "no such folder") == 0
 
 
 def test_atomic_write_leaves_the_old_entry_when_the_final_rename_fails(tmp_path, monkeypatch):

@@ -29,6 +29,7 @@ from o3drf_nerfstudio.targets.cache import (
     load_entry,
     read_dense_targets,
     read_image_targets,
+    remove_stale_temp_files,
     save_dense_targets,
     save_image_targets,
     sha256_hex,
@@ -88,6 +89,7 @@ def _build_entries(
 ) -> List[EntryT]:
     entries: List[EntryT] = []
     cached = computed = 0
+    remove_stale_temp_files(folder)
     with _progress_bar(progress) as bar:
         task = bar.add_task(f"{kind} targets", total=len(image_paths), cached=0, computed=0)
         for image_path in image_paths:

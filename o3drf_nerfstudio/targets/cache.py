@@ -5,8 +5,9 @@ features) in a folder the caller picks (by default ``<dataset>/.o3drf_cache``). 
 the image's BYTES, the backends' ``cache_key()``s, the overlap policy and ``FORMAT_VERSION``: moving or renaming
 the dataset keeps its cache, and changing any setting that changes the targets gives new entries instead of
 stale ones. Entries are written atomically (temp file in the same folder, then ``os.replace``), so a killed
-build loses at most the image it was working on. Reading checks everything a later stage relies on; an entry
-that fails is reported once, deleted and recomputed by the caller.
+build loses at most the image it was working on; the temp file a kill leaves behind names its writer (host and
+PID) and is removed the next time the folder is opened, once that writer is gone. Reading checks everything a
+later stage relies on; an entry that fails is reported once, deleted and recomputed by the caller.
 """
 
 from __future__ import annotations
@@ -16,10 +17,13 @@ import hashlib
 import json
 import logging
 import os
+import re
+import socket
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Dict, Mapping, Optional, Tuple, TypeVar
+from typing import Any, Callable, Dict, Iterator, Mapping, Optional, Tuple, TypeVar
 
 import numpy as np
 from jaxtyping import Float16, Int32
@@ -32,6 +36,11 @@ LANGUAGE_KIND = "language"
 DENSE_KIND = "dense"
 UNIT_NORM_TOLERANCE = 1e-2
 """fp16 rounding moves a unit vector's norm by ~1e-3 at most; anything further off was not normalised."""
+STALE_TEMP_AGE_S = 3600.0
+"""A temp file untouched this long is abandoned whoever wrote it: one entry is written in well under a second."""
+HOST = re.sub(r"[^A-Za-z0-9_]", "_", socket.gethostname()) or "host"
+TEMP_NAME = re.compile(r"^\.(?P<target>.+)\.(?P<host>[A-Za-z0-9_]+)-(?P<pid>\d+)\.[^.]+\.tmp$")
+"""``.<target name>.<host>-<pid>.<random>.tmp``, as ``atomic_file`` names its temp files."""
 
 
 class CacheEntryError(ValueError):
@@ -73,15 +82,19 @@ def entry_path(folder: Path, key: str) -> Path:
     return Path(folder) / f"{key}.npz"
 
 
-def write_entry(path: Path, key: str, arrays: Mapping[str, np.ndarray]) -> None:
-    """Write ``arrays`` (plus the key and format version) to ``path`` atomically."""
+@contextlib.contextmanager
+def atomic_file(path: Path) -> Iterator[Any]:
+    """A binary file that appears at ``path`` complete or not at all (temp file beside it, fsync, ``os.replace``).
+
+    The temp file's name carries this host and PID so that ``remove_stale_temp_files`` can tell a dead writer's
+    leftovers from a live writer's work in progress.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
-    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp")
+    prefix = f".{path.name}.{HOST}-{os.getpid()}."
+    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=prefix, suffix=".tmp")
     try:
         with os.fdopen(descriptor, "wb") as file:
-            np.savez_compressed(
-                file, key=np.array(key), format_version=np.array(FORMAT_VERSION, dtype=np.int64), **arrays
-            )
+            yield file
             file.flush()
             os.fsync(file.fileno())
         os.replace(temporary, path)
@@ -89,6 +102,47 @@ def write_entry(path: Path, key: str, arrays: Mapping[str, np.ndarray]) -> None:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(temporary)
         raise
+
+
+def write_entry(path: Path, key: str, arrays: Mapping[str, np.ndarray]) -> None:
+    """Write ``arrays`` (plus the key and format version) to ``path`` atomically."""
+    with atomic_file(path) as file:
+        np.savez_compressed(file, key=np.array(key), format_version=np.array(FORMAT_VERSION, dtype=np.int64), **arrays)
+
+
+def _process_is_running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def remove_stale_temp_files(folder: Path) -> int:
+    """Delete the temp files that killed writers left in ``folder``; return how many.
+
+    A temp file goes when its writer is known to be gone (this host, PID not running) or when nobody has touched
+    it for ``STALE_TEMP_AGE_S`` (another host's, or an unnamed one); a live writer's file in progress stays.
+    """
+    if not folder.is_dir():
+        return 0
+    removed = 0
+    now = time.time()
+    for temporary in folder.glob(".*.tmp"):
+        match = TEMP_NAME.match(temporary.name)
+        writer_gone = bool(match) and match["host"] == HOST and not _process_is_running(int(match["pid"]))
+        try:
+            abandoned = now - temporary.stat().st_mtime > STALE_TEMP_AGE_S
+            if writer_gone or abandoned:
+                temporary.unlink()
+                removed += 1
+        except FileNotFoundError:  # its writer just renamed it into place
+            continue
+    if removed:
+        LOGGER.info("Removed %d temp files left by interrupted runs in %s", removed, folder)
+    return removed
 
 
 def read_entry(path: Path, key: str, names: Tuple[str, ...]) -> Dict[str, np.ndarray]:
