@@ -348,34 +348,35 @@ def test_an_interrupted_build_keeps_finished_images_and_the_rerun_does_only_the_
 KILLED_WORKER = """
 import os, sys, time
 from pathlib import Path
-import numpy as np
 from tests.test_target_cache import HalvesSegmenter, MeanColourEncoder
 from o3drf_nerfstudio.targets.builder import build_image_targets
 
-images, cache, stall_write = [Path(p) for p in sys.argv[3:]], Path(sys.argv[1]), int(sys.argv[2])
-fsync = os.fsync
-writes = []
+cache, stall_encode, stall_write = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
+images = [Path(p) for p in sys.argv[4:]]
+fsync, encode_regions = os.fsync, MeanColourEncoder.encode_regions
+calls = {"fsync": 0, "encode": 0}
 
-def stalling_fsync(descriptor):  # the kill then lands inside an atomic write, its temp file on disk
-    writes.append(descriptor)
-    if len(writes) == stall_write:
+def stalling_fsync(descriptor):  # stalls inside an atomic write: the kill leaves its temp file on disk
+    calls["fsync"] += 1
+    if calls["fsync"] == stall_write:
         time.sleep(600)
     fsync(descriptor)
 
-encode_regions = MeanColourEncoder.encode_regions
-
-def slow_encode_regions(self, image, segmentation):  # same class, same cache key, time to be killed
-    time.sleep(0.05)
+def stalling_encode_regions(self, image, segmentation):  # stalls between two entries (same class, same key)
+    calls["encode"] += 1
+    if calls["encode"] == stall_encode:
+        time.sleep(600)
     return encode_regions(self, image, segmentation)
 
 os.fsync = stalling_fsync
-MeanColourEncoder.encode_regions = slow_encode_regions
+MeanColourEncoder.encode_regions = stalling_encode_regions
 build_image_targets(images, HalvesSegmenter(), MeanColourEncoder(), cache, progress=False)
 """
 
 
-def _run_until_killed(images: List[Path], cache: Path, stall_write: int, until) -> None:
-    """Start a build in another process and SIGKILL it once ``until(cache folder, its PID)`` holds."""
+def _run_until_killed(images: List[Path], cache: Path, stall_encode: int, stall_write: int, until) -> None:
+    """Build in another process that stalls at its ``stall_encode``-th encoding or ``stall_write``-th write;
+    SIGKILL it once ``until(cache folder, its PID)`` holds."""
     import signal
     import subprocess
     import sys
@@ -383,13 +384,13 @@ def _run_until_killed(images: List[Path], cache: Path, stall_write: int, until) 
 
     root = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
-    args = [sys.executable, "-c", KILLED_WORKER, str(cache), str(stall_write), *map(str, images)]
+    args = [sys.executable, "-c", KILLED_WORKER, str(cache), str(stall_encode), str(stall_write), *map(str, images)]
     worker = subprocess.Popen(args, cwd=root, env=env, stderr=subprocess.PIPE)
-    deadline = time.monotonic() + 300
+    deadline = time.monotonic() + 600
     try:
         while not until(cache / LANGUAGE_KIND, worker.pid):
             assert worker.poll() is None, f"the worker ended before the kill: {worker.stderr.read().decode()[-2000:]}"
-            assert time.monotonic() < deadline, "the worker made no progress"
+            assert time.monotonic() < deadline, "the worker did not reach its stall"
             time.sleep(0.05)
     finally:
         worker.send_signal(signal.SIGKILL)
@@ -402,16 +403,17 @@ def test_builds_killed_with_sigkill_resume_to_entries_equal_to_fresh_ones(tmp_pa
     folder.mkdir()
     images = write_images(folder, [(6, 8), (5, 7), (8, 4)] * 4)
     cache = tmp_path / "cache"
-    # Killed between two entries, then killed in the middle of writing one (its temp file left behind).
-    _run_until_killed(images, cache, stall_write=0, until=lambda kind, pid: len(entries(kind)) >= 3)
-    _run_until_killed(images, cache, stall_write=2, until=lambda kind, pid: any(kind.glob(f".*-{pid}.*.tmp")))
-    finished = len(entries(cache / LANGUAGE_KIND))
-    assert 4 <= finished < len(images)
-    assert len(list((cache / LANGUAGE_KIND).glob(".*.tmp"))) in (1, 2)  # the first kill may have hit a write too
+    # Killed between two entries (3 written), then in the middle of writing the 5th (its temp file left behind).
+    _run_until_killed(images, cache, 4, 0, until=lambda kind, pid: len(entries(kind)) == 3)
+    _run_until_killed(
+        images, cache, 0, 2, until=lambda kind, pid: len(entries(kind)) == 4 and any(kind.glob(f".*-{pid}.*.tmp"))
+    )
+    assert len(entries(cache / LANGUAGE_KIND)) == 4
+    assert len(list((cache / LANGUAGE_KIND).glob(".*.tmp"))) == 1
 
     segmenter, encoder = HalvesSegmenter(), MeanColourEncoder()
     resumed = build_image_targets(images, segmenter, encoder, cache, progress=False)
-    assert encoder.calls == len(images) - finished  # only the unfinished images are computed
+    assert encoder.calls == len(images) - 4  # only the unfinished images are computed
     assert not list((cache / LANGUAGE_KIND).glob(".*.tmp"))  # the dead writer's temp file is gone
     fresh = build_image_targets(images, HalvesSegmenter(), MeanColourEncoder(), tmp_path / "fresh", progress=False)
     assert len(entries(cache / LANGUAGE_KIND)) == len(images)
