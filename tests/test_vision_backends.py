@@ -17,7 +17,7 @@ import torch
 from PIL import Image
 
 from o3drf_nerfstudio.encoders import openclip as openclip_module
-from o3drf_nerfstudio.encoders.base import Segmentation, Segmenter
+from o3drf_nerfstudio.encoders.base import Segmentation, Segmenter, weights_fingerprint
 from o3drf_nerfstudio.encoders.dino import (
     DINOExtractorConfig,
     interpolate_pos_embed,
@@ -26,6 +26,7 @@ from o3drf_nerfstudio.encoders.dino import (
 from o3drf_nerfstudio.encoders.openclip import OpenCLIPEncoderConfig, clip_input, resolve_openclip_weights
 from o3drf_nerfstudio.encoders.sam import SAMSegmenterConfig, sam_settings
 from o3drf_nerfstudio.targets.builder import build_image_targets
+from o3drf_nerfstudio.targets.lazy_backends import lazy_weights_backend
 
 
 def random_image(height: int, width: int, seed: int = 0) -> np.ndarray:
@@ -105,7 +106,10 @@ def test_openclip_loads_a_local_checkpoint(tmp_path):
     loaded = OpenCLIPEncoderConfig(model_name="ViT-S-32", checkpoint=checkpoint).setup()
     source.model.load_state_dict(perturbed)
     torch.testing.assert_close(loaded.encode_text(["a lamp"]), source.encode_text(["a lamp"]), atol=1e-6, rtol=0)
-    assert loaded.settings()["checkpoint"] == str(checkpoint.resolve())
+    assert loaded.settings()["weights"] == weights_fingerprint(checkpoint)
+    # The key the target cache looks entries up with, before any model is built, is the loaded encoder's key.
+    config = OpenCLIPEncoderConfig(model_name="ViT-S-32", checkpoint=checkpoint)
+    assert lazy_weights_backend(config, load=None, cache_root=tmp_path).cache_key == loaded.cache_key()
 
 
 def test_openclip_missing_weights_name_the_file_and_the_command(tmp_path, monkeypatch):
@@ -173,11 +177,11 @@ def sam_build(tmp_path_factory, clip_encoder):
     Image.fromarray(random_image(24, 40, seed=2)).save(image_path)
     segmenter = RecordingSegmenter(SAM_TEST_CONFIG.setup(device="cpu"))
     targets = build_image_targets([image_path], segmenter, clip_encoder, folder / "cache", progress=False)
-    return segmenter.outputs[0], targets[0]
+    return segmenter.outputs[0], targets[0], segmenter.segmenter
 
 
 def test_sam_returns_boolean_masks_of_the_image_size(sam_build):
-    segmentation, _ = sam_build
+    segmentation, _, _ = sam_build
     assert isinstance(segmentation, Segmentation)
     assert segmentation.masks.dtype == np.bool_
     assert segmentation.masks.ndim == 3 and segmentation.masks.shape[1:] == (24, 40)
@@ -185,7 +189,7 @@ def test_sam_returns_boolean_masks_of_the_image_size(sam_build):
 
 
 def test_sam_and_clip_targets_are_consistent(sam_build):
-    segmentation, targets = sam_build
+    segmentation, targets, _ = sam_build
     nonempty = int(segmentation.masks.any(axis=(1, 2)).sum())
     assert targets.table.shape == (nonempty, 512) and targets.table.dtype == np.float16
     assert targets.mask_ids.shape == (24, 40) and targets.mask_ids.dtype == np.int32
@@ -280,6 +284,7 @@ def test_dino_loads_a_local_checkpoint(tmp_path, dino_extractor):
     perturbed = {name: value + 0.01 for name, value in dino_extractor.model.state_dict().items()}
     torch.save(perturbed, checkpoint)
     loaded = DINOExtractorConfig(checkpoint=checkpoint, load_size=40).setup()
+    assert loaded.settings()["weights"] == weights_fingerprint(checkpoint)
     image = random_image(30, 50, seed=3)
     expected_model = timm.create_model("vit_small_patch8_224_dino", pretrained=False)
     expected_model.load_state_dict(perturbed)
@@ -297,3 +302,37 @@ def test_dino_missing_weights_name_the_file(tmp_path, monkeypatch):
     assert "https://dl.fbaipublicfiles.com/dino/dino_deitsmall8_pretrain/dino_deitsmall8_pretrain.pth" in message
     with pytest.raises(FileNotFoundError, match="elsewhere.pth"):
         DINOExtractorConfig(checkpoint=tmp_path / "elsewhere.pth").setup()
+
+
+# ------------------------------------------------------------------------- before any model is built
+
+
+def test_backends_settings_are_known_before_their_models_are_built(clip_encoder, dino_extractor, sam_build):
+    """What keys the cache without loading (``cache_settings``) is what the built backend reports."""
+    assert clip_encoder.settings() == {**clip_encoder.config.cache_settings(), "weights": None}
+    assert clip_encoder.config.cache_settings()["input_size"] == [224, 224] == list(clip_encoder.input_size)
+    assert dino_extractor.settings() == {**dino_extractor.config.cache_settings(), "weights": None}
+    segmenter = sam_build[2]
+    assert segmenter.settings() == {**segmenter.config.cache_settings(), "weights": None}
+    for backend in (clip_encoder, dino_extractor, segmenter):
+        lazy = lazy_weights_backend(backend.config, load=None, cache_root=Path("unused"))
+        assert lazy.cache_key == backend.cache_key()
+
+
+
+def test_check_weights_reports_missing_weights_without_building_a_model(tmp_path, monkeypatch):
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path))
+    monkeypatch.setattr(openclip_module, "HF_CACHE_DIR", tmp_path / "hf")
+    monkeypatch.setattr(openclip_module, "URL_CACHE_DIR", tmp_path / "clip")
+    monkeypatch.chdir(tmp_path)
+    for config, expected in (
+        (SAMSegmenterConfig(), tmp_path / "sam_vit_h_4b8939.pth"),
+        (OpenCLIPEncoderConfig(), "open_clip_model.safetensors"),
+        (DINOExtractorConfig(), tmp_path / "hub" / "checkpoints" / "dino_deitsmall8_pretrain.pth"),
+    ):
+        with pytest.raises(FileNotFoundError) as checked:
+            config.check_weights()
+        with pytest.raises(FileNotFoundError) as built:
+            config.setup()
+        assert str(expected) in str(checked.value) and str(checked.value) == str(built.value)
+        dataclasses.replace(config, random_weights=True).check_weights()  # random weights need no file

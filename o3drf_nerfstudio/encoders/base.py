@@ -8,10 +8,11 @@ label backends (``labels.py``) are ground-truth stand-ins with the same interfac
 from __future__ import annotations
 
 import abc
+import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Protocol, Sequence
 
 import numpy as np
 import torch
@@ -36,6 +37,9 @@ class Segmentation:
     @property
     def num_masks(self) -> int:
         return int(self.masks.shape[0])
+
+
+FINGERPRINT_BLOCK_BYTES = 1 << 20
 
 
 class Backend(abc.ABC):
@@ -89,3 +93,43 @@ def weights_missing_error(what: str, expected: Path, how: str) -> FileNotFoundEr
         f"{what} weights not found at '{expected}'. o3drf never downloads weights while a model is built. "
         f"Obtain them with: {how}  and pass the path in the config."
     )
+
+
+def weights_fingerprint(path: Path) -> str:
+    """What a weights file IS, not where it lies: its size and the sha256 of its first and last MiB.
+
+    Two MiB stand for a multi-GB file because torch checkpoints are zip archives whose central directory, at the
+    end, holds every tensor's CRC-32; safetensors files start with a header of every tensor's offsets. A copy or
+    a move of the file keeps its fingerprint; a different file of the same size differs in those bytes.
+    """
+    path = Path(path)
+    size = path.stat().st_size
+    digest = hashlib.sha256()
+    with open(path, "rb") as file:
+        digest.update(file.read(FINGERPRINT_BLOCK_BYTES))
+        if size > FINGERPRINT_BLOCK_BYTES:
+            file.seek(max(FINGERPRINT_BLOCK_BYTES, size - FINGERPRINT_BLOCK_BYTES))
+            digest.update(file.read())
+    return f"{size}-{digest.hexdigest()}"
+
+
+class WeightsBackendConfig(Protocol):
+    """The config of a backend with weights (SAM, OpenCLIP, DINO): what keys its targets, known WITHOUT loading.
+
+    Its backend's ``settings()`` are ``{**cache_settings(), "weights": weights_fingerprint(weights_file())}``
+    (``"weights": None`` when ``weights_file()`` is None), so a cache key can be had before the weights load.
+    """
+
+    @property
+    def backend_name(self) -> str:
+        """The backend's class name, as ``Backend.cache_key`` records it."""
+
+    def cache_settings(self) -> Dict[str, Any]:
+        """Everything but the weights' content that determines the output."""
+
+    def weights_file(self) -> Optional[Path]:
+        """The file whose CONTENT identifies the weights; None when ``cache_settings`` already does (random
+        weights, a published pretrained tag)."""
+
+    def check_weights(self) -> None:
+        """``weights_missing_error`` (naming the file and where to get it) unless the weights are on disk."""

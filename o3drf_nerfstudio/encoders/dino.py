@@ -27,7 +27,7 @@ from PIL import Image
 
 from nerfstudio.configs.base_config import InstantiateConfig
 
-from o3drf_nerfstudio.encoders.base import DenseFeatureExtractor, weights_missing_error
+from o3drf_nerfstudio.encoders.base import DenseFeatureExtractor, weights_fingerprint, weights_missing_error
 
 RANDOM_WEIGHTS_SEED = 0
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -89,6 +89,35 @@ class DINOExtractorConfig(InstantiateConfig):
     def feature_dim(self) -> int:
         return DINO_VARIANTS[self.model_type].feature_dim
 
+    @property
+    def backend_name(self) -> str:
+        return self._target.__name__
+
+    def cache_settings(self) -> Dict[str, Any]:
+        """What determines the features besides the weights' content (not the checkpoint's path)."""
+        return {
+            "model_type": self.model_type,
+            "random_weights": self.random_weights,
+            "load_size": self.load_size,
+            "resize": "shorter_side_lanczos",
+            "facet": self.facet,
+        }
+
+    def weights_file(self) -> Optional[Path]:
+        if self.random_weights:
+            return None
+        return Path(self.checkpoint or default_dino_checkpoint(self.model_type)).expanduser()
+
+    def check_weights(self) -> None:
+        if self.model_type not in DINO_VARIANTS:
+            raise ValueError(f"unknown DINO model_type '{self.model_type}'; choose one of {list(DINO_VARIANTS)}")
+        if self.load_size < 1:
+            raise ValueError(f"load_size must be >= 1, got {self.load_size}")
+        checkpoint = self.weights_file()
+        if checkpoint is not None and not checkpoint.is_file():
+            url = DINO_VARIANTS[self.model_type].url
+            raise weights_missing_error(f"DINO {self.model_type}", checkpoint, f"wget {url} -P {checkpoint.parent}")
+
 
 def default_dino_checkpoint(model_type: str) -> Path:
     return Path(torch.hub.get_dir()) / "checkpoints" / DINO_VARIANTS[model_type].weights_file
@@ -121,23 +150,13 @@ class DINOExtractor(DenseFeatureExtractor):
     """Image -> [H'/p, W'/p, C] DINO features, H' x W' the image resized to ``load_size`` on its shorter side."""
 
     def __init__(self, config: DINOExtractorConfig, device: str = "cpu") -> None:
-        if config.model_type not in DINO_VARIANTS:
-            raise ValueError(f"unknown DINO model_type '{config.model_type}'; choose one of {list(DINO_VARIANTS)}")
-        if config.load_size < 1:
-            raise ValueError(f"load_size must be >= 1, got {config.load_size}")
+        config.check_weights()
         self.config = config
         self.device = torch.device(device)
         variant = DINO_VARIANTS[config.model_type]
         self.feature_dim = variant.feature_dim
-        self.checkpoint: Optional[Path] = None
-        if not config.random_weights:
-            self.checkpoint = Path(config.checkpoint or default_dino_checkpoint(config.model_type)).expanduser()
-            if not self.checkpoint.is_file():
-                raise weights_missing_error(
-                    f"DINO {config.model_type}",
-                    self.checkpoint,
-                    f"wget {variant.url} -P {self.checkpoint.parent}",
-                )
+        self.checkpoint = config.weights_file()
+        self.weights = None if self.checkpoint is None else weights_fingerprint(self.checkpoint)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(RANDOM_WEIGHTS_SEED)
             model = timm.create_model(variant.timm_name, pretrained=False)
@@ -153,14 +172,7 @@ class DINOExtractor(DenseFeatureExtractor):
         self.patch_size = int(model.patch_embed.patch_size[0])
 
     def settings(self) -> Dict[str, Any]:
-        return {
-            "model_type": self.config.model_type,
-            "checkpoint": None if self.checkpoint is None else str(self.checkpoint.resolve()),
-            "random_weights": self.config.random_weights,
-            "load_size": self.config.load_size,
-            "resize": "shorter_side_lanczos",
-            "facet": self.config.facet,
-        }
+        return {**self.config.cache_settings(), "weights": self.weights}
 
     def preprocess(self, image: UInt8[np.ndarray, "H W 3"]) -> Float[torch.Tensor, "1 3 h w"]:
         height, width = resized_size(image.shape[0], image.shape[1], self.config.load_size)

@@ -22,7 +22,7 @@ from PIL import Image
 
 from nerfstudio.configs.base_config import InstantiateConfig
 
-from o3drf_nerfstudio.encoders.base import ImageTextEncoder, Segmentation, weights_missing_error
+from o3drf_nerfstudio.encoders.base import ImageTextEncoder, Segmentation, weights_fingerprint, weights_missing_error
 from o3drf_nerfstudio.targets.crops import masked_square_crops
 
 RANDOM_WEIGHTS_SEED = 0
@@ -49,6 +49,50 @@ class OpenCLIPEncoderConfig(InstantiateConfig):
     """Seeded random weights: for tests and benchmarks only (embeddings carry no meaning)."""
     batch_size: int = 64
     """Crops encoded per forward pass."""
+
+    @property
+    def backend_name(self) -> str:
+        return self._target.__name__
+
+    def cache_settings(self) -> Dict[str, Any]:
+        return openclip_settings(self)
+
+    def weights_file(self) -> Optional[Path]:
+        """An explicit checkpoint is identified by its content; cached weights by their pretrained tag."""
+        if self.random_weights or self.checkpoint is None:
+            return None
+        return Path(self.checkpoint).expanduser()
+
+    def check_weights(self) -> None:
+        model_config(self.model_name)
+        if not self.random_weights:
+            resolve_openclip_weights(self.model_name, self.pretrained, self.checkpoint)
+
+
+def model_config(model_name: str) -> Dict[str, Any]:
+    """open_clip's architecture config of ``model_name``; ValueError naming the choices if it has none."""
+    config = open_clip.get_model_config(model_name)
+    if config is None:
+        raise ValueError(f"Unknown OpenCLIP model '{model_name}' (see open_clip.list_models())")
+    return config
+
+
+def openclip_settings(config: OpenCLIPEncoderConfig) -> Dict[str, Any]:
+    """What determines the embeddings besides an explicit checkpoint's content, from open_clip's registries alone
+    (no model is built). The checkpoint's path is not one of them."""
+    architecture = model_config(config.model_name)
+    pretrained_cfg = open_clip.get_pretrained_cfg(config.model_name, config.pretrained)
+    image_size = architecture["vision_cfg"]["image_size"]
+    return {
+        "model_name": config.model_name,
+        "pretrained": config.pretrained,
+        "random_weights": config.random_weights,
+        "crop": "tight_square_black_background",
+        "input_size": list(image_size) if isinstance(image_size, (tuple, list)) else [image_size, image_size],
+        "interpolation": pretrained_cfg.get("interpolation", "bicubic"),
+        # OpenAI's weights were trained with QuickGELU; open_clip only warns when the architecture lacks it.
+        "quick_gelu": bool(pretrained_cfg.get("quick_gelu", False) or architecture.get("quick_gelu", False)),
+    }
 
 
 def resolve_openclip_weights(
@@ -117,10 +161,8 @@ class OpenCLIPEncoder(ImageTextEncoder):
     def __init__(self, config: OpenCLIPEncoderConfig, device: str = "cpu") -> None:
         self.config = config
         self.device = torch.device(device)
-        model_config = open_clip.get_model_config(config.model_name)
-        if model_config is None:
-            raise ValueError(f"Unknown OpenCLIP model '{config.model_name}' (see open_clip.list_models())")
-        text_config = model_config.get("text_cfg", {})
+        architecture = model_config(config.model_name)
+        text_config = architecture.get("text_cfg", {})
         if text_config.get("hf_tokenizer_name") or text_config.get("hf_model_name"):
             raise ValueError(
                 f"OpenCLIP model '{config.model_name}' needs Hugging Face transformers files for its text tower; "
@@ -131,9 +173,11 @@ class OpenCLIPEncoder(ImageTextEncoder):
         weights = None
         if not config.random_weights:
             weights = resolve_openclip_weights(config.model_name, config.pretrained, config.checkpoint)
+        explicit = config.weights_file()
+        self.weights = None if explicit is None else weights_fingerprint(explicit)
+        self.settings_without_weights = openclip_settings(config)
         pretrained_cfg = open_clip.get_pretrained_cfg(config.model_name, config.pretrained)
-        # OpenAI's weights were trained with QuickGELU; open_clip only warns when the architecture lacks it.
-        self.quick_gelu = bool(pretrained_cfg.get("quick_gelu", False) or model_config.get("quick_gelu", False))
+        self.quick_gelu = bool(self.settings_without_weights["quick_gelu"])
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(RANDOM_WEIGHTS_SEED)
             model = open_clip.create_model(
@@ -143,29 +187,22 @@ class OpenCLIPEncoder(ImageTextEncoder):
             open_clip.load_checkpoint(model, str(weights))
         self.model = model.eval().to(self.device)
         self.tokenizer = open_clip.get_tokenizer(config.model_name)
-        self.embedding_dim = int(model_config["embed_dim"])
+        self.embedding_dim = int(architecture["embed_dim"])
         image_size = model.visual.image_size
         self.input_size = tuple(image_size) if isinstance(image_size, (tuple, list)) else (image_size, image_size)
+        if list(self.input_size) != self.settings_without_weights["input_size"]:
+            raise RuntimeError(  # the cache key would misdescribe the crops' size
+                f"open_clip built {config.model_name} for {self.input_size} px inputs, its config says "
+                f"{self.settings_without_weights['input_size']}"
+            )
         self.mean = tuple(pretrained_cfg.get("mean", open_clip.OPENAI_DATASET_MEAN))
         self.std = tuple(pretrained_cfg.get("std", open_clip.OPENAI_DATASET_STD))
-        self.interpolation = pretrained_cfg.get("interpolation", "bicubic")
+        self.interpolation = self.settings_without_weights["interpolation"]
         if self.interpolation not in RESAMPLING:
             raise ValueError(f"unsupported CLIP resize interpolation '{self.interpolation}'")
 
     def settings(self) -> Dict[str, Any]:
-        checkpoint = None
-        if self.config.checkpoint is not None and not self.config.random_weights:
-            checkpoint = str(Path(self.config.checkpoint).expanduser().resolve())
-        return {
-            "model_name": self.config.model_name,
-            "pretrained": self.config.pretrained,
-            "checkpoint": checkpoint,
-            "random_weights": self.config.random_weights,
-            "crop": "tight_square_black_background",
-            "input_size": list(self.input_size),
-            "interpolation": self.interpolation,
-            "quick_gelu": self.quick_gelu,
-        }
+        return {**self.settings_without_weights, "weights": self.weights}
 
     @torch.no_grad()
     def encode_text(self, texts: Sequence[str]) -> Float[torch.Tensor, "N D"]:

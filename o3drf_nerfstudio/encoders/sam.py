@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Literal, Type
+from typing import Any, Dict, Literal, Optional, Type
 
 import numpy as np
 import torch
@@ -17,7 +17,7 @@ from segment_anything import SamAutomaticMaskGenerator, sam_model_registry
 
 from nerfstudio.configs.base_config import InstantiateConfig
 
-from o3drf_nerfstudio.encoders.base import Segmentation, Segmenter, weights_missing_error
+from o3drf_nerfstudio.encoders.base import Segmentation, Segmenter, weights_fingerprint, weights_missing_error
 
 RANDOM_WEIGHTS_SEED = 0
 SAM_CHECKPOINT_URLS = {
@@ -43,15 +43,41 @@ class SAMSegmenterConfig(InstantiateConfig):
     points_per_batch: int = 64
     """Prompts decoded together: memory/speed only, does not change the masks."""
     pred_iou_thresh: float = 0.88
+    """Masks whose predicted IoU (SAM's own quality estimate) is below this are dropped."""
     stability_score_thresh: float = 0.95
+    """Masks whose stability (IoU between the mask at two logit cut-offs) is below this are dropped."""
     stability_score_offset: float = 1.0
+    """How far apart the two cut-offs of the stability score are, in logits."""
     box_nms_thresh: float = 0.7
+    """Box IoU above which non-maximum suppression drops the weaker of two masks."""
     crop_n_layers: int = 0
+    """If > 0, SAM also runs on 2^layer x 2^layer crops of the image per layer (slower, more small masks)."""
     crop_nms_thresh: float = 0.7
+    """Box IoU for the suppression between masks of different crops."""
     crop_overlap_ratio: float = 512 / 1500
+    """How much neighbouring crops overlap, as a fraction of the image's size."""
     crop_n_points_downscale_factor: int = 1
+    """The prompt grid of crop layer n has points_per_side / factor^n points per side."""
     min_mask_region_area: int = 0
     """If > 0, holes and islands smaller than this many pixels are removed (uses OpenCV)."""
+
+    @property
+    def backend_name(self) -> str:
+        return self._target.__name__
+
+    def cache_settings(self) -> Dict[str, Any]:
+        return sam_settings(self)
+
+    def weights_file(self) -> Optional[Path]:
+        return None if self.random_weights else Path(self.checkpoint).expanduser()
+
+    def check_weights(self) -> None:
+        if self.model_type not in SAM_CHECKPOINT_URLS:
+            raise ValueError(f"unknown SAM model_type '{self.model_type}'; choose one of {list(SAM_CHECKPOINT_URLS)}")
+        checkpoint = self.weights_file()
+        if checkpoint is not None and not checkpoint.is_file():
+            url = SAM_CHECKPOINT_URLS[self.model_type]
+            raise weights_missing_error(f"SAM {self.model_type}", checkpoint.absolute(), f"wget {url}")
 
 
 def generator_kwargs(config: SAMSegmenterConfig) -> Dict[str, Any]:
@@ -72,32 +98,25 @@ def generator_kwargs(config: SAMSegmenterConfig) -> Dict[str, Any]:
 
 
 def sam_settings(config: SAMSegmenterConfig) -> Dict[str, Any]:
-    """What determines the masks: the weights and every generator argument except the batch size."""
+    """What determines the masks besides the weights' content: every generator argument but the batch size.
+
+    The checkpoint's path is not one of them (a moved checkpoint makes the same masks)."""
     generator = {key: value for key, value in generator_kwargs(config).items() if key != "points_per_batch"}
-    checkpoint = None if config.random_weights else str(Path(config.checkpoint).expanduser().resolve())
-    return {
-        "model_type": config.model_type,
-        "checkpoint": checkpoint,
-        "random_weights": config.random_weights,
-        **generator,
-    }
+    return {"model_type": config.model_type, "random_weights": config.random_weights, **generator}
 
 
 class SAMSegmenter(Segmenter):
     """Image -> SAM's automatic masks, in the generator's output order."""
 
     def __init__(self, config: SAMSegmenterConfig, device: str = "cpu") -> None:
-        if config.model_type not in SAM_CHECKPOINT_URLS:
-            raise ValueError(f"unknown SAM model_type '{config.model_type}'; choose one of {list(SAM_CHECKPOINT_URLS)}")
+        config.check_weights()
         self.config = config
-        checkpoint = Path(config.checkpoint).expanduser()
-        if not config.random_weights and not checkpoint.is_file():
-            url = SAM_CHECKPOINT_URLS[config.model_type]
-            raise weights_missing_error(f"SAM {config.model_type}", checkpoint.absolute(), f"wget {url}")
+        checkpoint = config.weights_file()
+        self.weights = None if checkpoint is None else weights_fingerprint(checkpoint)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(RANDOM_WEIGHTS_SEED)
             sam = sam_model_registry[config.model_type](checkpoint=None)
-        if not config.random_weights:
+        if checkpoint is not None:
             state_dict = torch.load(checkpoint, map_location="cpu", weights_only=True)
             try:
                 sam.load_state_dict(state_dict)
@@ -109,7 +128,7 @@ class SAMSegmenter(Segmenter):
         self.generator = SamAutomaticMaskGenerator(sam, **generator_kwargs(config))
 
     def settings(self) -> Dict[str, Any]:
-        return sam_settings(self.config)
+        return {**sam_settings(self.config), "weights": self.weights}
 
     @torch.no_grad()
     def segment(self, image: UInt8[np.ndarray, "H W 3"], image_path: Path) -> Segmentation:

@@ -1,7 +1,10 @@
 """Training images -> cached supervision targets (SAM masks -> crops -> CLIP table; DINO features).
 
-Each image is looked up in the cache first and computed only when its entry is missing or invalid; every
-computed entry is written before the next image starts, so an interrupted build resumes where it stopped.
+A build runs in two passes per kind of target (``TargetPlan``): every image is first looked up in the cache
+(the folder's stale temp files are removed as it is opened), then the images without a valid entry are computed,
+each entry written before the next image starts, so an interrupted build resumes where it stopped. Between the
+two passes the backends that have anything to compute check their weights, all of them before the first image
+(``build_training_targets``); a backend whose targets are all cached is never loaded.
 """
 
 from __future__ import annotations
@@ -9,7 +12,7 @@ from __future__ import annotations
 import io
 import logging
 from pathlib import Path
-from typing import Callable, List, Mapping, Sequence, Tuple, TypeVar, Union
+from typing import Callable, Generic, List, Mapping, Optional, Sequence, Tuple, TypeVar, Union
 
 import numpy as np
 from jaxtyping import Float16, Int32, UInt8
@@ -36,6 +39,7 @@ from o3drf_nerfstudio.targets.cache import (
     validate_dense_targets,
     validate_image_targets,
 )
+from o3drf_nerfstudio.targets.lazy_backends import LazyBackend
 from o3drf_nerfstudio.training_inputs import unreadable_image_error
 
 LOGGER = logging.getLogger(__name__)
@@ -45,6 +49,8 @@ IMAGE_DECODE_ERRORS = (OSError, SyntaxError, ValueError)
 
 PathLike = Union[str, Path]
 EntryT = TypeVar("EntryT")
+BackendT = TypeVar("BackendT", Segmenter, ImageTextEncoder, DenseFeatureExtractor)
+MaybeLazy = Union[BackendT, LazyBackend[BackendT]]
 
 
 def load_rgb(data: bytes, path: Path) -> UInt8[np.ndarray, "H W 3"]:
@@ -65,49 +71,102 @@ def image_size(data: bytes, path: Path) -> Tuple[int, int]:
         raise unreadable_image_error(path, error) from error
 
 
-def _progress_bar(enabled: bool) -> Progress:
+def read_image_bytes(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except OSError as error:
+        raise unreadable_image_error(path, error) from error
+
+
+def as_lazy(backend: MaybeLazy) -> LazyBackend:
+    return backend if isinstance(backend, LazyBackend) else LazyBackend.loaded(backend)
+
+
+def _progress_bar(enabled: bool, *fields: str) -> Progress:
     return Progress(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
-        TextColumn("cached {task.fields[cached]}, computed {task.fields[computed]}"),
+        *(TextColumn(f"{name} {{task.fields[{name}]}}") for name in fields),
         TimeElapsedColumn(),
         TimeRemainingColumn(),
         disable=not enabled,
     )
 
 
-def _build_entries(
-    image_paths: Sequence[Path],
-    folder: Path,
-    kind: str,
-    settings: Mapping[str, object],
-    read: Callable[[Path, str, Tuple[int, int]], EntryT],
-    compute: Callable[[UInt8[np.ndarray, "H W 3"], Path], EntryT],
-    save: Callable[[Path, str, EntryT, Tuple[int, int]], None],
-    progress: bool,
-) -> List[EntryT]:
-    entries: List[EntryT] = []
-    cached = computed = 0
-    remove_stale_temp_files(folder)
-    with _progress_bar(progress) as bar:
-        task = bar.add_task(f"{kind} targets", total=len(image_paths), cached=0, computed=0)
-        for image_path in image_paths:
-            data = image_path.read_bytes()
-            size = image_size(data, image_path)
-            key = entry_key(kind, sha256_hex(data), settings)
-            file = entry_path(folder, key)
-            entry = load_entry(file, lambda path: read(path, key, size))
-            if entry is None:
-                entry = compute(load_rgb(data, image_path), image_path)
-                save(file, key, entry, size)
-                computed += 1
-            else:
-                cached += 1
-            entries.append(entry)
-            bar.update(task, advance=1, cached=cached, computed=computed)
-    LOGGER.info("%s targets: %d read from %s, %d computed", kind, cached, folder, computed)
-    return entries
+class TargetPlan(Generic[EntryT]):
+    """One kind of target for a list of images: what the cache holds, and how to compute the rest."""
+
+    def __init__(
+        self,
+        kind: str,
+        image_paths: Sequence[Path],
+        cache_dir: Path,
+        backends: Sequence[LazyBackend],
+        settings: Optional[Mapping[str, object]],
+        read: Callable[[Path, str, Tuple[int, int]], EntryT],
+        compute: Callable[[UInt8[np.ndarray, "H W 3"], Path], EntryT],
+        save: Callable[[Path, str, EntryT, Tuple[int, int]], None],
+        progress: bool = True,
+    ) -> None:
+        """Read every cached entry; ``settings`` None (a backend's key needs its absent weights): read nothing."""
+        self.kind = kind
+        self.image_paths = [Path(path) for path in image_paths]
+        self.folder = Path(cache_dir) / kind
+        self.backends = list(backends)
+        self.settings = settings
+        self._compute, self._save = compute, save
+        self.progress = progress
+        self.entries: List[Optional[EntryT]] = [None] * len(self.image_paths)
+        remove_stale_temp_files(self.folder)
+        if settings is not None:
+            found = 0
+            with _progress_bar(progress, "found") as bar:
+                task = bar.add_task(f"reading cached {kind} targets", total=len(self.image_paths), found=0)
+                for index, path in enumerate(self.image_paths):
+                    data = read_image_bytes(path)
+                    key, size = entry_key(kind, sha256_hex(data), settings), image_size(data, path)
+                    self.entries[index] = load_entry(
+                        entry_path(self.folder, key), lambda entry, key=key, size=size: read(entry, key, size)
+                    )
+                    found += self.entries[index] is not None
+                    bar.update(task, advance=1, found=found)
+        self.pending = [index for index, entry in enumerate(self.entries) if entry is None]
+        self.num_cached = len(self.image_paths) - len(self.pending)
+
+    def check_weights(self) -> None:
+        """The weights of every backend this plan will have to load; nothing when all is cached."""
+        if self.pending:
+            for backend in self.backends:
+                backend.check_weights()
+
+    def complete(self) -> List[EntryT]:
+        """Compute, store and return every entry the cache lacked; then release the backends."""
+        if self.pending:
+            if self.settings is None:
+                raise RuntimeError(f"{self.kind} targets cannot be keyed: check_weights() first")
+            for backend in self.backends:
+                backend.get(self.progress)
+            with _progress_bar(self.progress) as bar:
+                task = bar.add_task(f"computing {self.kind} targets", total=len(self.pending))
+                for index in self.pending:
+                    self.entries[index] = self._compute_one(self.image_paths[index], self.settings)
+                    bar.update(task, advance=1)
+            for backend in self.backends:
+                backend.release()
+        LOGGER.info(
+            "%s targets: %d read from %s, %d computed", self.kind, self.num_cached, self.folder, len(self.pending)
+        )
+        return [entry for entry in self.entries if entry is not None]
+
+    def _compute_one(self, path: Path, settings: Mapping[str, object]) -> EntryT:
+        # Read again rather than hold every pending image in memory; the key follows the bytes read now.
+        data = read_image_bytes(path)
+        size = image_size(data, path)
+        key = entry_key(self.kind, sha256_hex(data), settings)
+        entry = self._compute(load_rgb(data, path), path)
+        self._save(entry_path(self.folder, key), key, entry, size)
+        return entry
 
 
 def _nonempty_masks(
@@ -151,10 +210,55 @@ def compute_image_targets(
     return targets
 
 
+def _settings(**backends: LazyBackend) -> Optional[dict]:
+    """The backends' cache keys by name; None when one of them cannot be known without its weights."""
+    keys = {name: backend.cache_key for name, backend in backends.items()}
+    return None if any(key is None for key in keys.values()) else keys
+
+
+def plan_image_targets(
+    image_paths: Sequence[PathLike],
+    segmenter: MaybeLazy[Segmenter],
+    encoder: MaybeLazy[ImageTextEncoder],
+    cache_dir: Path,
+    overlap_policy: str = "smallest",
+    progress: bool = True,
+) -> TargetPlan[ImageTargets]:
+    """The language targets' plan: entries read from ``cache_dir/language/``, the rest to compute."""
+    if overlap_policy not in OVERLAP_POLICIES:
+        raise ValueError(f"unknown overlap policy '{overlap_policy}'; choose one of {OVERLAP_POLICIES}")
+    segmenter, encoder = as_lazy(segmenter), as_lazy(encoder)
+    settings = _settings(segmenter=segmenter, encoder=encoder)
+    if settings is not None:
+        settings["overlap_policy"] = overlap_policy
+    embedding_dim = encoder.output_dim
+    return TargetPlan(
+        LANGUAGE_KIND,
+        [Path(path) for path in image_paths],
+        cache_dir,
+        [segmenter, encoder],
+        settings,
+        read=lambda path, key, size: read_image_targets(path, key, size, embedding_dim),
+        compute=lambda image, path: compute_image_targets(image, path, segmenter.get(), encoder.get(), overlap_policy),
+        save=lambda path, key, entry, size: save_image_targets(path, key, entry),
+        progress=progress,
+    )
+
+
+def warn_images_without_masks(image_paths: Sequence[Path], targets: Sequence[ImageTargets]) -> None:
+    without_masks = [str(path) for path, entry in zip(image_paths, targets) if entry.num_masks == 0]
+    if without_masks:
+        listed = ", ".join(without_masks[:MAX_LISTED_IMAGES])
+        more = f" and {len(without_masks) - MAX_LISTED_IMAGES} more" if len(without_masks) > MAX_LISTED_IMAGES else ""
+        LOGGER.warning(
+            "%d images have no masks; their pixels carry no language target: %s%s", len(without_masks), listed, more
+        )
+
+
 def build_image_targets(
     image_paths: Sequence[PathLike],
-    segmenter: Segmenter,
-    encoder: ImageTextEncoder,
+    segmenter: MaybeLazy[Segmenter],
+    encoder: MaybeLazy[ImageTextEncoder],
     cache_dir: Path,
     overlap_policy: str = "smallest",
     progress: bool = True,
@@ -163,27 +267,10 @@ def build_image_targets(
 
     Images where the segmenter finds nothing get all -1 ids and an empty table (one warning lists them).
     """
-    if overlap_policy not in OVERLAP_POLICIES:
-        raise ValueError(f"unknown overlap policy '{overlap_policy}'; choose one of {OVERLAP_POLICIES}")
-    image_paths = [Path(path) for path in image_paths]
-    settings = {"segmenter": segmenter.cache_key(), "encoder": encoder.cache_key(), "overlap_policy": overlap_policy}
-    targets = _build_entries(
-        image_paths,
-        Path(cache_dir) / LANGUAGE_KIND,
-        LANGUAGE_KIND,
-        settings,
-        read=lambda path, key, size: read_image_targets(path, key, size, encoder.embedding_dim),
-        compute=lambda image, path: compute_image_targets(image, path, segmenter, encoder, overlap_policy),
-        save=lambda path, key, entry, size: save_image_targets(path, key, entry),
-        progress=progress,
-    )
-    without_masks = [str(path) for path, entry in zip(image_paths, targets) if entry.num_masks == 0]
-    if without_masks:
-        listed = ", ".join(without_masks[:MAX_LISTED_IMAGES])
-        more = f" and {len(without_masks) - MAX_LISTED_IMAGES} more" if len(without_masks) > MAX_LISTED_IMAGES else ""
-        LOGGER.warning(
-            "%d images have no masks; their pixels carry no language target: %s%s", len(without_masks), listed, more
-        )
+    plan = plan_image_targets(image_paths, segmenter, encoder, cache_dir, overlap_policy, progress)
+    plan.check_weights()
+    targets = plan.complete()
+    warn_images_without_masks(plan.image_paths, targets)
     return targets
 
 
@@ -199,23 +286,61 @@ def compute_dense_targets(
     return targets
 
 
+def plan_dense_targets(
+    image_paths: Sequence[PathLike],
+    extractor: MaybeLazy[DenseFeatureExtractor],
+    cache_dir: Path,
+    progress: bool = True,
+) -> TargetPlan[DenseTargets]:
+    """The DINO targets' plan: entries read from ``cache_dir/dense/``, the rest to compute."""
+    extractor = as_lazy(extractor)
+    feature_dim = extractor.output_dim
+    return TargetPlan(
+        DENSE_KIND,
+        [Path(path) for path in image_paths],
+        cache_dir,
+        [extractor],
+        _settings(extractor=extractor),
+        read=lambda path, key, size: read_dense_targets(path, key, size, feature_dim),
+        compute=lambda image, path: compute_dense_targets(image, path, extractor.get()),
+        save=save_dense_targets,
+        progress=progress,
+    )
+
+
 def build_dense_targets(
     image_paths: Sequence[PathLike],
-    extractor: DenseFeatureExtractor,
+    extractor: MaybeLazy[DenseFeatureExtractor],
     cache_dir: Path,
     progress: bool = True,
 ) -> List[DenseTargets]:
     """DINO features of each image, from ``cache_dir/dense/`` or computed and stored there."""
-    return _build_entries(
-        [Path(path) for path in image_paths],
-        Path(cache_dir) / DENSE_KIND,
-        DENSE_KIND,
-        {"extractor": extractor.cache_key()},
-        read=lambda path, key, size: read_dense_targets(path, key, size, extractor.feature_dim),
-        compute=lambda image, path: compute_dense_targets(image, path, extractor),
-        save=save_dense_targets,
-        progress=progress,
-    )
+    plan = plan_dense_targets(image_paths, extractor, cache_dir, progress)
+    plan.check_weights()
+    return plan.complete()
+
+
+def build_training_targets(
+    image_paths: Sequence[PathLike],
+    segmenter: MaybeLazy[Segmenter],
+    encoder: MaybeLazy[ImageTextEncoder],
+    extractor: Optional[MaybeLazy[DenseFeatureExtractor]],
+    cache_dir: Path,
+    overlap_policy: str = "smallest",
+    progress: bool = True,
+) -> Tuple[List[ImageTargets], Optional[List[DenseTargets]]]:
+    """Language and (if ``extractor``) DINO targets, every needed backend's weights checked before any image.
+
+    A backend none of whose outputs is missing from the cache is neither checked nor loaded.
+    """
+    language = plan_image_targets(image_paths, segmenter, encoder, cache_dir, overlap_policy, progress)
+    dense = None if extractor is None else plan_dense_targets(image_paths, extractor, cache_dir, progress)
+    for plan in (language, dense):
+        if plan is not None:
+            plan.check_weights()
+    image_targets = language.complete()
+    warn_images_without_masks(language.image_paths, image_targets)
+    return image_targets, None if dense is None else dense.complete()
 
 
 def concat_tables(
