@@ -18,8 +18,8 @@ from nerfstudio.data.dataparsers.base_dataparser import DataParserConfig
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
 
 MAKE_A_DATASET = (
-    "ns-process-data turns images or a video into a nerfstudio dataset (it writes transforms.json); "
-    "o3drf-synth writes the synthetic one"
+    "ns-process-data turns images or a video into one (it writes transforms.json), o3drf-synth writes the "
+    "synthetic scene"
 )
 
 
@@ -51,9 +51,9 @@ def check_training_data(dataparser: DataParserConfig, data: Path) -> None:
     data = Path(data).expanduser()
     if not data.exists():
         raise TrainingDataError(
-            f"the dataset '{data}' does not exist{_where(data)}. Train with --data set to a dataset folder "
-            f"({MAKE_A_DATASET}); a trained run's config.yml names the dataset it was trained on, which must still be "
-            "there for the viewer and the evaluation tools."
+            f"the dataset '{data}' does not exist{_where(data)}. Train with --data set to a dataset folder: "
+            f"{MAKE_A_DATASET}. A trained run's config.yml names its dataset, which must stay where it was for the "
+            "viewer and the evaluation tools."
         )
     if not isinstance(dataparser, NerfstudioDataParserConfig):
         return  # Replica, 3D-OVS...: their dataparsers name the files they miss
@@ -66,7 +66,7 @@ def check_training_data(dataparser: DataParserConfig, data: Path) -> None:
         return
     if not (data / "transforms.json").is_file():
         raise TrainingDataError(
-            f"the dataset folder '{data}' has no transforms.json, so it is not a nerfstudio dataset: "
+            f"the dataset folder '{data}'{_where(data)} has no transforms.json, so it is not a nerfstudio dataset: "
             f"{MAKE_A_DATASET}. A Replica (NICE-SLAM) or 3D-OVS scene needs its "
             "dataparser after the other flags: ns-train o3drf-nerf --data <scene> replica-data (or ovs3d-data)."
         )
