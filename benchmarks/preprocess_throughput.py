@@ -2,6 +2,7 @@
 
     python benchmarks/preprocess_throughput.py --out preprocess.json               # GPU: 1000x700, ViT-H, 64 crops
     python benchmarks/preprocess_throughput.py --device cpu --out smoke.json       # CPU smoke: 64x48, ViT-B, 4 crops
+    python benchmarks/preprocess_throughput.py --device cpu --full-size --repeats 1  # the GPU sizes on the CPU
 
 The real architectures run through the project's own backends (``SAMSegmenter``, ``OpenCLIPEncoder``,
 ``DINOExtractor``) with seeded random weights, since none can be downloaded; speed does not depend on the weights,
@@ -114,9 +115,13 @@ def main(argv: Optional[List[str]] = None) -> Dict[str, Any]:
         help="also time SAM with its quality filters off (random weights then keep ~3000 masks whose CPU "
         "post-processing takes minutes; off by default)",
     )  # fmt: skip
+    parser.add_argument(
+        "--full-size", action="store_true",
+        help="the product's sizes (1000x700, SAM ViT-H, 64 crops, DINO at 500) on the CPU too (minutes per image)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     device = resolve_device(args.device)
-    sizes = dict(SMOKE_SIZES if device.type == "cpu" else GPU_SIZES)
+    sizes = dict(SMOKE_SIZES if device.type == "cpu" and not args.full_size else GPU_SIZES)
     sizes["sam_model"] = args.sam_model or sizes["sam_model"]
     sizes["crops"] = args.crops or sizes["crops"]
     repeats, warmup = repeats_and_warmup(args, device)
