@@ -10,7 +10,6 @@ the mean over its eight scenes.
 from __future__ import annotations
 
 import math
-import re
 import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -65,8 +64,11 @@ def load_scene(load_config: Path) -> SegmentingScene:
 
 
 def class_query(class_name: str) -> str:
-    """Replica's class names join words with ``-`` (``wall-plug``, ``tv-screen``); the query is plain words."""
-    return re.sub(r"[-_]+", " ", class_name).strip()
+    """The text query of a ground-truth class: its normalised name (Replica's ``wall-plug`` -> "wall plug"),
+    the same form the label encoder embeds, so that a query and its class's label vector agree."""
+    from o3drf_nerfstudio.encoders.labels import normalise_class_name
+
+    return normalise_class_name(class_name)
 
 
 # ---------------------------------------------------------------------------------------------- ground truth

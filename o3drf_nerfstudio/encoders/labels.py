@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Type
@@ -135,10 +136,12 @@ class LabelSegmenter(Segmenter):
 
 
 def normalise_class_name(name: str) -> str:
-    """Case- and whitespace-insensitive form: lower case, stripped, inner whitespace runs collapsed to one space."""
-    normalised = " ".join(name.lower().split())
+    """The one form of a class name for queries, label vectors and reports: lower case, ``-`` / ``_`` and
+    whitespace runs turned into one space, stripped (Replica's ``wall-plug`` and the query "wall plug" are
+    one class)."""
+    normalised = " ".join(re.sub(r"[-_\s]+", " ", name.lower()).split())
     if not normalised:
-        raise ValueError(f"class name {name!r} is empty")
+        raise ValueError(f"class name {name!r} is empty: give it at least one word")
     return normalised
 
 
