@@ -30,8 +30,8 @@ from o3drf_nerfstudio.data.replica_format import (
     read_trajectory,
 )
 
-# A small camera for the fixtures: 40x24 pixels, principal point at the centre of pixel (19, 11) in
-# nerfstudio's pixel-centre convention (pixel i spans [i, i+1]).
+# A small centred camera for the fixtures in cam_params.json's (NICE-SLAM's) convention, pixel i centred at i:
+# cx = 40 / 2 - 0.5, cy = 24 / 2 - 0.5; in nerfstudio's convention (pixel i spans [i, i+1]) that is (20, 12).
 CAMERA = {"w": 40, "h": 24, "fx": 30.0, "fy": 32.0, "cx": 19.5, "cy": 11.5, "scale": 6553.5}
 
 
@@ -96,22 +96,22 @@ def test_trajectory_and_intrinsics_parse_to_known_camera(tmp_path):
     assert poses.shape == (2, 4, 4)
     np.testing.assert_allclose(poses[1], np.eye(4))
     assert (camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy, camera.depth_scale) == (
-        40, 24, 30.0, 32.0, 19.5, 11.5, 6553.5
+        40, 24, 30.0, 32.0, 20.0, 12.0, 6553.5
     )
 
     gl = opencv_to_opengl(poses[0])
     np.testing.assert_allclose(gl[:3, 3], center)  # the centre is untouched
     # The target is straight ahead: it projects to the principal point.
     u, v = project_opengl(gl, target, camera.fx, camera.fy, camera.cx, camera.cy)
-    assert (u, v) == pytest.approx((19.5, 11.5))
+    assert (u, v) == pytest.approx((20.0, 12.0))
     # Forward is (0.6, 0, 0.8), world-down (0, 0, -1) is tilted into image-down: right = down x forward.
     right = np.array([0.0, -1.0, 0.0])  # cross((0,0,-1), (0.6,0,0.8)) = (0, -1, 0)
     image_down = np.array([0.8, 0.0, -0.6])  # cross(forward, right): mostly world-down
     distance = 5.0  # |target - center|
     u, v = project_opengl(gl, target + 0.5 * right, camera.fx, camera.fy, camera.cx, camera.cy)
-    assert (u, v) == pytest.approx((19.5 + 30.0 * 0.5 / distance, 11.5))
+    assert (u, v) == pytest.approx((20.0 + 30.0 * 0.5 / distance, 12.0))
     u, v = project_opengl(gl, target + 0.5 * image_down, camera.fx, camera.fy, camera.cx, camera.cy)
-    assert (u, v) == pytest.approx((19.5, 11.5 + 32.0 * 0.5 / distance))
+    assert (u, v) == pytest.approx((20.0, 12.0 + 32.0 * 0.5 / distance))
 
 
 def test_default_intrinsics_when_cam_params_absent(tmp_path):
@@ -119,7 +119,7 @@ def test_default_intrinsics_when_cam_params_absent(tmp_path):
     assert find_cam_params(tmp_path / "office0") is None
     camera = DEFAULT_REPLICA_CAMERA
     assert (camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy, camera.depth_scale) == (
-        1200, 680, 600.0, 600.0, 599.5, 339.5, 6553.5
+        1200, 680, 600.0, 600.0, 600.0, 340.0, 6553.5
     )
     (tmp_path / "cam_params.json").write_text("{}")
     assert find_cam_params(tmp_path / "office0") == tmp_path / "cam_params.json"
@@ -164,7 +164,7 @@ def test_dataparser_cameras_match_traj_after_undoing_transform(tmp_path):
     assert train.metadata["depth_unit_scale_factor"] == pytest.approx(1 / 6553.5)
 
     cameras = train.cameras
-    assert float(cameras.fx[0]) == 30.0 and float(cameras.cy[0]) == 11.5
+    assert float(cameras.fx[0]) == 30.0 and float(cameras.cy[0]) == 12.0
     assert int(cameras.width[0]) == 40 and int(cameras.height[0]) == 24
 
     # dataparser_transforms.json as nerfstudio writes it, read back and undone: the traj.txt centres.
@@ -181,9 +181,9 @@ def test_dataparser_cameras_match_traj_after_undoing_transform(tmp_path):
     all_origins = np.concatenate([origins, evaluation.cameras.camera_to_worlds[:, :3, 3].numpy()])
     assert np.abs(all_origins).max() == pytest.approx(1.0, abs=1e-6)
 
-    # nerfstudio's ray through the principal pixel (19, 11) hits the target in the dataparser frame.
+    # nerfstudio's ray through the principal point (the image centre) hits the target in the dataparser frame.
     target = to_dataparser_frame(TARGET[None], saved.transform, saved.scale)[0]
-    coords = torch.tensor([[11.5, 19.5]])
+    coords = torch.tensor([[12.0, 20.0]])
     rays = cameras.generate_rays(camera_indices=torch.tensor([[0]]), coords=coords)
     to_target = target - rays.origins[0].numpy()
     np.testing.assert_allclose(rays.directions[0].numpy(), to_target / np.linalg.norm(to_target), atol=1e-5)

@@ -12,6 +12,11 @@ Layout (the archive NICE-SLAM's ``scripts/download_replica.sh`` fetches, used by
             └── depth000000.png   uint16, metres * scale (6553.5)
 
 Line ``i`` of ``traj.txt`` is the pose of ``frame{i:06d}.jpg``.
+
+Pixel convention: ``cam_params.json`` (NICE-SLAM, OpenCV) puts the centre of pixel ``u`` at coordinate ``u``,
+so a centred camera has ``cx = W / 2 - 0.5`` (599.5 for the release's 1200 pixels). nerfstudio generates the
+ray of pixel ``u`` at ``u + 0.5``; the same camera there has ``cx = W / 2``. :class:`ReplicaCamera` holds the
+nerfstudio values (``cx + 0.5``, ``cy + 0.5``), which is what the dataparser hands to ``Cameras``.
 """
 
 from __future__ import annotations
@@ -24,14 +29,21 @@ from pathlib import Path
 import numpy as np
 from jaxtyping import Float, Int
 
-# The camera every scene of the release was rendered with, used when no cam_params.json is found.
+# The camera every scene of the release was rendered with (cam_params.json's convention), used when no
+# cam_params.json is found.
 _DEFAULT_CAMERA = {"w": 1200, "h": 680, "fx": 600.0, "fy": 600.0, "cx": 599.5, "cy": 339.5, "scale": 6553.5}
 _TRAILING_DIGITS = re.compile(r"(\d+)$")
+NERFSTUDIO_PIXEL_OFFSET = 0.5
+"""nerfstudio's pixel ``u`` is centred at ``u + 0.5`` (``Cameras.get_image_coords``); NICE-SLAM's at ``u``."""
 
 
 @dataclass(frozen=True)
 class ReplicaCamera:
-    """Pinhole intrinsics shared by all frames of a scene, plus the depth PNG's units per metre."""
+    """Pinhole intrinsics shared by all frames of a scene, plus the depth PNG's units per metre.
+
+    ``cx`` / ``cy`` are in nerfstudio's pixel convention (see the module docstring): ``cam_params.json``'s
+    values plus half a pixel.
+    """
 
     width: int
     height: int
@@ -43,6 +55,7 @@ class ReplicaCamera:
 
     @classmethod
     def from_camera_dict(cls, camera: dict, source: str) -> "ReplicaCamera":
+        """From a ``cam_params.json`` ``camera`` entry (NICE-SLAM's convention: integer pixel centres)."""
         missing = [key for key in _DEFAULT_CAMERA if key not in camera]
         if missing:
             raise ValueError(f"{source}: the 'camera' entry lacks {missing} (expected keys {list(_DEFAULT_CAMERA)})")
@@ -51,8 +64,8 @@ class ReplicaCamera:
             height=int(camera["h"]),
             fx=float(camera["fx"]),
             fy=float(camera["fy"]),
-            cx=float(camera["cx"]),
-            cy=float(camera["cy"]),
+            cx=float(camera["cx"]) + NERFSTUDIO_PIXEL_OFFSET,
+            cy=float(camera["cy"]) + NERFSTUDIO_PIXEL_OFFSET,
             depth_scale=float(camera["scale"]),
         )
 
