@@ -1,19 +1,18 @@
 """Volume F1 between a predicted and a ground-truth mesh (the paper's 3D semantic evaluation protocol).
 
-Both volumes are approximated by the points of one regular grid that lie inside each mesh. A grid point is
-inside when its generalized winding number exceeds 0.5, which stays meaningful for the non-watertight meshes
-that Poisson trimming and Replica produce (a mesh with a hole still encloses most of its interior).
-Precision is the share of predicted inside-points that have a ground-truth inside-point within ``radius``;
-recall is the same the other way round; F1 is their harmonic mean.
-
-Grid convention: the grid points are the centres of the cells of a ``pitch``-sized voxelisation of the union
-of both bounding boxes, centred on that union (so the overhang, when the extent is not a multiple of the
-pitch, is split evenly between both sides). Each inside-point therefore stands for ``pitch**3`` of volume,
-and no grid point lies on a face of a box whose extent is a multiple of the pitch.
+Both volumes are approximated by the points of one regular grid (``o3drf_eval.lattice``) that belong to each
+mesh. A grid point belongs to a mesh when its generalized winding number exceeds 0.5 (inside; meaningful for
+the non-watertight meshes Poisson trimming produces: a mesh with a hole still encloses most of its interior)
+OR when it lies within half a cell diagonal of the surface (the shell, ``o3drf_eval.surface_shell``): open,
+single-sided scans such as Replica's walls, floor and ceiling enclose nothing, and without the shell they would
+score 0 whatever the prediction. ``shell=False`` is the winding-only volume. Precision is the share of
+predicted points that have a ground-truth point within ``radius``; recall is the same the other way round; F1
+is their harmonic mean. Matching is decided on integer lattice distances (``o3drf_eval.lattice``).
 
 Memory: the union grid is never materialised. Each mesh is only tested on the grid points inside its own
-bounding box (the same aligned grid), in chunks of ``chunk_size`` points; only the inside-points are kept.
-A 5 m room at 1 cm is 1.25e8 grid points, but two 10 cm objects in it cost 2 x 1000 winding evaluations.
+bounding box (winding) and near its surface (shell), in chunks of ``chunk_size`` points; only the kept points
+are stored. Before computing, the work is estimated and refused above ``max_grid_points`` with the pitch that
+would fit.
 
 Defaults: ``DEFAULT_PITCH = 0.01`` (1 cm) and ``DEFAULT_RADIUS = 0.02`` (2 cm) for scenes in metres, which
 Replica is, and so is the synthetic scene of ``o3drf_eval.synthetic``: the same defaults apply to both.
@@ -21,11 +20,11 @@ Replica is, and so is the synthetic scene of ``o3drf_eval.synthetic``: the same 
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, NamedTuple, Tuple, Union
+from typing import NamedTuple, Sequence, Tuple, Union
 
 import igl
 import numpy as np
@@ -34,17 +33,22 @@ from jaxtyping import Bool, Float, Int
 from rich.progress import Progress
 from scipy.spatial import cKDTree
 
+from o3drf_eval.lattice import RegularGrid, max_squared_steps, share_within_steps, volume_grid
+from o3drf_eval.surface_shell import estimate_shell_candidates, shell_indices, shell_reach_cells
+
 DEFAULT_PITCH = 0.01
 """Grid spacing in scene units; 1 cm for metric scenes (Replica, the synthetic scene)."""
 DEFAULT_RADIUS = 0.02
 """Match radius in scene units; 2 cm for metric scenes."""
 INSIDE_WINDING_THRESHOLD = 0.5
 DEFAULT_CHUNK_SIZE = 1 << 20
-"""Points per winding-number / KD-tree batch: about 25 MB of float64 coordinates."""
+"""Points per winding-number / distance / KD-tree batch: about 25 MB of float64 coordinates."""
+DEFAULT_MAX_GRID_POINTS = 200_000_000
+"""Grid points one volume F1 may test (about 3 minutes of winding numbers on one core; a 6 x 5 x 3 m room at
+1 cm is 9e7)."""
+MIN_STEPS_ACROSS = 4
+"""A ground-truth mesh must span at least this many pitches along its longest side to be resolved at all."""
 
-# Tolerance, in cells, for counting cells and for admitting grid points on a bounding-box face: extents
-# like 5.0 / 0.01 come out as 500.00000000000006 in floating point and must not grow an extra cell.
-_CELL_EPS = 1e-6
 # Show a progress bar only when a mesh needs this many chunks (about a second each on one core).
 _PROGRESS_MIN_CHUNKS = 4
 
@@ -55,14 +59,18 @@ class MeshInputError(ValueError):
     """A mesh argument or file that cannot be used for the volume protocol."""
 
 
+class GridTooLargeError(ValueError):
+    """The grid a volume F1 needs exceeds the budget; the message names a pitch that fits."""
+
+
 class EmptyVolumeWarning(RuntimeWarning):
-    """One side of a volume F1 has no inside-points, so the score is 0 by convention."""
+    """One side of a volume F1 has no grid point, so the score is 0 by convention."""
 
 
 class VolumeF1(NamedTuple):
     """Result of :func:`volume_f1` / :func:`volume_f1_points` (a NamedTuple: immutable, unpacks like a tuple).
 
-    ``num_pred`` / ``num_gt`` are the numbers of inside grid points (or of given points), so
+    ``num_pred`` / ``num_gt`` are the numbers of grid points of each volume (or of given points), so
     ``num * pitch**3`` estimates each volume.
     """
 
@@ -73,76 +81,11 @@ class VolumeF1(NamedTuple):
     num_gt: int
 
 
-@dataclass(frozen=True)
-class RegularGrid:
-    """An axis-aligned lattice: grid point ``(i, j, k)`` is ``origin + pitch * (i, j, k)`` for
-    ``0 <= (i, j, k) < shape``. Only its description is stored, never its points."""
-
-    origin: Tuple[float, float, float]
-    pitch: float
-    shape: Tuple[int, int, int]
-
-    @property
-    def num_points(self) -> int:
-        return int(np.prod(np.asarray(self.shape, dtype=np.int64)))
-
-    def index_box(
-        self, bounds_min: Float[np.ndarray, "3"], bounds_max: Float[np.ndarray, "3"]
-    ) -> tuple[Int[np.ndarray, "3"], Int[np.ndarray, "3"]] | None:
-        """Index range ``[lo, hi)`` of the grid points inside the closed box, or None when there are none."""
-        origin = np.asarray(self.origin)
-        lo = np.ceil((np.asarray(bounds_min, dtype=np.float64) - origin) / self.pitch - _CELL_EPS).astype(np.int64)
-        hi = np.floor((np.asarray(bounds_max, dtype=np.float64) - origin) / self.pitch + _CELL_EPS).astype(np.int64) + 1
-        lo = np.maximum(lo, 0)
-        hi = np.minimum(hi, np.asarray(self.shape, dtype=np.int64))
-        if np.any(hi <= lo):
-            return None
-        return lo, hi
-
-    def points_at(self, indices: Int[np.ndarray, "N 3"]) -> Float[np.ndarray, "N 3"]:
-        """Coordinates of grid points; the same index always maps to bit-identical coordinates."""
-        return np.asarray(self.origin) + self.pitch * indices.astype(np.float64)
-
-    def iter_box_points(
-        self, lo: Int[np.ndarray, "3"], hi: Int[np.ndarray, "3"], chunk_size: int = DEFAULT_CHUNK_SIZE
-    ) -> Iterator[Float[np.ndarray, "n 3"]]:
-        """Grid points with ``lo <= index < hi``, in C order, at most ``chunk_size`` per chunk."""
-        box_shape = tuple(int(n) for n in hi - lo)
-        total = int(np.prod(np.asarray(box_shape, dtype=np.int64)))
-        for start in range(0, total, chunk_size):
-            flat = np.arange(start, min(start + chunk_size, total), dtype=np.int64)
-            local = np.stack(np.unravel_index(flat, box_shape), axis=-1)
-            yield self.points_at(local + lo)
-
-
-def volume_grid(
-    bounds_min: Float[np.ndarray, "3"], bounds_max: Float[np.ndarray, "3"], pitch: float
-) -> RegularGrid:
-    """The cell-centre grid of spacing ``pitch`` covering the box ``[bounds_min, bounds_max]``.
-
-    Along each axis there are ``ceil(extent / pitch)`` points (at least one), centred in the box: an extent
-    that is a multiple of the pitch gives points at ``bounds_min + pitch / 2 + k * pitch``.
-    """
-    _check_positive_finite("pitch", pitch)
-    bounds_min = np.asarray(bounds_min, dtype=np.float64).reshape(3)
-    bounds_max = np.asarray(bounds_max, dtype=np.float64).reshape(3)
-    if not (np.all(np.isfinite(bounds_min)) and np.all(np.isfinite(bounds_max))):
-        raise ValueError(f"grid bounds must be finite, got {bounds_min} .. {bounds_max}")
-    extent = bounds_max - bounds_min
-    if np.any(extent < 0):
-        raise ValueError(f"grid bounds_max {bounds_max} is below bounds_min {bounds_min} on some axis")
-    num_cells = np.maximum(1, np.ceil(extent / pitch - _CELL_EPS)).astype(np.int64)
-    origin = (bounds_min + bounds_max) / 2 - (num_cells - 1) / 2 * pitch
-    return RegularGrid(
-        origin=tuple(float(x) for x in origin), pitch=float(pitch), shape=tuple(int(n) for n in num_cells)
-    )
-
-
 def as_vertices_faces(mesh: MeshLike) -> tuple[Float[np.ndarray, "V 3"], Int[np.ndarray, "F 3"]]:
     """``(vertices float64 [V, 3], faces int64 [F, 3])`` of a Trimesh, a ``(V, F)`` pair or a mesh file.
 
     A mesh with no faces is returned as is (an empty prediction is a valid result); a file that holds a
-    point cloud is an error, since it has no volume to score.
+    point cloud, or that trimesh cannot read as a mesh, is a :class:`MeshInputError`.
     """
     if isinstance(mesh, (str, os.PathLike)):
         vertices, faces = _load_mesh_file(Path(mesh))
@@ -175,12 +118,20 @@ def as_vertices_faces(mesh: MeshLike) -> tuple[Float[np.ndarray, "V 3"], Int[np.
 def _load_mesh_file(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if not path.is_file():
         raise FileNotFoundError(f"mesh file not found: {path}")
+    suffix = path.suffix.lower().lstrip(".")
+    if suffix not in trimesh.available_formats():
+        raise MeshInputError(
+            f"{path}: '.{suffix}' is not a mesh format; give a triangle mesh file (.ply, .obj, .stl, .off, .glb)"
+        )
     try:
         loaded = trimesh.load(path, process=False)
         if isinstance(loaded, trimesh.Scene):
             loaded = trimesh.load(path, force="mesh", process=False)
-    except ValueError as error:
-        raise MeshInputError(f"could not read a mesh from {path}: {error}") from error
+    except Exception as error:  # noqa: BLE001 - trimesh's readers raise whatever the bytes provoke
+        raise MeshInputError(
+            f"could not read a mesh from {path} ({type(error).__name__}: {error}); is it a {suffix.upper()} "
+            "mesh file? Re-export it (o3drf-export writes <query>_mesh.ply) or convert it with trimesh / meshlab"
+        ) from error
     if isinstance(loaded, trimesh.PointCloud):
         raise MeshInputError(
             f"{path} holds a point cloud ({len(loaded.vertices)} points, no faces); the volume protocol needs a "
@@ -238,10 +189,8 @@ def inside_mesh(
     return inside
 
 
-def inside_grid_points(
-    mesh: MeshLike, grid: RegularGrid, chunk_size: int = DEFAULT_CHUNK_SIZE
-) -> Float[np.ndarray, "K 3"]:
-    """The grid points inside the mesh, testing only those in the mesh's bounding box.
+def inside_grid_indices(mesh: MeshLike, grid: RegularGrid, chunk_size: int = DEFAULT_CHUNK_SIZE) -> Int[np.ndarray, "K 3"]:
+    """Indices of the grid points with winding number > 0.5, testing only those in the mesh's bounding box.
 
     Restricting to the bounding box loses nothing: a point outside the convex hull of the surface sees it
     within a half-space of directions, so its winding number is at most 0.5 in magnitude.
@@ -251,21 +200,45 @@ def inside_grid_points(
     bounds = mesh_bounds((vertices, faces))
     box = None if bounds is None else grid.index_box(*bounds)
     if box is None:
-        return np.zeros((0, 3), dtype=np.float64)
+        return np.zeros((0, 3), dtype=np.int64)
     lo, hi = box
     num_chunks = -(-int(np.prod(hi - lo)) // chunk_size)
     kept: list[np.ndarray] = []
     num_inverted = 0
     with Progress(transient=True, disable=num_chunks < _PROGRESS_MIN_CHUNKS) as progress:
         task = progress.add_task("winding numbers on the grid", total=num_chunks)
-        for points in grid.iter_box_points(lo, hi, chunk_size):
-            winding = _winding_numbers(vertices, faces, points)
-            kept.append(points[winding > INSIDE_WINDING_THRESHOLD])
+        for indices in grid.iter_box_indices(lo, hi, chunk_size):
+            winding = _winding_numbers(vertices, faces, grid.points_at(indices))
+            kept.append(indices[winding > INSIDE_WINDING_THRESHOLD])
             num_inverted += int(np.count_nonzero(winding < -INSIDE_WINDING_THRESHOLD))
             progress.advance(task)
     inside = np.concatenate(kept, axis=0)
     _warn_if_inside_out(num_inverted, len(inside))
     return inside
+
+
+def inside_grid_points(mesh: MeshLike, grid: RegularGrid, chunk_size: int = DEFAULT_CHUNK_SIZE) -> Float[np.ndarray, "K 3"]:
+    """The grid points with winding number > 0.5 (the winding-only volume), as coordinates."""
+    return grid.points_at(inside_grid_indices(mesh, grid, chunk_size))
+
+
+def volume_grid_indices(
+    mesh: MeshLike, grid: RegularGrid, shell: bool = True, chunk_size: int = DEFAULT_CHUNK_SIZE
+) -> Int[np.ndarray, "K 3"]:
+    """Indices of the grid points of a mesh's volume: inside by winding number, united (``shell``) with the
+    grid points within half a cell diagonal of its surface. Sorted, without repeats."""
+    vertices, faces = as_vertices_faces(mesh)
+    inside = inside_grid_indices((vertices, faces), grid, chunk_size)
+    if shell:
+        inside = np.concatenate([inside, shell_indices(vertices, faces, grid, chunk_size)])
+    return np.unique(inside, axis=0) if len(inside) else inside
+
+
+def volume_grid_points(
+    mesh: MeshLike, grid: RegularGrid, shell: bool = True, chunk_size: int = DEFAULT_CHUNK_SIZE
+) -> Float[np.ndarray, "K 3"]:
+    """The grid points of a mesh's volume (see :func:`volume_grid_indices`), as coordinates."""
+    return grid.points_at(volume_grid_indices(mesh, grid, shell, chunk_size))
 
 
 def mesh_bounds(mesh: MeshLike) -> tuple[Float[np.ndarray, "3"], Float[np.ndarray, "3"]] | None:
@@ -277,33 +250,101 @@ def mesh_bounds(mesh: MeshLike) -> tuple[Float[np.ndarray, "3"], Float[np.ndarra
     return used.min(axis=0), used.max(axis=0)
 
 
+def protocol_grid(meshes: Sequence[MeshLike], pitch: float, shell: bool = True) -> RegularGrid | None:
+    """The grid of one volume F1: the cell-centre grid of the union of the meshes' bounding boxes, grown by
+    the shell's reach when ``shell``; None when no mesh has a face."""
+    _check_positive_finite("pitch", pitch)
+    boxes = [box for box in map(mesh_bounds, meshes) if box is not None]
+    if not boxes:
+        return None
+    grid = volume_grid(np.min([box[0] for box in boxes], axis=0), np.max([box[1] for box in boxes], axis=0), pitch)
+    return grid.padded(shell_reach_cells()) if shell else grid
+
+
+def estimate_grid_points(meshes: Sequence[MeshLike], pitch: float, shell: bool = True) -> int:
+    """About how many grid points :func:`volume_f1` tests for these meshes at this pitch (without testing)."""
+    meshes = [as_vertices_faces(mesh) for mesh in meshes]
+    grid = protocol_grid(meshes, pitch, shell)
+    total = 0
+    for vertices, faces in meshes:
+        bounds = mesh_bounds((vertices, faces))
+        box = None if bounds is None or grid is None else grid.index_box(*bounds)
+        if box is not None:
+            total += int(np.prod(box[1] - box[0]))
+        if shell:
+            total += estimate_shell_candidates(vertices, faces, pitch)
+    return total
+
+
+def check_grid_budget(meshes: Sequence[MeshLike], pitch: float, max_grid_points: int, shell: bool = True) -> int:
+    """The estimated grid size; :class:`GridTooLargeError`, naming a pitch that fits, when above the budget."""
+    meshes = [as_vertices_faces(mesh) for mesh in meshes]
+    needed = estimate_grid_points(meshes, pitch, shell)
+    if needed <= max_grid_points:
+        return needed
+    fitting = pitch * (needed / max_grid_points) ** (1 / 3)
+    for _ in range(50):  # the estimate falls at least as fast as 1 / pitch^2: a few steps suffice
+        if estimate_grid_points(meshes, fitting, shell) <= max_grid_points:
+            break
+        fitting *= 1.1
+    fitting = _round_up_to_two_digits(fitting)
+    raise GridTooLargeError(
+        f"volume F1 at pitch {pitch:g} would test about {needed:.3g} grid points, above the limit of "
+        f"{max_grid_points:.3g} (memory and time grow as 1 / pitch^3); use a pitch of {fitting:g} or coarser, "
+        "or raise the limit (--max-grid-points) if you have the memory (about 24 bytes per kept point) and time "
+        "(about 1 s per million points)"
+    )
+
+
+def _round_up_to_two_digits(value: float) -> float:
+    scale = 10.0 ** (math.floor(math.log10(value)) - 1)
+    return float(f"{math.ceil(value / scale * (1 - 1e-12)) * scale:.2g}")
+
+
+def coarsest_resolving_pitch(gt_mesh: MeshLike) -> float | None:
+    """The largest pitch at which the mesh spans :data:`MIN_STEPS_ACROSS` grid steps (None without faces)."""
+    bounds = mesh_bounds(gt_mesh)
+    if bounds is None:
+        return None
+    return float(np.max(bounds[1] - bounds[0])) / MIN_STEPS_ACROSS
+
+
 def volume_f1(
     pred_mesh: MeshLike,
     gt_mesh: MeshLike,
     pitch: float = DEFAULT_PITCH,
     radius: float = DEFAULT_RADIUS,
     chunk_size: int = DEFAULT_CHUNK_SIZE,
+    shell: bool = True,
+    max_grid_points: int | None = DEFAULT_MAX_GRID_POINTS,
 ) -> VolumeF1:
     """Volume precision / recall / F1 of a predicted mesh against a ground-truth mesh.
 
-    The grid spans the union of both bounding boxes (see the module docstring for its convention);
-    inside-points are those with winding number > 0.5; matching is as in :func:`volume_f1_points`.
-    Returns zeros with an :class:`EmptyVolumeWarning` when either mesh has no inside grid point.
+    The grid spans the union of both bounding boxes (grown by the shell's reach); each volume is its mesh's
+    :func:`volume_grid_indices`; a grid point matches when the other volume has a grid point within ``radius``
+    (integer lattice distances, ties included). Returns zeros with an :class:`EmptyVolumeWarning` when either
+    volume is empty; raises :class:`GridTooLargeError` before computing when the grid exceeds
+    ``max_grid_points`` (None: no limit).
     """
     _check_positive_finite("pitch", pitch)
     _check_radius(radius)
     pred = as_vertices_faces(pred_mesh)
     gt = as_vertices_faces(gt_mesh)
-    boxes = [box for box in (mesh_bounds(pred), mesh_bounds(gt)) if box is not None]
-    if not boxes:
+    grid = protocol_grid([pred, gt], pitch, shell)
+    if grid is None:
         warnings.warn("both meshes have no faces: volume F1 is 0", EmptyVolumeWarning, stacklevel=2)
         return VolumeF1(0.0, 0.0, 0.0, 0, 0)
-    grid = volume_grid(
-        np.min([box[0] for box in boxes], axis=0), np.max([box[1] for box in boxes], axis=0), pitch
-    )
-    pred_points = inside_grid_points(pred, grid, chunk_size)
-    gt_points = inside_grid_points(gt, grid, chunk_size)
-    return _f1_of_point_sets(pred_points, gt_points, radius, chunk_size, stacklevel=3)
+    if max_grid_points is not None:
+        check_grid_budget([pred, gt], pitch, max_grid_points, shell)
+    pred_indices = volume_grid_indices(pred, grid, shell, chunk_size)
+    gt_indices = volume_grid_indices(gt, grid, shell, chunk_size)
+    num_pred, num_gt = len(pred_indices), len(gt_indices)
+    if num_pred == 0 or num_gt == 0:
+        return _empty_result(num_pred, num_gt, stacklevel=3)
+    max_squared = max_squared_steps(radius, pitch)
+    precision = share_within_steps(pred_indices, gt_indices, max_squared, chunk_size)
+    recall = share_within_steps(gt_indices, pred_indices, max_squared, chunk_size)
+    return _result(precision, recall, num_pred, num_gt)
 
 
 def volume_f1_points(
@@ -312,9 +353,10 @@ def volume_f1_points(
     radius: float = DEFAULT_RADIUS,
     chunk_size: int = DEFAULT_CHUNK_SIZE,
 ) -> VolumeF1:
-    """Precision / recall / F1 between two point sets (e.g. inside-points already sampled).
+    """Precision / recall / F1 between two arbitrary point sets (e.g. inside-points already sampled).
 
-    A predicted point is correct when some ground-truth point lies within ``radius`` (distance <= radius);
+    A predicted point is correct when some ground-truth point lies within ``radius`` (distance <= radius, in
+    floating point: for points of one lattice :func:`volume_f1` decides on integer distances instead);
     a ground-truth point is covered when some predicted point does. Precision = correct / N,
     recall = covered / M, F1 = 2 P R / (P + R) (0 when both are 0). Returns zeros with an
     :class:`EmptyVolumeWarning` when either set is empty.
@@ -323,23 +365,24 @@ def volume_f1_points(
     _check_chunk_size(chunk_size)
     pred_points = _as_points(pred_points, "pred_points")
     gt_points = _as_points(gt_points, "gt_points")
-    return _f1_of_point_sets(pred_points, gt_points, radius, chunk_size, stacklevel=3)
-
-
-def _f1_of_point_sets(
-    pred_points: np.ndarray, gt_points: np.ndarray, radius: float, chunk_size: int, stacklevel: int
-) -> VolumeF1:
-    num_pred, num_gt = len(pred_points), len(gt_points)
-    if num_pred == 0 or num_gt == 0:
-        empty = " and ".join(name for name, n in (("prediction", num_pred), ("ground truth", num_gt)) if n == 0)
-        warnings.warn(
-            f"volume F1: the {empty} has no inside-points (pred {num_pred}, gt {num_gt}); scoring 0",
-            EmptyVolumeWarning,
-            stacklevel=stacklevel,
-        )
-        return VolumeF1(0.0, 0.0, 0.0, num_pred, num_gt)
+    if len(pred_points) == 0 or len(gt_points) == 0:
+        return _empty_result(len(pred_points), len(gt_points), stacklevel=3)
     precision = _share_with_neighbour(pred_points, gt_points, radius, chunk_size)
     recall = _share_with_neighbour(gt_points, pred_points, radius, chunk_size)
+    return _result(precision, recall, len(pred_points), len(gt_points))
+
+
+def _empty_result(num_pred: int, num_gt: int, stacklevel: int) -> VolumeF1:
+    empty = " and ".join(name for name, n in (("prediction", num_pred), ("ground truth", num_gt)) if n == 0)
+    warnings.warn(
+        f"volume F1: the {empty} has no grid points (pred {num_pred}, gt {num_gt}); scoring 0",
+        EmptyVolumeWarning,
+        stacklevel=stacklevel,
+    )
+    return VolumeF1(0.0, 0.0, 0.0, num_pred, num_gt)
+
+
+def _result(precision: float, recall: float, num_pred: int, num_gt: int) -> VolumeF1:
     f1 = 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
     return VolumeF1(precision, recall, f1, num_pred, num_gt)
 

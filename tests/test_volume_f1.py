@@ -1,4 +1,7 @@
-"""Volume F1 protocol: grid convention, winding-number inside test, matching and its edge cases."""
+"""Volume F1 protocol: grid convention, winding-number inside test, matching and its edge cases.
+
+The tests of the winding-number volume pass ``shell=False``; the shell and its union with the winding volume
+are tested in ``test_volume_shell.py``."""
 
 from __future__ import annotations
 
@@ -110,7 +113,7 @@ def test_inside_grid_points_equals_testing_the_whole_grid():
 
 def test_identical_meshes_give_f1_one():
     sphere = _sphere(radius=0.3, subdivisions=3)
-    result = volume_f1(sphere, sphere.copy(), pitch=0.03, radius=0.0)
+    result = volume_f1(sphere, sphere.copy(), pitch=0.03, radius=0.0, shell=False)
     assert (result.precision, result.recall, result.f1) == (1.0, 1.0, 1.0)
     assert result.num_pred == result.num_gt
     # The count of cell centres approximates the polyhedron's exact volume (lattice error ~ 2 % at 10 cells/r).
@@ -121,8 +124,10 @@ def test_disjoint_distant_meshes_in_a_room_sized_grid_give_zero():
     # Union box 5 m at 1 cm = 1.25e8 grid points; only each cube's own 10 x 10 x 10 block is tested.
     near = _box([0.0, 0.0, 0.0], [0.1, 0.1, 0.1])
     far = _box([4.9, 4.9, 4.9], [5.0, 5.0, 5.0])
-    result = volume_f1(near, far, pitch=DEFAULT_PITCH, radius=DEFAULT_RADIUS)
+    result = volume_f1(near, far, pitch=DEFAULT_PITCH, radius=DEFAULT_RADIUS, shell=False)
     assert result == VolumeF1(0.0, 0.0, 0.0, 1000, 1000)
+    # With the shell each cube gains the layer of grid points around it (faces on cell boundaries): 12^3.
+    assert volume_f1(near, far, pitch=DEFAULT_PITCH, radius=DEFAULT_RADIUS) == VolumeF1(0.0, 0.0, 0.0, 1728, 1728)
 
 
 def test_half_box_against_box_has_precision_one_and_recall_half():
@@ -131,13 +136,13 @@ def test_half_box_against_box_has_precision_one_and_recall_half():
     # points match: precision 1000/1000, recall 1000/2000, F1 = 2 * 0.5 / 1.5 = 2/3.
     box = _box([0, 0, 0], [2, 1, 1])
     half = _box([0, 0, 0], [1, 1, 1])
-    result = volume_f1(half, box, pitch=0.1, radius=0.05)
+    result = volume_f1(half, box, pitch=0.1, radius=0.05, shell=False)
     assert result == VolumeF1(1.0, 0.5, pytest.approx(2 / 3, abs=1e-15), 1000, 2000)
-    precision, recall, f1, num_pred, num_gt = volume_f1(box, half, pitch=0.1, radius=0.05)
+    precision, recall, f1, num_pred, num_gt = volume_f1(box, half, pitch=0.1, radius=0.05, shell=False)
     assert (precision, recall, num_pred, num_gt) == (0.5, 1.0, 2000, 1000)
     # A radius of 1.5 pitches also covers the box's next layer (x = 1.05, at 0.1 from x = 0.95) but not
     # x = 1.15 (0.2 away; the diagonal of the next layer is 0.141): recall (1000 + 100) / 2000.
-    assert volume_f1(half, box, pitch=0.1, radius=0.15).recall == pytest.approx(0.55, abs=1e-15)
+    assert volume_f1(half, box, pitch=0.1, radius=0.15, shell=False).recall == pytest.approx(0.55, abs=1e-15)
 
 
 def test_sphere_with_a_cap_removed_still_counts_its_interior():
@@ -153,7 +158,7 @@ def test_sphere_with_a_cap_removed_still_counts_its_interior():
     opened_inside = inside_grid_points(opened, grid)
     expected = closed_inside[closed_inside[:, 2] < 0.2]
     np.testing.assert_array_equal(_sorted_rows(opened_inside), _sorted_rows(expected))
-    result = volume_f1(opened, closed, pitch=0.025, radius=0.0)
+    result = volume_f1(opened, closed, pitch=0.025, radius=0.0, shell=False)
     assert result.precision == 1.0
     assert result.recall == pytest.approx(len(expected) / len(closed_inside), abs=1e-15)
     # A ray-parity inside test would fail on the open mesh; the counted volume matches the cut solid's:
@@ -166,7 +171,7 @@ def test_empty_prediction_scores_zero_with_a_warning():
     box = _box([0, 0, 0], [1, 1, 1])
     empty = trimesh.Trimesh(vertices=np.zeros((0, 3)), faces=np.zeros((0, 3), dtype=np.int64))
     with pytest.warns(EmptyVolumeWarning, match="prediction"):
-        result = volume_f1(empty, box, pitch=0.25, radius=0.1)
+        result = volume_f1(empty, box, pitch=0.25, radius=0.1, shell=False)
     assert result == VolumeF1(0.0, 0.0, 0.0, 0, 64)  # 4 x 4 x 4 cell centres in the unit box
     with pytest.warns(EmptyVolumeWarning, match="both"):
         assert volume_f1(empty, empty, pitch=0.25) == VolumeF1(0.0, 0.0, 0.0, 0, 0)

@@ -1,0 +1,137 @@
+"""The regular grid of the volume protocol and radius matching between point sets of that grid.
+
+Grid convention: the grid points are the centres of the cells of a ``pitch``-sized voxelisation of a box,
+centred on that box (so the overhang, when the extent is not a multiple of the pitch, is split evenly between
+both sides). Each grid point stands for ``pitch**3`` of volume, and no grid point lies on a face of a box
+whose extent is a multiple of the pitch. Only the grid's description is stored, never its points.
+
+Matching on the lattice: two grid points ``i`` and ``j`` are within ``radius`` when
+``|i - j|^2 <= (radius / pitch)^2``, an integer comparison. In coordinates the same test is decided by float
+rounding whenever the radius is a whole number of pitches (the defaults: 2 cm = 2 x 1 cm), and it then comes out
+differently for the pairs (a, b) and (b, a) of one offset: two equal cubes offset symmetrically scored P 0.80,
+R 0.85 instead of 0.85 both.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Iterator, Tuple
+
+import numpy as np
+from jaxtyping import Float, Int
+from scipy.spatial import cKDTree
+
+# Tolerance, in cells, for counting cells and for admitting grid points on a bounding-box face: extents
+# like 5.0 / 0.01 come out as 500.00000000000006 in floating point and must not grow an extra cell.
+CELL_EPS = 1e-6
+# Relative tolerance on (radius / pitch)^2: the user's "2 cm at a 1 cm pitch" means exactly 2 steps even when
+# 0.02 / 0.01 rounds to 1.9999999999999998; lattice distances^2 are integers, so any tolerance below 1 / r^2
+# only settles those ties, inclusively, and 1e-9 is far above float64 rounding (1e-16).
+RADIUS_TIE_TOLERANCE = 1e-9
+
+
+@dataclass(frozen=True)
+class RegularGrid:
+    """An axis-aligned lattice: grid point ``(i, j, k)`` is ``origin + pitch * (i, j, k)`` for
+    ``0 <= (i, j, k) < shape``."""
+
+    origin: Tuple[float, float, float]
+    pitch: float
+    shape: Tuple[int, int, int]
+
+    @property
+    def num_points(self) -> int:
+        return int(np.prod(np.asarray(self.shape, dtype=np.int64)))
+
+    def padded(self, cells: int) -> "RegularGrid":
+        """The same lattice grown by ``cells`` grid points on every side (its points keep their coordinates)."""
+        origin = np.asarray(self.origin) - cells * self.pitch
+        return RegularGrid(tuple(float(x) for x in origin), self.pitch, tuple(int(n) + 2 * cells for n in self.shape))
+
+    def index_box(
+        self, bounds_min: Float[np.ndarray, "3"], bounds_max: Float[np.ndarray, "3"]
+    ) -> tuple[Int[np.ndarray, "3"], Int[np.ndarray, "3"]] | None:
+        """Index range ``[lo, hi)`` of the grid points inside the closed box, or None when there are none."""
+        origin = np.asarray(self.origin)
+        lo = np.ceil((np.asarray(bounds_min, dtype=np.float64) - origin) / self.pitch - CELL_EPS).astype(np.int64)
+        hi = np.floor((np.asarray(bounds_max, dtype=np.float64) - origin) / self.pitch + CELL_EPS).astype(np.int64) + 1
+        lo = np.maximum(lo, 0)
+        hi = np.minimum(hi, np.asarray(self.shape, dtype=np.int64))
+        if np.any(hi <= lo):
+            return None
+        return lo, hi
+
+    def points_at(self, indices: Int[np.ndarray, "N 3"]) -> Float[np.ndarray, "N 3"]:
+        """Coordinates of grid points; the same index always maps to bit-identical coordinates."""
+        return np.asarray(self.origin) + self.pitch * indices.astype(np.float64)
+
+    def iter_box_indices(
+        self, lo: Int[np.ndarray, "3"], hi: Int[np.ndarray, "3"], chunk_size: int
+    ) -> Iterator[Int[np.ndarray, "n 3"]]:
+        """Indices with ``lo <= index < hi``, in C order, at most ``chunk_size`` per chunk."""
+        box_shape = tuple(int(n) for n in hi - lo)
+        total = int(np.prod(np.asarray(box_shape, dtype=np.int64)))
+        for start in range(0, total, chunk_size):
+            flat = np.arange(start, min(start + chunk_size, total), dtype=np.int64)
+            yield np.stack(np.unravel_index(flat, box_shape), axis=-1) + lo
+
+    def iter_box_points(
+        self, lo: Int[np.ndarray, "3"], hi: Int[np.ndarray, "3"], chunk_size: int
+    ) -> Iterator[Float[np.ndarray, "n 3"]]:
+        """Grid points with ``lo <= index < hi``, in C order, at most ``chunk_size`` per chunk."""
+        for indices in self.iter_box_indices(lo, hi, chunk_size):
+            yield self.points_at(indices)
+
+
+def volume_grid(
+    bounds_min: Float[np.ndarray, "3"], bounds_max: Float[np.ndarray, "3"], pitch: float
+) -> RegularGrid:
+    """The cell-centre grid of spacing ``pitch`` covering the box ``[bounds_min, bounds_max]``.
+
+    Along each axis there are ``ceil(extent / pitch)`` points (at least one), centred in the box: an extent
+    that is a multiple of the pitch gives points at ``bounds_min + pitch / 2 + k * pitch``.
+    """
+    if not (np.isfinite(pitch) and pitch > 0):
+        raise ValueError(f"pitch must be a positive finite number (scene units, metres for Replica), got {pitch}")
+    bounds_min = np.asarray(bounds_min, dtype=np.float64).reshape(3)
+    bounds_max = np.asarray(bounds_max, dtype=np.float64).reshape(3)
+    if not (np.all(np.isfinite(bounds_min)) and np.all(np.isfinite(bounds_max))):
+        raise ValueError(f"grid bounds must be finite, got {bounds_min} .. {bounds_max}")
+    extent = bounds_max - bounds_min
+    if np.any(extent < 0):
+        raise ValueError(f"grid bounds_max {bounds_max} is below bounds_min {bounds_min} on some axis")
+    num_cells = np.maximum(1, np.ceil(extent / pitch - CELL_EPS)).astype(np.int64)
+    origin = (bounds_min + bounds_max) / 2 - (num_cells - 1) / 2 * pitch
+    return RegularGrid(
+        origin=tuple(float(x) for x in origin), pitch=float(pitch), shape=tuple(int(n) for n in num_cells)
+    )
+
+
+def max_squared_steps(radius: float, pitch: float) -> int:
+    """The largest integer squared lattice distance that lies within ``radius`` (ties included)."""
+    steps = radius / pitch
+    return int(math.floor(steps * steps * (1 + RADIUS_TIE_TOLERANCE)))
+
+
+def share_within_steps(
+    queries: Int[np.ndarray, "N 3"], references: Int[np.ndarray, "M 3"], max_squared: int, chunk_size: int
+) -> float:
+    """Share of lattice points ``queries`` with a reference at squared lattice distance <= ``max_squared``.
+
+    The KD-tree finds each query's nearest reference (integer coordinates are exact in float64); the decision
+    is then taken on the exact integer squared distance to it.
+    """
+    if len(queries) == 0:
+        return 0.0
+    tree = cKDTree(references.astype(np.float64))
+    # The tree's bound is strict (d < bound); half a step above the radius keeps the ties in the search.
+    bound = math.sqrt(max_squared) + 0.5
+    matched = 0
+    for start in range(0, len(queries), chunk_size):
+        chunk = queries[start : start + chunk_size]
+        distances, nearest = tree.query(chunk.astype(np.float64), k=1, distance_upper_bound=bound)
+        found = np.isfinite(distances)
+        offsets = chunk[found] - references[nearest[found]]
+        matched += int(np.count_nonzero(np.einsum("ij,ij->i", offsets, offsets) <= max_squared))
+    return matched / len(queries)
