@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Dict, Optional, Protocol
@@ -20,9 +21,19 @@ from rich.table import Table
 
 from o3drf_eval import eval2d, replica_eval
 from o3drf_eval.atomic import write_text_atomic
-from o3drf_eval.volume import DEFAULT_PITCH, DEFAULT_RADIUS, MeshInputError, volume_f1
-
-EXIT_BAD_INPUT = 2
+from o3drf_eval.reports import MissingInputError, check_output_file, fail, require_file
+from o3drf_eval.volume import (
+    DEFAULT_MAX_GRID_POINTS,
+    DEFAULT_PITCH,
+    DEFAULT_RADIUS,
+    MIN_STEPS_ACROSS,
+    EmptyVolumeWarning,
+    GridTooLargeError,
+    MeshInputError,
+    as_vertices_faces,
+    coarsest_resolving_pitch,
+    volume_f1,
+)
 
 
 class EvalCommand(Protocol):
@@ -32,31 +43,35 @@ class EvalCommand(Protocol):
 @dataclass
 class VolumeF1Command:
     """Volume precision / recall / F1 of a predicted mesh against a ground-truth mesh (the paper's 3D
-    protocol: grid points inside each mesh by winding number, matched within a radius)."""
+    protocol: grid points inside each mesh by winding number or on its surface's shell, matched within a
+    radius)."""
 
     pred: Path
     """Predicted mesh (.ply or any mesh format trimesh reads)."""
     gt: Path
     """Ground-truth mesh."""
     pitch: float = DEFAULT_PITCH
-    """Grid spacing in scene units (1 cm for metric scenes)."""
+    """Grid spacing in scene units (1 cm for metric scenes); at most a quarter of the ground truth's longest side."""
     radius: float = DEFAULT_RADIUS
     """Match radius in scene units (2 cm for metric scenes)."""
+    shell: bool = True
+    """Count the grid points within half a cell diagonal of each surface as its volume too (open scans such as
+    walls have no inside); --no-shell: the winding-number volume only."""
+    max_grid_points: int = DEFAULT_MAX_GRID_POINTS
+    """Refuse a grid that would test more points than this (memory and time); the message says what pitch fits."""
     json_path: Annotated[Optional[Path], tyro.conf.arg(name="json")] = None
     """Also write the result as JSON to this file."""
 
     def main(self) -> int:
-        for role, path in (("predicted mesh", self.pred), ("ground-truth mesh", self.gt)):
-            if not path.is_file():
-                return _bad_input(f"{role} file not found: {path}")
-        if not (math.isfinite(self.pitch) and self.pitch > 0):
-            return _bad_input(f"--pitch must be a positive finite number, got {self.pitch}")
-        if not (math.isfinite(self.radius) and self.radius >= 0):
-            return _bad_input(f"--radius must be a finite number >= 0, got {self.radius}")
         try:
-            result = volume_f1(self.pred, self.gt, pitch=self.pitch, radius=self.radius)
-        except MeshInputError as error:
-            return _bad_input(str(error))
+            pred, gt = self._checked_meshes()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", EmptyVolumeWarning)  # the note below says it
+                result = volume_f1(pred, gt, pitch=self.pitch, radius=self.radius, shell=self.shell,
+                                   max_grid_points=self.max_grid_points)
+        except (MissingInputError, MeshInputError, GridTooLargeError) as error:
+            return fail(str(error))
+        note = "" if len(pred[1]) else "the prediction has no faces: nothing was segmented, F1 0"
 
         table = Table(title=f"volume F1  (pitch {self.pitch:g}, radius {self.radius:g})")
         for column in ("precision", "recall", "F1", "pred points", "gt points"):
@@ -68,12 +83,41 @@ class VolumeF1Command:
             str(result.num_pred),
             str(result.num_gt),
         )
-        Console().print(table)
+        console = Console()
+        console.print(table)
+        if note:
+            console.print(f"[yellow]note: {note}")
         if self.json_path is not None:
-            record = {"pred": str(self.pred), "gt": str(self.gt), "pitch": self.pitch, "radius": self.radius}
+            record = {"pred": str(self.pred), "gt": str(self.gt), "pitch": self.pitch, "radius": self.radius,
+                      "shell": self.shell, "note": note}
             record.update(result._asdict())
             write_text_atomic(self.json_path, json.dumps(record, indent=2) + "\n")
         return 0
+
+    def _checked_meshes(self):
+        """Both meshes, read, after every check that needs no computing (numbers, --json, resolution)."""
+        require_file(self.pred, "predicted mesh file")
+        require_file(self.gt, "ground-truth mesh file")
+        if not (math.isfinite(self.pitch) and self.pitch > 0):
+            raise MissingInputError(f"--pitch must be a positive finite number, got {self.pitch}")
+        if not (math.isfinite(self.radius) and self.radius >= 0):
+            raise MissingInputError(f"--radius must be a finite number >= 0, got {self.radius}")
+        if self.max_grid_points < 1:
+            raise MissingInputError(f"--max-grid-points must be >= 1, got {self.max_grid_points}")
+        if self.json_path is not None:
+            check_output_file(self.json_path, "--json")
+        pred, gt = as_vertices_faces(self.pred), as_vertices_faces(self.gt)
+        coarsest = coarsest_resolving_pitch(gt)
+        if coarsest is None:
+            raise MissingInputError(f"the ground-truth mesh {self.gt} has no faces: there is nothing to score against")
+        if self.pitch > coarsest:
+            raise MissingInputError(
+                f"--pitch {self.pitch:g} is coarse against the ground-truth mesh (its longest side is "
+                f"{coarsest * MIN_STEPS_ACROSS:.3g}): it would span fewer than {MIN_STEPS_ACROSS} grid steps and the "
+                f"score would mean nothing; use --pitch {coarsest:.2g} or finer (the default {DEFAULT_PITCH:g} "
+                "suits scenes in metres)"
+            )
+        return pred, gt
 
 
 COMMANDS: Dict[str, type] = {
@@ -85,11 +129,6 @@ COMMANDS: Dict[str, type] = {
     "3dovs": eval2d.OVS3DCommand,
 }
 """Subcommand name -> command dataclass (fields = flags, ``main() -> int`` = what it does)."""
-
-
-def _bad_input(message: str) -> int:
-    Console(stderr=True).print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
-    return EXIT_BAD_INPUT
 
 
 def entrypoint() -> None:

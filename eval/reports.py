@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import tempfile
 from pathlib import Path
 from typing import Sequence
 
@@ -17,7 +18,8 @@ EXIT_BAD_INPUT = 2
 
 
 class MissingInputError(Exception):
-    """A file or folder an evaluation needs is not where it was expected; the message says which and why."""
+    """A file, folder, path or number an evaluation needs is missing or unusable; the message says which and
+    what to do."""
 
 
 def fail(message: str) -> int:
@@ -37,6 +39,40 @@ def require_dir(path: Path, what: str) -> Path:
     if not Path(path).is_dir():
         raise MissingInputError(f"{what} not found: {path}")
     return Path(path)
+
+
+def check_output_dir(path: Path, what: str) -> Path:
+    """Refuse, before any computing, an output folder that cannot be created or written."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise MissingInputError(f"{what} {path} is a file, not a folder: pass a folder path")
+    _check_creatable(path, what)
+    return path
+
+
+def check_output_file(path: Path, what: str) -> Path:
+    """Refuse, before any computing, an output file path that is a folder or cannot be written."""
+    path = Path(path)
+    if path.is_dir():
+        raise MissingInputError(f"{what} {path} is a folder: pass a file path, e.g. {path / 'result.json'}")
+    _check_creatable(path.parent, what)
+    return path
+
+
+def _check_creatable(folder: Path, what: str) -> None:
+    existing = folder.absolute()
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise MissingInputError(f"{what} {folder} cannot be created: {existing} is a file, not a folder")
+    try:
+        # A real write, not os.access: root passes access checks on read-only file systems too.
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as error:
+        raise MissingInputError(
+            f"{what} {folder} is not writable ({error.strerror} in {existing}): choose a folder you can write to"
+        ) from error
 
 
 def format_number(value: float, digits: int = 4) -> str:

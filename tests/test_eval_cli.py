@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -39,11 +41,15 @@ def test_f1_json_equals_the_library_call(monkeypatch, capsys, tmp_path, box_and_
     record = json.loads(out.read_text())
     expected = volume_f1(pred, gt, pitch=0.1, radius=0.05)
     assert {key: record[key] for key in expected._fields} == expected._asdict()
-    # And the numbers themselves: the half box against the box (see test_volume_f1).
-    assert (record["precision"], record["recall"], record["num_pred"], record["num_gt"]) == (1.0, 0.5, 1000, 2000)
+    # And the numbers themselves: at pitch 0.1 the half box's volume (with its shell) is 12 x 12 x 12 grid
+    # points, the box's 22 x 12 x 12, the first inside the second; a radius below the pitch matches equal
+    # points only: precision 1, recall 12 / 22, F1 = 2 (6/11) / (17/11) = 12/17.
+    assert (record["precision"], record["num_pred"], record["num_gt"]) == (1.0, 1728, 3168)
+    assert record["recall"] == pytest.approx(12 / 22, abs=1e-15)
     assert (record["pred"], record["gt"], record["pitch"], record["radius"]) == (str(pred), str(gt), 0.1, 0.05)
+    assert record["shell"] is True and record["note"] == ""
     printed = capsys.readouterr().out
-    assert "precision" in printed and "0.6667" in printed
+    assert "precision" in printed and f"{12 / 17:.4f}" in printed
 
 
 def test_missing_file_exits_non_zero_naming_it(monkeypatch, capsys, box_and_half, tmp_path):
@@ -77,3 +83,68 @@ def test_missing_file_in_a_real_process_prints_no_traceback(box_and_half, tmp_pa
     assert completed.returncode != 0
     assert str(missing) in completed.stderr
     assert "Traceback" not in completed.stderr + completed.stdout
+
+
+def _two_boxes(tmp_path):
+    """Two 0.2 m cubes 5 cm apart."""
+    pred, gt = tmp_path / "pred.ply", tmp_path / "gt.ply"
+    trimesh.creation.box(bounds=np.array([[0.05, 0.0, 0.0], [0.25, 0.2, 0.2]])).export(pred)
+    trimesh.creation.box(bounds=np.array([[0.0, 0.0, 0.0], [0.2, 0.2, 0.2]])).export(gt)
+    return pred, gt
+
+
+def test_pitch_coarse_against_the_ground_truth_is_refused_with_a_meaningful_pitch(monkeypatch, capsys, tmp_path):
+    # At pitch 10 both 0.2 m cubes fall on one grid point and F1 came out 1.0.
+    pred, gt = _two_boxes(tmp_path)
+    assert _run_in_process(monkeypatch, "f1", "--pred", str(pred), "--gt", str(gt), "--pitch", "10") == 2
+    err = capsys.readouterr().err
+    assert "--pitch 10" in err and "--pitch 0.05 or finer" in err  # 0.2 m / 4 steps
+
+
+def test_pitch_too_fine_for_the_grid_budget_is_refused_before_computing(monkeypatch, capsys, tmp_path):
+    pred, gt = _two_boxes(tmp_path)
+    started = time.perf_counter()
+    assert _run_in_process(monkeypatch, "f1", "--pred", str(pred), "--gt", str(gt), "--pitch", "1e-4") == 2
+    assert time.perf_counter() - started < 30
+    err = capsys.readouterr().err
+    # Each cube's box is (0.2 / 1e-4)^3 = 8e9 grid points.
+    assert re.search(r"about 1\.6\d*e\+10 grid points", err) and "use a pitch of" in err and "--max-grid-points" in err
+
+
+@pytest.mark.parametrize(
+    "name, content, message",
+    [("notes.ply", "ply\nhello\n", "could not read a mesh from"),  # trimesh: IndexError
+     ("notes.txt", "a mug\n", "'.txt' is not a mesh format")],  # trimesh: NotImplementedError
+)
+def test_unreadable_prediction_files_give_a_message(monkeypatch, capsys, box_and_half, tmp_path, name, content, message):
+    _, gt = box_and_half
+    bad = tmp_path / name
+    bad.write_text(content)
+    assert _run_in_process(monkeypatch, "f1", "--pred", str(bad), "--gt", str(gt)) == 2
+    err = capsys.readouterr().err
+    assert message in err and str(bad) in err and "Traceback" not in err
+
+
+def test_unusable_json_path_is_refused_before_computing(monkeypatch, capsys, box_and_half, tmp_path):
+    from o3drf_eval import cli
+
+    monkeypatch.setattr(cli, "volume_f1", lambda *a, **k: pytest.fail("must not compute before checking --json"))
+    pred, gt = box_and_half
+    blocker = tmp_path / "report.txt"
+    blocker.write_text("a file where a folder is needed")
+    for path, message in ((blocker / "f1.json", "is a file, not a folder"), (tmp_path, "is a folder")):
+        assert _run_in_process(monkeypatch, "f1", "--pred", str(pred), "--gt", str(gt), "--json", str(path)) == 2
+        assert message in capsys.readouterr().err
+
+
+def test_empty_prediction_scores_zero_with_a_note(monkeypatch, capsys, box_and_half, tmp_path):
+    _, gt = box_and_half
+    empty = tmp_path / "empty.ply"
+    empty.write_bytes(trimesh.exchange.ply.export_ply(trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), int))))
+    out = tmp_path / "f1.json"
+    assert _run_in_process(monkeypatch, "f1", "--pred", str(empty), "--gt", str(gt), "--pitch", "0.1",
+                           "--json", str(out)) == 0
+    record = json.loads(out.read_text())
+    assert (record["f1"], record["num_pred"]) == (0.0, 0)
+    assert "prediction has no faces" in record["note"]
+    assert "prediction has no faces" in capsys.readouterr().out
