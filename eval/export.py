@@ -2,12 +2,14 @@
 
 ``LoadedScene`` wraps a trained o3drf-nerf or o3drf-splat config: segmented points of a text query in the
 dataset's ORIGINAL frame (the dataparser's orientation/centring/scale undone), their Poisson mesh, and
-relevancy maps rendered at dataset cameras. ``o3drf-export`` is its command line.
+relevancy maps rendered at dataset cameras. ``o3drf-export`` is its command line; its files are named and
+listed as ``o3drf_eval.export_files`` describes.
 """
 
 from __future__ import annotations
 
-import re
+import hashlib
+import inspect
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,21 +18,24 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 import trimesh
 import tyro
+from rich.console import Console
+from rich.progress import track
 
 from o3drf_eval.atomic import write_bytes_atomic
+from o3drf_eval.export_files import mesh_path, points_path, write_manifest
 from o3drf_eval.frames import DataparserTransform, to_original_frame
 from o3drf_eval.meshing import poisson_mesh, write_points_ply
+from o3drf_eval.reports import MissingInputError, check_output_dir, check_segmentation_numbers
 from o3drf_eval.thresholds import paper_threshold
 
 PAPER_NUM_POINTS = 30000
 DEFAULT_NUM_RAYS = 1 << 20
 """Rays cast over the training cameras for the NeRF's surface-point pool."""
 MIN_MESH_POINTS = 16
-
-
-def slugify(text: str) -> str:
-    slug = re.sub(r"[^a-z0-9]+", "_", text.strip().lower()).strip("_")
-    return slug or "query"
+EXIT_BAD_INPUT = 2
+EXIT_INCOMPLETE = 3
+"""``o3drf-export``'s status when some query got too few points for a mesh (the manifest says which)."""
+O3DRF_PACKAGES = ("o3drf_nerfstudio", "o3drf_splat")
 
 
 @dataclass
@@ -47,13 +52,51 @@ class Segmented:
     """Poisson mesh of the points; None when fewer points than Poisson needs were found."""
 
 
+def read_run_config(load_config: Path):
+    """The nerfstudio ``TrainerConfig`` of an o3drf run, checked before anything is built: a readable YAML
+    file, an o3drf method, a checkpoint to load. Raises ``MissingInputError`` saying what is wrong."""
+    import yaml
+
+    from nerfstudio.engine.trainer import TrainerConfig
+
+    load_config = Path(load_config)
+    if not load_config.is_file():
+        raise MissingInputError(f"{load_config} not found: pass the config.yml of a trained run (outputs/.../config.yml)")
+    try:
+        config = yaml.load(load_config.read_text(encoding="utf-8"), Loader=yaml.Loader)
+    except (yaml.YAMLError, UnicodeDecodeError, AttributeError, TypeError) as error:
+        raise MissingInputError(
+            f"{load_config} is not a nerfstudio config.yml ({type(error).__name__}: {str(error).splitlines()[0]}); "
+            "pass the config.yml that ns-train wrote in the run folder"
+        ) from error
+    if not isinstance(config, TrainerConfig):
+        raise MissingInputError(
+            f"{load_config} holds a {type(config).__name__}, not a nerfstudio training config; pass the config.yml "
+            "that ns-train wrote in the run folder (outputs/<experiment>/<method>/<timestamp>/config.yml)"
+        )
+    if type(config.pipeline.model).__module__.split(".")[0] not in O3DRF_PACKAGES:
+        raise MissingInputError(
+            f"{load_config} is a {config.method_name} run, not o3drf-nerf or o3drf-splat: train one with "
+            "ns-train o3drf-nerf (or o3drf-splat --load-nerf ...) to query it in 3D"
+        )
+    checkpoint_dir = config.get_checkpoint_dir()
+    if not any(Path(checkpoint_dir).glob("step-*.ckpt")):
+        raise MissingInputError(
+            f"no checkpoint (step-*.ckpt) in {checkpoint_dir}: the run stopped before its first save; train it "
+            "longer or pick another run"
+        )
+    return config
+
+
 class LoadedScene:
     """A trained o3drf run, loaded for querying (no targets are built, no weights besides the text encoder's)."""
 
-    def __init__(self, config_path: Path, pipeline) -> None:
+    def __init__(self, config_path: Path, pipeline, checkpoint_path: Optional[Path] = None) -> None:
         self.config_path = Path(config_path)
         self.pipeline = pipeline
         self.model = pipeline.model
+        self.checkpoint_path = None if checkpoint_path is None else Path(checkpoint_path)
+        """The checkpoint the weights came from; keys the on-disk pool cache (None: no cache)."""
         self.method = getattr(self.model, "o3drf_method", "nerf")
         self.default_threshold = paper_threshold(self.method, "replica")
         self.dataparser_transforms = self.config_path.parent / "dataparser_transforms.json"
@@ -62,15 +105,15 @@ class LoadedScene:
 
     @classmethod
     def load(cls, load_config: Path) -> "LoadedScene":
-        load_config = Path(load_config)
-        if not load_config.is_file():
-            raise FileNotFoundError(f"{load_config} not found: pass the config.yml of a trained run (outputs/.../config.yml)")
+        """Load a run; a missing, garbage or non-o3drf config, or a run without a checkpoint, raises
+        ``MissingInputError`` before any model is built."""
         from nerfstudio.utils.eval_utils import eval_setup
 
-        _, pipeline, _, _ = eval_setup(load_config, test_mode="inference")
+        read_run_config(load_config)
+        _, pipeline, checkpoint_path, _ = eval_setup(Path(load_config), test_mode="inference")
         if not hasattr(pipeline.model, "relevancy_at_points"):
-            raise ValueError(f"{load_config} is a {type(pipeline.model).__name__} run, not o3drf-nerf or o3drf-splat")
-        return cls(load_config, pipeline)
+            raise MissingInputError(f"{load_config} is a {type(pipeline.model).__name__} run, not o3drf-nerf or o3drf-splat")
+        return cls(load_config, pipeline, checkpoint_path)
 
     # ------------------------------------------------------------------------------------------------ 3D
     def segment_many(
@@ -81,13 +124,18 @@ class LoadedScene:
         num_rays: int = DEFAULT_NUM_RAYS,
         seed: int = 0,
         mesh: bool = True,
+        cleanup: bool = True,
     ) -> Dict[str, Segmented]:
-        """Each query's segmented points and (``mesh``) Poisson mesh; the queries are scored in one batched call."""
+        """Each query's segmented points and (``mesh``) Poisson mesh; the queries are scored in one batched call.
+
+        ``cleanup``: remove outliers from each query's points before meshing (see ``point_cleanup``).
+        """
         threshold = self.default_threshold if threshold is None else float(threshold)
         found = self.model.segment_queries(self._pool(num_rays, seed), queries, threshold=threshold,
                                            num_points=num_points, seed=seed)
         result = {}
-        for query, part in found.items():
+        for query, part in track(found.items(), "Poisson meshing", total=len(found), transient=True, disable=not mesh,
+                                 console=Console(stderr=True)):
             points = self._to_original(part.points.numpy())
             view_points = self._to_original(part.origins.numpy())
             surface = poisson_mesh(points, view_points=view_points) if mesh and len(points) >= MIN_MESH_POINTS else None
@@ -102,12 +150,34 @@ class LoadedScene:
         return self.segment_many([query], threshold, num_points, num_rays, seed)[query.strip()]
 
     def _pool(self, num_rays: int, seed: int):
-        """The query-independent surface points (NeRF) or Gaussian centres (splat), computed once."""
+        """The query-independent surface points (NeRF) or Gaussian centres (splat), computed once per process
+        and, for a NeRF, cached on disk next to the run (``o3drf_eval.pool_cache``)."""
         key = (num_rays, seed)
         if key not in self._pools:
             cameras = self.pipeline.datamanager.train_dataset.cameras
-            self._pools[key] = self.model.query_pool(cameras, num_rays=num_rays, seed=seed)
+            if self.method != "nerf" or self.checkpoint_path is None:
+                # A splat's pool is its Gaussians, read in milliseconds: nothing to cache.
+                self._pools[key] = self.model.query_pool(cameras, num_rays=num_rays, seed=seed)
+            else:
+                self._pools[key] = self._cached_pool(cameras, num_rays, seed)
         return self._pools[key]
+
+    def _cached_pool(self, cameras, num_rays: int, seed: int):
+        import torch
+
+        from o3drf_eval.pool_cache import CACHE_FOLDER, load_pool, pool_key, save_pool
+        from o3drf_nerfstudio import surface_query
+
+        code = inspect.getsource(surface_query) + inspect.getsource(type(self.model).query_pool)
+        key = pool_key(self.checkpoint_path, self.config_path.read_text(encoding="utf-8"), _cameras_digest(cameras),
+                       hashlib.sha256(code.encode("utf-8")).hexdigest(), num_rays, seed)
+        folder = self.config_path.parent / CACHE_FOLDER
+        stored = load_pool(folder, key)
+        if stored is not None:
+            return surface_query.SurfacePoints(*(torch.from_numpy(stored[name]) for name in ("points", "colors", "origins")))
+        pool = self.model.query_pool(cameras, num_rays=num_rays, seed=seed)
+        save_pool(folder, key, {name: getattr(pool, name).numpy() for name in ("points", "colors", "origins")})
+        return pool
 
     def _to_original(self, points: np.ndarray) -> np.ndarray:
         return to_original_frame(points, self.frame.transform, self.frame.scale)
@@ -149,15 +219,34 @@ class LoadedScene:
         return self.render_relevancy(self.camera_for_image(image_name), queries)
 
 
+def _cameras_digest(cameras) -> str:
+    """SHA-256 over the cameras' poses and intrinsics (the pool is cast from them)."""
+    hasher = hashlib.sha256()
+    for name in ("camera_to_worlds", "fx", "fy", "cx", "cy", "width", "height", "camera_type"):
+        hasher.update(getattr(cameras, name).detach().cpu().contiguous().numpy().tobytes())
+    if cameras.distortion_params is not None:
+        hasher.update(cameras.distortion_params.detach().cpu().contiguous().numpy().tobytes())
+    return hasher.hexdigest()
+
+
 def write_segmented(segmented: Segmented, output_dir: Path) -> dict:
-    """Write ``<query>_points.ply`` and ``<query>_mesh.ply``; return what was written."""
+    """Write the query's points and mesh (``o3drf_eval.export_files`` names them); return what was written.
+
+    Without a mesh, an earlier run's mesh of the same query is removed, so that no file outlives its query's
+    result; the returned ``note`` says why there is none.
+    """
     query = segmented.query
-    slug = slugify(query)
-    written = {"query": query, "threshold": segmented.threshold, "num_points": int(len(segmented.points))}
-    written["points"] = str(write_points_ply(output_dir / f"{slug}_points.ply", segmented.points, segmented.colors))
+    written = {"query": query, "threshold": segmented.threshold, "num_points": int(len(segmented.points)),
+               "points": str(write_points_ply(points_path(output_dir, query), segmented.points, segmented.colors))}
+    mesh_file = mesh_path(output_dir, query)
     if segmented.mesh is not None:
-        mesh_path = write_bytes_atomic(output_dir / f"{slug}_mesh.ply", trimesh.exchange.ply.export_ply(segmented.mesh))
-        written["mesh"] = str(mesh_path)
+        written["mesh"] = str(write_bytes_atomic(mesh_file, trimesh.exchange.ply.export_ply(segmented.mesh)))
+    else:
+        written["note"] = (f"only {written['num_points']} points above the threshold {segmented.threshold:g}, "
+                           f"fewer than the {MIN_MESH_POINTS} a mesh needs; lower --threshold or check the query")
+        if mesh_file.exists():
+            mesh_file.unlink()
+            written["removed"] = str(mesh_file)
     return written
 
 
@@ -170,38 +259,63 @@ class ExportArgs:
     query: str
     """The text to segment; several separated by ';'."""
     output_dir: Path = Path("exports")
+    """Folder for <slug>_<hash>_points.ply / _mesh.ply per query and manifest.json."""
     threshold: Optional[float] = None
-    """Relevancy threshold; default the paper's (0.55 NeRF, 0.6 3DGS)."""
+    """Relevancy threshold in (0, 1); default the paper's (0.55 NeRF, 0.6 3DGS)."""
     num_points: int = PAPER_NUM_POINTS
     """At most this many segmented points per query (the paper exports 30K)."""
     num_rays: int = DEFAULT_NUM_RAYS
-    """NeRF: rays cast over the training cameras for the surface-point pool."""
+    """NeRF: rays cast over the training cameras for the surface-point pool (cached next to the run)."""
+    seed: int = 0
+    """Seed of the rays and of the subset of points kept."""
+    cleanup: bool = True
+    """Remove outlier points of each query before meshing; --no-cleanup is the paper's protocol."""
 
 
 def main(args: ExportArgs) -> List[dict]:
-    from rich.console import Console
-
+    """Export every query; returns what was written per query (also in ``<output-dir>/manifest.json``)."""
     from o3drf_nerfstudio.relevancy import parse_queries
 
     console = Console()
     queries = parse_queries(args.query)
     if not queries:
-        raise ValueError("--query is empty: give the text of the object to segment, e.g. --query 'chair'")
+        raise MissingInputError("--query is empty: give the text of the object to segment, e.g. --query 'chair'")
+    check_segmentation_numbers(args.threshold, args.num_points, args.num_rays)
+    check_output_dir(args.output_dir, "--output-dir")
     scene = LoadedScene.load(args.load_config)
+    segmented = scene.segment_many(queries, args.threshold, args.num_points, args.num_rays, args.seed,
+                                   cleanup=args.cleanup)
     results = []
-    for query, segmented in scene.segment_many(queries, args.threshold, args.num_points, args.num_rays).items():
-        result = write_segmented(segmented, args.output_dir)
-        if "mesh" not in result:
-            console.print(f"[yellow]'{query}': only {result['num_points']} points above {result['threshold']}; no mesh")
+    for query, part in segmented.items():
+        result = write_segmented(part, args.output_dir)
+        if "note" in result:
+            console.print(f"[yellow]'{query}': {result['note']}")
         console.print(f"[green]'{query}'[/green]: {result['num_points']} points -> {result['points']} {result.get('mesh', '')}")
         results.append(result)
+    run = {"load_config": str(args.load_config), "num_points": args.num_points, "num_rays": args.num_rays,
+           "seed": args.seed, "cleanup": args.cleanup}
+    manifest_entries = [_relative_names(result) for result in results]
+    console.print(f"manifest: {write_manifest(args.output_dir, run, manifest_entries)}")
     return results
+
+
+def _relative_names(result: dict) -> dict:
+    """A ``write_segmented`` result with its files as names in the output folder (the folder may move)."""
+    entry = {**result, "mesh": None}
+    for name in ("points", "mesh", "removed"):
+        if name in result:
+            entry[name] = Path(result[name]).name
+    return entry
 
 
 def entrypoint() -> None:
     args = tyro.cli(ExportArgs)
     try:
-        main(args)
-    except (FileNotFoundError, ValueError, KeyError) as error:
+        results = main(args)
+    except (FileNotFoundError, ValueError, KeyError, MissingInputError) as error:
         print(f"o3drf-export: {error}", file=sys.stderr)
-        sys.exit(2)
+        sys.exit(EXIT_BAD_INPUT)
+    missing = [r["query"] for r in results if "mesh" not in r]
+    if missing:
+        print(f"o3drf-export: no mesh for {missing} (see manifest.json); exit status {EXIT_INCOMPLETE}", file=sys.stderr)
+        sys.exit(EXIT_INCOMPLETE)

@@ -41,6 +41,20 @@ def require_dir(path: Path, what: str) -> Path:
     return Path(path)
 
 
+def check_segmentation_numbers(threshold: float | None, num_points: int, num_rays: int) -> None:
+    """Refuse out-of-range query settings before anything is loaded."""
+    if threshold is not None and not (math.isfinite(threshold) and 0 < threshold < 1):
+        consequence = "every point" if threshold <= 0 else "no point" if threshold >= 1 else "nothing meaningful"
+        raise MissingInputError(
+            f"--threshold must lie strictly between 0 and 1 (relevancy is a score in [0, 1]; {threshold} keeps "
+            f"{consequence}); the paper's are 0.55 for the NeRF and 0.6 for 3DGS, the default"
+        )
+    if num_points < 1:
+        raise MissingInputError(f"--num-points must be >= 1 (segmented points kept per query), got {num_points}")
+    if num_rays < 1:
+        raise MissingInputError(f"--num-rays must be >= 1 (rays cast for the NeRF's surface points), got {num_rays}")
+
+
 def check_output_dir(path: Path, what: str) -> Path:
     """Refuse, before any computing, an output folder that cannot be created or written."""
     path = Path(path)

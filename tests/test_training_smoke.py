@@ -81,15 +81,51 @@ def test_o3drf_export_writes_points_and_mesh(trained, tmp_path):
     from o3drf_eval.meshing import read_points_ply
     import trimesh
 
+    from o3drf_eval.export_files import mesh_path, points_path
+
     _, config_path = trained
-    # threshold 0 keeps every surface point, so the files cannot be empty whatever the tiny model learned
-    results = main(ExportArgs(load_config=config_path, query="floor; red box", output_dir=tmp_path, threshold=0.0,
+    # Relevancy of unit embeddings is at least sigmoid(-20) = 2e-9: a threshold of 1e-9 keeps every surface
+    # point, so the files cannot be empty whatever the tiny model learned.
+    results = main(ExportArgs(load_config=config_path, query="floor; red box", output_dir=tmp_path, threshold=1e-9,
                               num_points=500, num_rays=4096))
     assert [r["query"] for r in results] == ["floor", "red box"]
-    points = read_points_ply(tmp_path / "floor_points.ply")
+    points = read_points_ply(points_path(tmp_path, "floor"))
     assert points.points.shape == (500, 3) and points.colors is not None
-    mesh = trimesh.load(tmp_path / "red_box_mesh.ply", force="mesh")
+    mesh = trimesh.load(mesh_path(tmp_path, "red box"), force="mesh")
     assert len(mesh.faces) > 0
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert [q["query"] for q in manifest["queries"]] == ["floor", "red box"] and manifest["complete"] is True
+
+
+def test_surface_pool_is_cached_next_to_the_run_and_rebuilt_when_damaged(trained, monkeypatch, caplog):
+    import logging
+
+    from o3drf_eval.export import LoadedScene
+    from o3drf_eval.pool_cache import CACHE_FOLDER
+
+    _, config_path = trained
+    first = LoadedScene.load(config_path).segment("floor", threshold=1e-9, num_points=64, num_rays=3000, seed=5)
+    cached = sorted((config_path.parent / CACHE_FOLDER).glob("*.npz"))
+    assert len(cached) >= 1
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("the pool must come from the cache")
+
+    again = LoadedScene.load(config_path)
+    monkeypatch.setattr(again.model, "query_pool", forbidden)
+    second = again.segment("floor", threshold=1e-9, num_points=64, num_rays=3000, seed=5)
+    np.testing.assert_array_equal(second.points, first.points)
+
+    for path in cached:
+        path.write_bytes(b"not a zip file")
+    rebuilt = LoadedScene.load(config_path)
+    calls = []
+    original = rebuilt.model.query_pool
+    monkeypatch.setattr(rebuilt.model, "query_pool", lambda *a, **k: calls.append(1) or original(*a, **k))
+    with caplog.at_level(logging.WARNING, logger="o3drf_eval.pool_cache"):
+        third = rebuilt.segment("floor", threshold=1e-9, num_points=64, num_rays=3000, seed=5)
+    assert calls == [1] and "unreadable" in caplog.text
+    np.testing.assert_array_equal(third.points, first.points)
 
 
 def test_o3drf_export_rejects_bad_input(tmp_path, capsys, monkeypatch):

@@ -1,0 +1,167 @@
+"""``o3drf-export`` without a trained model (a fake scene that returns real ``Segmented`` results): one set of
+files per exact query text, stale meshes removed, a manifest of what the run wrote, out-of-range numbers and
+unusable paths refused before anything is loaded, and configs checked before nerfstudio builds a model."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+import yaml
+
+from o3drf_eval import export
+from o3drf_eval.export import ExportArgs, Segmented, read_run_config, write_segmented
+from o3drf_eval.export_files import export_stem
+from o3drf_eval.meshing import read_points_ply
+from o3drf_eval.reports import MissingInputError
+
+
+def segmented(query: str, num_points: int, with_mesh: bool = True, threshold: float = 0.55) -> Segmented:
+    rng = np.random.default_rng(num_points)
+    points = rng.uniform(size=(num_points, 3)).astype(np.float32)
+    mesh = trimesh.creation.icosphere(subdivisions=1, radius=0.1) if with_mesh else None
+    return Segmented(query, threshold, points, rng.uniform(size=(num_points, 3)).astype(np.float32),
+                     np.zeros((num_points, 3)), mesh)
+
+
+class FakeScene:
+    """Stands in for a loaded run: known segmentation results per query."""
+
+    def __init__(self, results: dict[str, Segmented]) -> None:
+        self.results = results
+        self.calls: list = []
+
+    def segment_many(self, queries, threshold=None, num_points=30000, num_rays=1 << 20, seed=0, mesh=True,
+                     cleanup=True):
+        self.calls.append((list(queries), threshold, num_points, num_rays, seed, cleanup))
+        return {query: self.results[query] for query in queries}
+
+
+def run_export(monkeypatch, scene, *args: str) -> int:
+    monkeypatch.setattr(export.LoadedScene, "load", classmethod(lambda cls, path: scene))
+    monkeypatch.setattr(sys, "argv", ["o3drf-export", "--load-config", "run/config.yml", *args])
+    try:
+        export.entrypoint()
+    except SystemExit as exit_info:
+        return exit_info.code
+    return 0
+
+
+def test_distinct_query_texts_get_distinct_bounded_file_names():
+    queries = ["red box", "Red Box", "red-box", "красная коробка", "赤い箱", "x" * 300, "mug " * 80]
+    stems = [export_stem(q) for q in queries]
+    assert len(set(stems)) == len(queries)
+    assert all(len(stem) <= 49 for stem in stems)
+    assert stems[0].startswith("red_box_") and stems[3].startswith("query_") and stems[4].startswith("query_")
+    assert export_stem("red box") == export_stem("red box")  # stable across runs
+
+
+def test_queries_sharing_a_slug_keep_their_own_files(monkeypatch, tmp_path):
+    # Before: both wrote red_box_*.ply, leaving a 0-point points file beside the other query's mesh.
+    scene = FakeScene({"red box": segmented("red box", 40), "red-box": segmented("red-box", 0, with_mesh=False)})
+    status = run_export(monkeypatch, scene, "--query", "red box; red-box", "--output-dir", str(tmp_path))
+    assert status == export.EXIT_INCOMPLETE  # red-box has no mesh
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    entries = {entry["query"]: entry for entry in manifest["queries"]}
+    assert entries["red box"]["points"] != entries["red-box"]["points"]
+    assert read_points_ply(tmp_path / entries["red box"]["points"]).points.shape == (40, 3)
+    assert read_points_ply(tmp_path / entries["red-box"]["points"]).points.shape == (0, 3)
+    assert (tmp_path / entries["red box"]["mesh"]).is_file() and entries["red-box"]["mesh"] is None
+    assert manifest["complete"] is False and manifest["num_points"] == 30000 and manifest["cleanup"] is True
+    assert entries["red box"]["threshold"] == 0.55 and entries["red box"]["num_points"] == 40
+    assert "fewer than the 16 a mesh needs" in entries["red-box"]["note"]
+
+
+def test_a_query_without_a_mesh_removes_its_stale_mesh(monkeypatch, tmp_path):
+    assert run_export(monkeypatch, FakeScene({"mug": segmented("mug", 50)}), "--query", "mug",
+                      "--output-dir", str(tmp_path)) == 0
+    first = json.loads((tmp_path / "manifest.json").read_text())
+    mesh_file = tmp_path / first["queries"][0]["mesh"]
+    assert mesh_file.is_file() and first["complete"] is True
+
+    assert run_export(monkeypatch, FakeScene({"mug": segmented("mug", 3, with_mesh=False)}), "--query", "mug",
+                      "--output-dir", str(tmp_path)) == export.EXIT_INCOMPLETE
+    assert not mesh_file.exists()  # an earlier run's mesh no longer passes for this run's result
+    second = json.loads((tmp_path / "manifest.json").read_text())
+    assert second["queries"][0]["removed"] == mesh_file.name and second["queries"][0]["mesh"] is None
+    assert read_points_ply(tmp_path / second["queries"][0]["points"]).points.shape == (3, 3)
+
+
+def test_write_segmented_keeps_its_signature_and_returns_what_it_wrote(tmp_path):
+    written = write_segmented(segmented("vase", 20), tmp_path)
+    assert written["query"] == "vase" and written["num_points"] == 20
+    assert Path(written["points"]).is_file() and Path(written["mesh"]).is_file()
+    assert Path(written["points"]).name == f"{export_stem('vase')}_points.ply"
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [(("--threshold", "-1"), "--threshold must lie strictly between 0 and 1"),
+     (("--threshold", "2.0"), "keeps no point"),
+     (("--threshold", "nan"), "--threshold"),
+     (("--num-points", "-5"), "--num-points must be >= 1"),
+     (("--num-rays", "0"), "--num-rays must be >= 1")],
+)
+def test_out_of_range_numbers_are_refused_before_loading(monkeypatch, capsys, tmp_path, flags, message):
+    monkeypatch.setattr(export.LoadedScene, "load", classmethod(lambda cls, path: pytest.fail("loaded a model")))
+    monkeypatch.setattr(sys, "argv", ["o3drf-export", "--load-config", "run/config.yml", "--query", "mug",
+                                      "--output-dir", str(tmp_path), *flags])
+    with pytest.raises(SystemExit) as exit_info:
+        export.entrypoint()
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_unusable_output_dir_is_refused_before_loading(monkeypatch, capsys, tmp_path):
+    monkeypatch.setattr(export.LoadedScene, "load", classmethod(lambda cls, path: pytest.fail("loaded a model")))
+    blocker = tmp_path / "exports"
+    blocker.write_text("a file")
+    for folder, message in ((blocker, "is a file, not a folder"), (blocker / "sub", "cannot be created")):
+        with pytest.raises(MissingInputError, match=message):
+            export.main(ExportArgs(load_config=Path("run/config.yml"), query="mug", output_dir=folder))
+
+
+def _dump(config, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.dump(config), encoding="utf-8")
+    return path
+
+
+def _trainer_config(method_name: str, model, output_dir: Path):
+    from nerfstudio.engine.trainer import TrainerConfig
+    from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
+
+    return TrainerConfig(method_name=method_name, output_dir=output_dir, pipeline=VanillaPipelineConfig(model=model))
+
+
+def test_run_configs_are_checked_before_a_model_is_built(tmp_path):
+    from nerfstudio.models.nerfacto import NerfactoModelConfig
+
+    from o3drf_nerfstudio.model import O3DRFModelConfig
+
+    garbage = tmp_path / "garbage" / "config.yml"
+    garbage.parent.mkdir()
+    garbage.write_text("{{{ this: is: not yaml ]", encoding="utf-8")
+    with pytest.raises(MissingInputError, match="is not a nerfstudio config.yml"):
+        read_run_config(garbage)
+    listing = _dump({"method_name": "o3drf-nerf"}, tmp_path / "dict" / "config.yml")
+    with pytest.raises(MissingInputError, match="holds a dict, not a nerfstudio training config"):
+        read_run_config(listing)
+
+    nerfacto = _trainer_config("nerfacto", NerfactoModelConfig(), tmp_path / "outputs")
+    with pytest.raises(MissingInputError, match="is a nerfacto run, not o3drf-nerf or o3drf-splat"):
+        read_run_config(_dump(nerfacto, tmp_path / "nerfacto" / "config.yml"))
+
+    o3drf = _trainer_config("o3drf-nerf", O3DRFModelConfig(), tmp_path / "outputs")
+    o3drf.set_timestamp()
+    config_path = _dump(o3drf, tmp_path / "o3drf" / "config.yml")
+    with pytest.raises(MissingInputError, match=r"no checkpoint \(step-\*\.ckpt\) in .*the run stopped before"):
+        read_run_config(config_path)
+    checkpoint_dir = o3drf.get_checkpoint_dir()
+    checkpoint_dir.mkdir(parents=True)
+    (checkpoint_dir / "step-000000009.ckpt").write_bytes(b"")
+    assert read_run_config(config_path).method_name == "o3drf-nerf"
