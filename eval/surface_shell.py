@@ -1,15 +1,18 @@
-"""The shell of a surface on the volume grid: the grid points within half a cell diagonal of the triangles.
+"""The shell of a surface on the volume grid: the grid points within 0.9 pitch of the triangles.
 
 Replica's walls, floor, ceiling and many of its objects are open, single-sided scans: they enclose nothing, so
 "inside = winding number > 0.5" gives them no grid point at all. The volume protocol therefore counts the
-shell too (``o3drf_eval.volume``). Its half-width is the lattice's covering radius, ``pitch * sqrt(3) / 2``:
-the smallest distance within which every surface point has a grid point, so that no surface, however thin or
-oblique, falls between the grid points; it adds the least volume to closed meshes that does so. Ties (a
-distance of exactly the half-width, e.g. the corners of a box whose faces lie on cell boundaries) are
-included, with a relative tolerance of 1e-9 on the squared distance.
+shell too (``o3drf_eval.volume``). Its half-width, 0.9 pitch, is just above the lattice's covering radius
+``sqrt(3) / 2 = 0.866`` pitch, the smallest distance within which every surface point has a grid point, so that
+no surface, however thin or oblique, falls between the grid points, while closed meshes gain as little volume
+as that allows. It is not the covering radius itself because of ties: the faces, edges and corners of a mesh
+aligned with the grid (on or halfway between grid planes, e.g. a box whose extent is a multiple of the pitch)
+lie at squared distances that are multiples of ``pitch^2 / 4`` from the grid points, 0.75 at a box's corners;
+at a half-width of exactly 0.866 those were decided by float rounding (a box stored as float32 in a PLY scored
+differently from the same box in float64). 0.9^2 = 0.81 lies between 0.75 and 1.
 
 Fast path (``shell_indices``): only grid points near the surface are tested. The triangles are sampled
-densely enough that every surface point lies within 0.6 pitch of a sample; a grid point within the
+densely enough that every surface point lies within 0.5 pitch of a sample; a grid point within the
 half-width of the surface is then within one step, on each axis, of a sample's nearest grid point, and those
 neighbourhoods are the candidates (``_candidate_indices`` has the bound). Their exact distances to the mesh
 come from libigl's AABB tree. The work follows the surface's area, not its bounding box's volume (a room's
@@ -30,18 +33,17 @@ from jaxtyping import Float, Int
 
 from o3drf_eval.lattice import CELL_EPS, RegularGrid
 
-SHELL_HALF_WIDTH_STEPS = math.sqrt(3) / 2
-"""Shell half-width in pitches: the covering radius of the cubic lattice (half a cell diagonal)."""
-SHELL_TIE_TOLERANCE = 1e-9
-SUBDIVISION_EDGE_STEPS = 0.6
+SHELL_HALF_WIDTH_STEPS = 0.9
+"""Shell half-width in pitches: above the cubic lattice's covering radius (0.866), away from its ties."""
+SUBDIVISION_EDGE_STEPS = 0.5
 """Longest edge, in pitches, of the sub-triangles whose corners are the samples that find the candidates."""
 # Triangle samples per batch (bounds the memory of the sampling: 24 bytes each).
 _SAMPLES_PER_CHUNK = 1 << 20
 
 
 def shell_squared_distance(pitch: float) -> float:
-    """Squared distance up to which a grid point is in the shell, the tie tolerance included."""
-    return (SHELL_HALF_WIDTH_STEPS * pitch) ** 2 * (1 + SHELL_TIE_TOLERANCE)
+    """Squared distance up to which a grid point is in the shell."""
+    return (SHELL_HALF_WIDTH_STEPS * pitch) ** 2
 
 
 def shell_reach_cells() -> int:
@@ -96,13 +98,13 @@ def _within_shell(
 
 def _candidate_indices(vertices: np.ndarray, faces: np.ndarray, grid: RegularGrid) -> np.ndarray:
     """Grid indices that can lie within the half-width of the triangles: the 3 x 3 x 3 neighbourhoods of the
-    grid points nearest to samples of the triangles spaced at most ``0.6 * pitch`` apart.
+    grid points nearest to samples of the triangles spaced at most ``0.5 * pitch`` apart.
 
     A triangle whose longest edge is ``L`` is sampled at the barycentric lattice of step ``1 / k``,
-    ``k = ceil(L / (0.6 pitch))``: its ``k^2`` sub-triangles have every edge <= 0.6 pitch, so every surface
-    point x lies within 0.6 pitch of a sample s. A grid point q within the half-width of x then has
-    ``|q - s| <= (0.866 + 0.6) pitch`` on each axis, and s's nearest grid point n is within 0.5 of s on each
-    axis: ``|q - n| <= 1.97`` steps, i.e. at most 1 step on each axis (q, n are integers). (trimesh's
+    ``k = ceil(L / (0.5 pitch))``: its ``k^2`` sub-triangles have every edge <= 0.5 pitch, so every surface
+    point x lies within 0.5 pitch of a sample s. A grid point q within the half-width of x then has
+    ``|q - s| <= (0.9 + 0.5) pitch`` on each axis, and s's nearest grid point n is within 0.5 of s on each
+    axis: ``|q - n| <= 1.9`` steps, i.e. at most 1 step on each axis (q, n are integers). (trimesh's
     ``subdivide_to_size`` gives the same vertices but took 80 of 140 s on a 5 x 4 x 2.6 m room at 1 cm.)
     """
     pitch, origin = grid.pitch, np.asarray(grid.origin)

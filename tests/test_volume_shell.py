@@ -1,8 +1,8 @@
 """The volume of open and thin meshes (winding number united with the surface's shell), radius matching on
 integer lattice distances, and the grid budget. Counts are worked by hand for meshes whose faces lie on cell
-boundaries (grid points at half-pitch offsets from every face): then the shell of half-width
-pitch * sqrt(3) / 2 takes the face layer (0.5 pitch away), the edge layer (0.71) and the corner points
-(0.866, a tie, included) and nothing of the next layer (1.5)."""
+boundaries (grid points at half-pitch offsets from every face): then the shell of half-width 0.9 pitch takes
+the face layer (0.5 pitch away), the edge layer (0.71) and the corner points (0.87) and nothing of the next
+layer (1.5, or 1.0 for a plane through grid points)."""
 
 from __future__ import annotations
 
@@ -157,3 +157,12 @@ def test_grid_budget_refuses_before_computing_and_names_a_pitch_that_fits():
 def test_coarsest_resolving_pitch_is_a_quarter_of_the_longest_side():
     assert coarsest_resolving_pitch(box([0, 0, 0], [0.2, 0.1, 0.05])) == pytest.approx(0.05)
     assert coarsest_resolving_pitch(trimesh.Trimesh()) is None
+
+
+def test_a_box_stored_as_float32_has_the_same_volume_as_in_float64():
+    # A box aligned with the grid has its corner points 0.866 pitch from its corners; a half-width there would
+    # let float32 rounding of the vertices decide them.
+    closed = box([0.0, 0.0, 0.0], [0.2, 0.2, 0.2])
+    single = trimesh.Trimesh(closed.vertices.astype(np.float32), closed.faces, process=False)
+    grid = protocol_grid([closed], PITCH)
+    assert len(volume_grid_indices(single, grid)) == len(volume_grid_indices(closed, grid)) == (N + 2) ** 3
