@@ -19,7 +19,7 @@ import tyro
 from rich.console import Console
 from rich.table import Table
 
-from o3drf_eval import eval2d, replica_eval
+from o3drf_eval import eval2d, replica_eval, replica_ground_truth
 from o3drf_eval.atomic import write_text_atomic
 from o3drf_eval.reports import MissingInputError, check_output_file, fail, require_file
 from o3drf_eval.volume import (
@@ -124,7 +124,7 @@ COMMANDS: Dict[str, type] = {
     "f1": VolumeF1Command,
     "replica": replica_eval.ReplicaCommand,
     "replica-all": replica_eval.ReplicaAllCommand,
-    "replica-gt": replica_eval.ReplicaGroundTruthCommand,
+    "replica-gt": replica_ground_truth.ReplicaGroundTruthCommand,
     "lerf": eval2d.LerfCommand,
     "3dovs": eval2d.OVS3DCommand,
 }

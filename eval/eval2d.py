@@ -1,11 +1,13 @@
 """``o3drf-eval lerf`` / ``3dovs``: the paper's 2D protocol (mIoU and mAP of rendered relevancy maps).
 
 At every labelled view the model renders the relevancy of each query the view has a mask for
-(``LoadedScene.render_relevancy_at_image``). A pixel belongs to the query where its relevancy exceeds the
+(``LoadedScene.render_relevancy_at_image``; the query is the normalised class name, as in the 3D protocol). A pixel belongs to the query where its relevancy exceeds the
 threshold (the paper's appendix table as default); IoU compares that mask with the ground truth, AP ranks the
 pixels by relevancy. Each (view, query) pair is one sample and mIoU / mAP are their plain means, in percent
 as the paper reports them. A relevancy map rendered at another size than the ground truth is resized to it
-(bilinear) so that every score counts annotation pixels.
+(bilinear) so that every score counts annotation pixels. Pixels where the rendering is not finite (an empty
+embedding, e.g. where nothing was reconstructed) count as relevancy 0, with a note. The report is rewritten
+(atomically) after every view, so a stopped evaluation keeps the views already scored.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import math
 import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Literal, Optional, Protocol, Sequence
+from typing import Callable, Literal, Optional, Protocol, Sequence
 
 import numpy as np
 from jaxtyping import Bool, Float
@@ -26,8 +28,11 @@ from o3drf_eval.datasets.lerf_ovs import read_lerf_labels
 from o3drf_eval.datasets.ovs3d import read_ovs3d_views
 from o3drf_eval.metrics2d import EmptyMaskWarning, average_precision, relevancy_iou
 from o3drf_eval.paper_results import LERF_MIOU_MAP, METHOD_NAMES, OVS3D_MIOU_MAP
+from o3drf_eval.replica_eval import class_query
 from o3drf_eval.reports import (
     MissingInputError,
+    check_output_dir,
+    check_segmentation_numbers,
     fail,
     format_number,
     markdown_table,
@@ -68,6 +73,7 @@ class MaskSample:
     query: str
     iou: float  # NaN when undefined (empty prediction and empty mask)
     ap: float  # NaN when undefined (empty mask)
+    note: str = ""
 
 
 @dataclass(frozen=True)
@@ -77,6 +83,8 @@ class Scene2DScore:
     method: str
     threshold: float
     samples: list[MaskSample] = field(default_factory=list)
+    complete: bool = True
+    """False in the reports written while the views are being scored."""
 
     def mean(self, metric: Literal["iou", "ap"]) -> float:
         """Mean over the samples where the metric is defined (NaN when none is)."""
@@ -105,48 +113,63 @@ def resize_relevancy(
 
 
 def score_views(
-    model: RenderingScene, views: Sequence[LabelledView], threshold: float, description: str = "views"
+    model: RenderingScene,
+    views: Sequence[LabelledView],
+    threshold: float,
+    description: str = "views",
+    on_view_scored: Optional[Callable[[list[MaskSample]], None]] = None,
 ) -> list[MaskSample]:
-    """Render the relevancy of each view's queries and score every (view, query) pair."""
-    samples = []
+    """Render the relevancy of each view's queries and score every (view, query) pair; ``on_view_scored``
+    receives the samples so far after each view (e.g. to rewrite a report)."""
+    samples: list[MaskSample] = []
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     with Progress(*columns, console=Console(stderr=True)) as progress:
         task = progress.add_task(description, total=len(views))
         for view in views:
             queries = list(view.masks)
-            relevancy = np.asarray(model.render_relevancy_at_image(view.image_name, queries))
-            if relevancy.ndim != 3 or relevancy.shape[0] != len(queries):
-                raise ValueError(
-                    f"render_relevancy_at_image({view.image_name!r}, {len(queries)} queries) returned shape "
-                    f"{relevancy.shape}; expected [{len(queries)}, H, W]"
-                )
-            height, width = next(iter(view.masks.values())).shape
-            relevancy = resize_relevancy(relevancy, height, width)
-            with warnings.catch_warnings():
-                # An empty ground-truth mask makes a sample undefined (NaN); the report counts those.
-                warnings.simplefilter("ignore", EmptyMaskWarning)
-                for query, plane in zip(queries, relevancy):
-                    mask = view.masks[query]
-                    samples.append(
-                        MaskSample(view.image_name, query, relevancy_iou(plane, mask, threshold),
-                                   average_precision(plane, mask))
-                    )
+            if queries:
+                samples += _score_view(model, view, queries, threshold)
+            if on_view_scored is not None:
+                on_view_scored(list(samples))
             progress.advance(task)
     return samples
 
 
+def _score_view(model: RenderingScene, view: LabelledView, queries: list[str], threshold: float) -> list[MaskSample]:
+    relevancy = np.asarray(model.render_relevancy_at_image(view.image_name, [class_query(q) for q in queries]))
+    if relevancy.ndim != 3 or relevancy.shape[0] != len(queries):
+        raise ValueError(
+            f"render_relevancy_at_image({view.image_name!r}, {len(queries)} queries) returned shape "
+            f"{relevancy.shape}; expected [{len(queries)}, H, W]"
+        )
+    height, width = next(iter(view.masks.values())).shape
+    samples = []
+    with warnings.catch_warnings():
+        # An empty ground-truth mask makes a sample undefined (NaN); the report counts those.
+        warnings.simplefilter("ignore", EmptyMaskWarning)
+        for query, plane in zip(queries, relevancy):
+            unrendered = int(np.count_nonzero(~np.isfinite(plane)))
+            note = f"{unrendered} pixels rendered no finite relevancy: scored as 0" if unrendered else ""
+            plane = resize_relevancy(np.nan_to_num(plane, nan=0.0, posinf=1.0, neginf=0.0)[None], height, width)[0]
+            mask = view.masks[query]
+            samples.append(MaskSample(view.image_name, query, relevancy_iou(plane, mask, threshold),
+                                      average_precision(plane, mask), note))
+    return samples
+
+
 def scene_markdown(score: Scene2DScore, load_config: Path) -> str:
-    headers = ["view", "query", "IoU (%)", "AP (%)"]
-    rows = [[s.image_name, s.query, format_number(100 * s.iou, 2), format_number(100 * s.ap, 2)]
+    headers = ["view", "query", "IoU (%)", "AP (%)", "note"]
+    rows = [[s.image_name, s.query, format_number(100 * s.iou, 2), format_number(100 * s.ap, 2), s.note]
             for s in score.samples]
     summary = markdown_table(
         ["scene", "mIoU (%)", "mAP (%)", "samples", "undefined"],
         [[score.scene, format_number(100 * score.mean("iou"), 2), format_number(100 * score.mean("ap"), 2),
           str(len(score.samples)), str(score.num_undefined)]],
     )
+    status = "" if score.complete else "**partial: the evaluation is running or was stopped**\n\n"
     return (
         f"# {score.dataset} {score.scene}: 2D segmentation ({METHOD_NAMES.get(score.method, score.method)})\n\n"
-        f"model `{load_config}`; relevancy threshold {score.threshold:g}\n\n{summary}\n\n## Per view and query\n\n"
+        f"{status}model `{load_config}`; relevancy threshold {score.threshold:g}\n\n{summary}\n\n## Per view and query\n\n"
         + markdown_table(headers, rows)
     )
 
@@ -174,15 +197,21 @@ def _evaluate(
     threshold: Optional[float],
     out: Optional[Path],
 ) -> tuple[Scene2DScore, Path]:
+    check_segmentation_numbers(threshold, 1, 1)
+    folder = check_output_dir(out if out is not None else load_config.parent / "eval", "report folder (--out)")
+    if not any(view.masks for view in views):
+        raise MissingInputError(f"no view of the {title} scene {scene!r} has a ground-truth mask: nothing to score")
     model = load_scene(require_file(load_config, "nerfstudio config (--load-config)"))
     threshold = threshold if threshold is not None else paper_threshold(model.method, dataset)
-    samples = score_views(model, views, threshold, description=f"{title} {scene}")
-    score = Scene2DScore(title, scene, model.method, threshold, samples)
-    folder = out if out is not None else load_config.parent / "eval"
-    record = {"load_config": str(load_config), **score.as_record()}
-    markdown_path, _ = write_report(folder, f"{dataset}_{scene}_{model.method}", scene_markdown(score, load_config),
-                                    record)
-    return score, markdown_path
+
+    def write(samples: list[MaskSample], complete: bool) -> Path:
+        score = Scene2DScore(title, scene, model.method, threshold, samples, complete)
+        record = {"load_config": str(load_config), **score.as_record()}
+        return write_report(folder, f"{dataset}_{scene}_{model.method}", scene_markdown(score, load_config), record)[0]
+
+    samples = score_views(model, views, threshold, description=f"{title} {scene}",
+                          on_view_scored=lambda so_far: write(so_far, complete=False))
+    return Scene2DScore(title, scene, model.method, threshold, samples), write(samples, complete=True)
 
 
 @dataclass(kw_only=True)
@@ -196,7 +225,7 @@ class LerfCommand:
     scene: Optional[str] = None
     """Scene name for the report (default: the label folder's name)."""
     threshold: Optional[float] = None
-    """Relevancy threshold; default: the paper's for LERF (0.6 for both o3drf models)."""
+    """Relevancy threshold in (0, 1); default: the paper's for LERF (0.6 for both o3drf models)."""
     out: Optional[Path] = None
     """Report folder (default: <run folder>/eval)."""
 
@@ -232,7 +261,7 @@ class OVS3DCommand:
     scene: Optional[str] = None
     """Scene name for the report (default: the scene folder's name)."""
     threshold: Optional[float] = None
-    """Relevancy threshold; default: the paper's for 3D-OVS (0.55 for both o3drf models)."""
+    """Relevancy threshold in (0, 1); default: the paper's for 3D-OVS (0.55 for both o3drf models)."""
     out: Optional[Path] = None
     """Report folder (default: <run folder>/eval)."""
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ import tyro
 
 from o3drf_eval import eval2d, replica_eval
 from o3drf_eval.cli import COMMANDS
+from o3drf_eval.export import Segmented
 from o3drf_eval.volume import volume_f1
 from tests.test_datasets_2d import write_lerf_fixture, write_ovs3d_fixture
 from tests.test_datasets_replica import write_semantic_ply
@@ -26,27 +28,27 @@ def run_cli(*args: str) -> int:
     return tyro.extras.subcommand_cli_from_dict(COMMANDS, args=list(args)).main()
 
 
-@dataclass
-class FakeSegmented:
-    points: np.ndarray
-    colors: np.ndarray
-    mesh: trimesh.Trimesh
+def segmented(query: str, mesh: Optional[trimesh.Trimesh], threshold: float, num_points: int = 0) -> Segmented:
+    """A real export.Segmented: the mesh's vertices as points, or ``num_points`` points and no mesh."""
+    points = np.asarray(mesh.vertices, np.float32) if mesh is not None else np.zeros((num_points, 3), np.float32)
+    return Segmented(query, threshold, points, np.zeros_like(points), np.zeros_like(points), mesh)
 
 
 @dataclass
 class FakeScene:
-    """Stands in for o3drf_eval.export.LoadedScene: known meshes per query, known relevancy per image."""
+    """Stands in for o3drf_eval.export.LoadedScene: known meshes per query (None: too few points for a mesh),
+    known relevancy per image. Its methods take the real ones' arguments and return the real result types."""
 
-    meshes: dict[str, trimesh.Trimesh] = field(default_factory=dict)
+    meshes: dict[str, Optional[trimesh.Trimesh]] = field(default_factory=dict)
     relevancy: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
     method: str = "nerf"
     default_threshold: float = 0.55
     calls: list = field(default_factory=list)
 
-    def segment(self, query, threshold=None, num_points=30000):
-        self.calls.append((query, threshold, num_points))
-        mesh = self.meshes[query]
-        return FakeSegmented(np.asarray(mesh.vertices, np.float32), np.zeros((len(mesh.vertices), 3)), mesh)
+    def segment_many(self, queries, threshold=None, num_points=30000, num_rays=1 << 20, seed=0, mesh=True,
+                     cleanup=True):
+        self.calls.append((list(queries), threshold, num_points, num_rays, seed, cleanup))
+        return {query: segmented(query, self.meshes[query], threshold, num_points=5) for query in queries}
 
     def render_relevancy_at_image(self, image_name, queries):
         self.calls.append((image_name, list(queries)))
@@ -78,9 +80,13 @@ def predictions() -> dict[str, trimesh.Trimesh]:
     return {"box": cube([0.04, 0.0, 0.0]), "wall plug": cube([0.5, 0.06, 0.02], side=0.16)}
 
 
-def touch(path: Path) -> Path:
+def touch(path: Path, checkpoint: bool = True) -> Path:
+    """A run folder: config.yml and (``checkpoint``) nerfstudio_models/step-*.ckpt."""
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("method_name: o3drf-nerf\n")
+    if checkpoint:
+        (path.parent / "nerfstudio_models").mkdir(exist_ok=True)
+        (path.parent / "nerfstudio_models" / "step-000000100.ckpt").write_bytes(b"")
     return path
 
 
@@ -97,8 +103,8 @@ def test_replica_command_f1_equals_volume_f1(tmp_path, monkeypatch):
                      "--scene", "office0", "--pitch", str(PITCH), "--radius", str(RADIUS),
                      "--out", str(tmp_path / "out"))
     assert status == 0
-    # The paper's Replica threshold for the NeRF, class names turned into plain-word queries.
-    assert scene.calls == [("box", 0.55, 30000), ("wall plug", 0.55, 30000)]
+    # One batched call: the paper's Replica threshold for the NeRF, class names turned into plain-word queries.
+    assert scene.calls == [(["box", "wall plug"], 0.55, 30000, 1 << 20, 0, True)]
 
     record = json.loads((tmp_path / "out" / "replica_office0_nerf.json").read_text())
     expected = {
@@ -129,8 +135,9 @@ def test_replica_command_class_selection_and_threshold(tmp_path, monkeypatch, ca
     common = ("--load-config", str(config), "--replica-root", str(tmp_path / "Replica"), "--pitch", str(PITCH),
               "--no-save-meshes")
 
-    assert run_cli("replica", *common, "--classes", "wall-plug", "--threshold", "0.7") == 0
-    assert scene.calls == [("wall plug", 0.7, 30000)]
+    assert run_cli("replica", *common, "--classes", "wall-plug", "--threshold", "0.7", "--num-rays", "4096",
+                   "--seed", "3", "--no-cleanup") == 0
+    assert scene.calls == [(["wall plug"], 0.7, 30000, 4096, 3, False)]
     record = json.loads((tmp_path / "run" / "eval" / "replica_office0_nerf.json").read_text())  # default --out
     assert [c["class_name"] for c in record["classes"]] == ["wall-plug"]
 
@@ -169,12 +176,14 @@ def test_replica_gt_command_writes_class_meshes(tmp_path):
     assert len(box.faces) == 12 and np.allclose(box.bounds, GT_BOX.bounds)
 
 
-def test_replica_all_uses_newest_run_per_scene_and_averages(tmp_path, monkeypatch, capsys):
+def test_replica_all_uses_newest_run_with_a_checkpoint_per_scene_and_averages(tmp_path, monkeypatch, capsys):
     runs = tmp_path / "outputs"
     for scene in ("office0", "room0"):
         write_replica_gt(tmp_path / "Replica", scene)
         touch(runs / scene / "o3drf-nerf" / "2024-01-01_000000" / "config.yml")
         touch(runs / scene / "o3drf-nerf" / "2024-03-01_120000" / "config.yml")
+        # A newer run killed before its first checkpoint: skipped with a note, not chosen.
+        touch(runs / scene / "o3drf-nerf" / "2024-05-01_080000" / "config.yml", checkpoint=False)
     loaded = []
 
     def load(path):
@@ -187,6 +196,8 @@ def test_replica_all_uses_newest_run_per_scene_and_averages(tmp_path, monkeypatc
                      "--no-save-meshes")
     assert status == 0
     assert [p.parent.name for p in loaded] == ["2024-03-01_120000"] * 2
+    printed = capsys.readouterr().out
+    assert printed.count("note: skipping") == 2 and "2024-05-01_080000" in printed
 
     per_class = [volume_f1(predictions()["box"], GT_BOX, pitch=PITCH, radius=RADIUS).f1,
                  volume_f1(predictions()["wall plug"], GT_PLUG, pitch=PITCH, radius=RADIUS).f1]
@@ -202,7 +213,7 @@ def test_replica_all_uses_newest_run_per_scene_and_averages(tmp_path, monkeypatc
 
     assert run_cli("replica-all", "--configs-dir", str(runs), "--replica-root", str(tmp_path / "Replica")) == 2
     error = capsys.readouterr().err
-    assert "no trained run (config.yml) for scenes ['office1'" in error
+    assert "no trained run (config.yml with a checkpoint) for scenes ['office1'" in error
 
 
 # ------------------------------------------------------------------------------------------ 2D
@@ -295,3 +306,101 @@ def test_replica_empty_and_misplaced_predictions_score_zero_with_a_note(tmp_path
     assert (box["f1"], box["num_pred_inside"], box["note"]) == (0.0, 0, "nothing segmented")
     assert plug["f1"] == 0.0 and "outside the ground-truth scene bounds" in plug["note"]
     assert record["mean"]["f1"] == 0.0
+
+
+# ------------------------------------------------------------------------------------------ robustness
+
+
+def test_replica_class_with_too_few_points_scores_zero_with_a_note(tmp_path, monkeypatch):
+    # Before: len(mesh.faces) on the None mesh of a class with < 16 points, after all the compute.
+    write_replica_gt(tmp_path / "Replica", "office0")
+    config = touch(tmp_path / "run" / "config.yml")
+    scene = FakeScene(meshes={"box": predictions()["box"], "wall plug": None})
+    monkeypatch.setattr(replica_eval, "load_scene", lambda path: scene)
+    assert run_cli("replica", "--load-config", str(config), "--replica-root", str(tmp_path / "Replica"),
+                   "--pitch", str(PITCH), "--radius", str(RADIUS)) == 0
+    record = json.loads((tmp_path / "run" / "eval" / "replica_office0_nerf.json").read_text())
+    box, plug = record["classes"]
+    assert box["f1"] == pytest.approx(volume_f1(predictions()["box"], GT_BOX, pitch=PITCH, radius=RADIUS).f1)
+    assert (plug["f1"], plug["precision"], plug["recall"], plug["num_pred_inside"]) == (0.0, 0.0, 0.0, 0)
+    assert plug["num_segmented_points"] == 5 and "fewer than the 16 a mesh needs" in plug["note"]
+    assert plug["num_gt_inside"] == volume_f1(predictions()["wall plug"], GT_PLUG, pitch=PITCH).num_gt
+    assert record["complete"] is True and record["mean"]["f1"] == pytest.approx(box["f1"] / 2)
+    saved = json.loads((tmp_path / "run" / "eval" / "replica_office0_nerf_meshes" / "classes.json").read_text())
+    assert sorted(saved) == ["box"]
+
+
+def test_replica_report_keeps_the_classes_scored_before_a_failure(tmp_path, monkeypatch):
+    write_replica_gt(tmp_path / "Replica", "office0")
+    config = touch(tmp_path / "run" / "config.yml")
+    monkeypatch.setattr(replica_eval, "load_scene", lambda path: FakeScene(meshes=predictions()))
+    real_volume_f1, calls = replica_eval.volume_f1, []
+
+    def fails_on_the_second_class(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("killed")
+        return real_volume_f1(*args, **kwargs)
+
+    monkeypatch.setattr(replica_eval, "volume_f1", fails_on_the_second_class)
+    with pytest.raises(RuntimeError, match="killed"):
+        run_cli("replica", "--load-config", str(config), "--replica-root", str(tmp_path / "Replica"),
+                "--pitch", str(PITCH))
+    record = json.loads((tmp_path / "run" / "eval" / "replica_office0_nerf.json").read_text())
+    assert record["complete"] is False and [c["class_name"] for c in record["classes"]] == ["box"]
+    assert "partial: 1 classes scored so far" in (tmp_path / "run" / "eval" / "replica_office0_nerf.md").read_text()
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [(("--threshold", "2"), "--threshold must lie strictly between 0 and 1"),
+     (("--num-rays", "0"), "--num-rays must be >= 1"),
+     (("--num-points", "-5"), "--num-points must be >= 1"),
+     (("--pitch", "1.0"), "--pitch 1 is coarse against every ground-truth class"),
+     (("--pitch", "1e-5"), "use a pitch of")],
+)
+def test_replica_bad_numbers_are_refused_before_loading(tmp_path, monkeypatch, capsys, flags, message):
+    write_replica_gt(tmp_path / "Replica", "office0")
+    config = touch(tmp_path / "run" / "config.yml")
+    monkeypatch.setattr(replica_eval, "load_scene", lambda path: pytest.fail("must not load a model"))
+    assert run_cli("replica", "--load-config", str(config), "--replica-root", str(tmp_path / "Replica"),
+                   *flags) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_replica_unusable_out_is_refused_before_loading(tmp_path, monkeypatch, capsys):
+    write_replica_gt(tmp_path / "Replica", "office0")
+    config = touch(tmp_path / "run" / "config.yml")
+    monkeypatch.setattr(replica_eval, "load_scene", lambda path: pytest.fail("must not load a model"))
+    (tmp_path / "report").write_text("a file")
+    assert run_cli("replica", "--load-config", str(config), "--replica-root", str(tmp_path / "Replica"),
+                   "--out", str(tmp_path / "report")) == 2
+    assert "report folder (--out)" in capsys.readouterr().err
+
+
+def test_2d_unrendered_pixels_count_as_zero_relevancy_with_a_note(tmp_path, monkeypatch):
+    write_lerf_fixture(tmp_path / "label" / "teatime")
+    config = touch(tmp_path / "run" / "config.yml")
+    relevancy = lerf_relevancy()
+    relevancy["frame_00041"]["spoon"] = relevancy["frame_00041"]["spoon"].copy()
+    relevancy["frame_00041"]["spoon"][5, :] = np.nan  # a row where nothing was rendered (spoon-free pixels)
+    monkeypatch.setattr(eval2d, "load_scene", lambda path: FakeScene(relevancy=relevancy))
+    assert run_cli("lerf", "--load-config", str(config), "--labels-root", str(tmp_path / "label" / "teatime")) == 0
+    record = json.loads((tmp_path / "run" / "eval" / "lerf_teatime_nerf.json").read_text())
+    spoon = record["samples"][1]
+    # The NaN pixels are background (relevancy 0.2 before): as 0 they change neither IoU nor AP.
+    assert (spoon["iou"], spoon["ap"]) == (1.0, 1.0)
+    assert spoon["note"] == "8 pixels rendered no finite relevancy: scored as 0"
+    assert record["complete"] is True
+
+
+def test_2d_bad_threshold_and_out_are_refused_before_loading(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(eval2d, "load_scene", lambda path: pytest.fail("must not load a model"))
+    write_lerf_fixture(tmp_path / "label" / "teatime")
+    config = touch(tmp_path / "run" / "config.yml")
+    common = ("lerf", "--load-config", str(config), "--labels-root", str(tmp_path / "label" / "teatime"))
+    assert run_cli(*common, "--threshold", "-1") == 2
+    assert "--threshold must lie strictly between 0 and 1" in capsys.readouterr().err
+    (tmp_path / "blocked").write_text("a file")
+    assert run_cli(*common, "--out", str(tmp_path / "blocked" / "eval")) == 2
+    assert "cannot be created" in capsys.readouterr().err
