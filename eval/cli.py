@@ -55,7 +55,7 @@ class VolumeF1Command:
     radius: float = DEFAULT_RADIUS
     """Match radius in scene units (2 cm for metric scenes)."""
     shell: bool = True
-    """Count the grid points within half a cell diagonal of each surface as its volume too (open scans such as
+    """Count the grid points within 0.9 pitch of each surface as its volume too (open scans such as
     walls have no inside); --no-shell: the winding-number volume only."""
     max_grid_points: int = DEFAULT_MAX_GRID_POINTS
     """Refuse a grid that would test more points than this (memory and time); the message says what pitch fits."""

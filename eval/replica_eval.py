@@ -248,7 +248,7 @@ class _ReplicaScoringOptions(ReplicaGroundTruthOptions):
     radius: float = DEFAULT_RADIUS
     """Volume-F1 match radius in metres."""
     shell: bool = True
-    """Count the grid points within half a cell diagonal of each surface too (Replica's open scans);
+    """Count the grid points within 0.9 pitch of each surface too (Replica's open scans);
     --no-shell: the winding-number volume only."""
     max_grid_points: int = DEFAULT_MAX_GRID_POINTS
     """Grid points one class's volume F1 may test (memory and time); a larger class is refused or noted."""

@@ -3,7 +3,7 @@
 Both volumes are approximated by the points of one regular grid (``o3drf_eval.lattice``) that belong to each
 mesh. A grid point belongs to a mesh when its generalized winding number exceeds 0.5 (inside; meaningful for
 the non-watertight meshes Poisson trimming produces: a mesh with a hole still encloses most of its interior)
-OR when it lies within half a cell diagonal of the surface (the shell, ``o3drf_eval.surface_shell``): open,
+OR when it lies within 0.9 pitch of the surface (the shell, ``o3drf_eval.surface_shell``): open,
 single-sided scans such as Replica's walls, floor and ceiling enclose nothing, and without the shell they would
 score 0 whatever the prediction. ``shell=False`` is the winding-only volume. Precision is the share of
 predicted points that have a ground-truth point within ``radius``; recall is the same the other way round; F1
@@ -67,6 +67,14 @@ class EmptyVolumeWarning(RuntimeWarning):
     """One side of a volume F1 has no grid point, so the score is 0 by convention."""
 
 
+class CheckedMesh(NamedTuple):
+    """Vertices float64 [V, 3] and faces int64 [F, 3] that :func:`as_vertices_faces` has validated (passed on
+    as is, so that a large mesh is checked once per volume F1, not once per step)."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+
+
 class VolumeF1(NamedTuple):
     """Result of :func:`volume_f1` / :func:`volume_f1_points` (a NamedTuple: immutable, unpacks like a tuple).
 
@@ -81,12 +89,14 @@ class VolumeF1(NamedTuple):
     num_gt: int
 
 
-def as_vertices_faces(mesh: MeshLike) -> tuple[Float[np.ndarray, "V 3"], Int[np.ndarray, "F 3"]]:
+def as_vertices_faces(mesh: MeshLike) -> CheckedMesh:
     """``(vertices float64 [V, 3], faces int64 [F, 3])`` of a Trimesh, a ``(V, F)`` pair or a mesh file.
 
     A mesh with no faces is returned as is (an empty prediction is a valid result); a file that holds a
     point cloud, or that trimesh cannot read as a mesh, is a :class:`MeshInputError`.
     """
+    if isinstance(mesh, CheckedMesh):
+        return mesh
     if isinstance(mesh, (str, os.PathLike)):
         vertices, faces = _load_mesh_file(Path(mesh))
     elif isinstance(mesh, trimesh.Trimesh):
@@ -102,7 +112,7 @@ def as_vertices_faces(mesh: MeshLike) -> tuple[Float[np.ndarray, "V 3"], Int[np.
     if vertices.ndim != 2 or vertices.shape[1] != 3:
         raise MeshInputError(f"mesh vertices must have shape [V, 3], got {vertices.shape}")
     if faces_array.size == 0:
-        return vertices, np.zeros((0, 3), dtype=np.int64)
+        return CheckedMesh(vertices, np.zeros((0, 3), dtype=np.int64))
     if faces_array.ndim != 2 or faces_array.shape[1] != 3 or not np.issubdtype(faces_array.dtype, np.integer):
         raise MeshInputError(
             f"mesh faces must be integer triangles of shape [F, 3], got {faces_array.shape} {faces_array.dtype}"
@@ -112,7 +122,7 @@ def as_vertices_faces(mesh: MeshLike) -> tuple[Float[np.ndarray, "V 3"], Int[np.
         raise MeshInputError(f"mesh faces index vertices outside [0, {len(vertices)})")
     if not np.all(np.isfinite(vertices[faces_array])):
         raise MeshInputError("mesh has non-finite vertex coordinates")
-    return vertices, faces_array
+    return CheckedMesh(vertices, faces_array)
 
 
 def _load_mesh_file(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -154,7 +164,8 @@ def _warn_if_inside_out(num_inverted: int, num_inside: int) -> None:
     if num_inverted > num_inside:
         warnings.warn(
             f"{num_inverted} query points have winding number < -0.5 but only {num_inside} > 0.5: the mesh looks "
-            "inside-out (faces oriented inward); flip its faces (trimesh: mesh.invert()) before scoring",
+            "inside-out (faces oriented inward); flip its faces (trimesh: mesh.invert()) before scoring (harmless "
+            "for a single-sided scan seen from inside, such as a room's walls: its shell is its volume)",
             RuntimeWarning,
             stacklevel=3,
         )
@@ -195,9 +206,10 @@ def inside_grid_indices(mesh: MeshLike, grid: RegularGrid, chunk_size: int = DEF
     Restricting to the bounding box loses nothing: a point outside the convex hull of the surface sees it
     within a half-space of directions, so its winding number is at most 0.5 in magnitude.
     """
-    vertices, faces = as_vertices_faces(mesh)
+    checked = as_vertices_faces(mesh)
+    vertices, faces = checked
     _check_chunk_size(chunk_size)
-    bounds = mesh_bounds((vertices, faces))
+    bounds = mesh_bounds(checked)
     box = None if bounds is None else grid.index_box(*bounds)
     if box is None:
         return np.zeros((0, 3), dtype=np.int64)
@@ -226,12 +238,15 @@ def volume_grid_indices(
     mesh: MeshLike, grid: RegularGrid, shell: bool = True, chunk_size: int = DEFAULT_CHUNK_SIZE
 ) -> Int[np.ndarray, "K 3"]:
     """Indices of the grid points of a mesh's volume: inside by winding number, united (``shell``) with the
-    grid points within half a cell diagonal of its surface. Sorted, without repeats."""
-    vertices, faces = as_vertices_faces(mesh)
-    inside = inside_grid_indices((vertices, faces), grid, chunk_size)
-    if shell:
-        inside = np.concatenate([inside, shell_indices(vertices, faces, grid, chunk_size)])
-    return np.unique(inside, axis=0) if len(inside) else inside
+    grid points within 0.9 pitch of its surface (``o3drf_eval.surface_shell``). Without repeats."""
+    checked = as_vertices_faces(mesh)
+    vertices, faces = checked
+    inside = inside_grid_indices(checked, grid, chunk_size)
+    if not shell:
+        return inside
+    union = np.concatenate([inside, shell_indices(vertices, faces, grid, chunk_size)])
+    keys = np.unique(np.ravel_multi_index(union.T, grid.shape))
+    return np.stack(np.unravel_index(keys, grid.shape), axis=-1).astype(np.int64)
 
 
 def volume_grid_points(
@@ -266,8 +281,9 @@ def estimate_grid_points(meshes: Sequence[MeshLike], pitch: float, shell: bool =
     meshes = [as_vertices_faces(mesh) for mesh in meshes]
     grid = protocol_grid(meshes, pitch, shell)
     total = 0
-    for vertices, faces in meshes:
-        bounds = mesh_bounds((vertices, faces))
+    for checked in meshes:
+        vertices, faces = checked
+        bounds = mesh_bounds(checked)
         box = None if bounds is None or grid is None else grid.index_box(*bounds)
         if box is not None:
             total += int(np.prod(box[1] - box[0]))
