@@ -63,6 +63,7 @@ def read_run_config(load_config: Path):
     if not load_config.is_file():
         raise MissingInputError(f"{load_config} not found: pass the config.yml of a trained run (outputs/.../config.yml)")
     try:
+        # Read as nerfstudio 1.1.5's eval_setup reads it (yaml.Loader), which asserts instead of explaining.
         config = yaml.load(load_config.read_text(encoding="utf-8"), Loader=yaml.Loader)
     except (yaml.YAMLError, UnicodeDecodeError, AttributeError, TypeError) as error:
         raise MissingInputError(
@@ -79,7 +80,7 @@ def read_run_config(load_config: Path):
             f"{load_config} is a {config.method_name} run, not o3drf-nerf or o3drf-splat: train one with "
             "ns-train o3drf-nerf (or o3drf-splat --load-nerf ...) to query it in 3D"
         )
-    checkpoint_dir = config.get_checkpoint_dir()
+    checkpoint_dir = config.get_checkpoint_dir()  # where eval_setup loads from; it sys.exit()s when absent
     if not any(Path(checkpoint_dir).glob("step-*.ckpt")):
         raise MissingInputError(
             f"no checkpoint (step-*.ckpt) in {checkpoint_dir}: the run stopped before its first save; train it "

@@ -200,7 +200,9 @@ def inside_mesh(
     return inside
 
 
-def inside_grid_indices(mesh: MeshLike, grid: RegularGrid, chunk_size: int = DEFAULT_CHUNK_SIZE) -> Int[np.ndarray, "K 3"]:
+def inside_grid_indices(
+    mesh: MeshLike, grid: RegularGrid, chunk_size: int = DEFAULT_CHUNK_SIZE
+) -> Int[np.ndarray, "K 3"]:
     """Indices of the grid points with winding number > 0.5, testing only those in the mesh's bounding box.
 
     Restricting to the bounding box loses nothing: a point outside the convex hull of the surface sees it
@@ -229,7 +231,9 @@ def inside_grid_indices(mesh: MeshLike, grid: RegularGrid, chunk_size: int = DEF
     return inside
 
 
-def inside_grid_points(mesh: MeshLike, grid: RegularGrid, chunk_size: int = DEFAULT_CHUNK_SIZE) -> Float[np.ndarray, "K 3"]:
+def inside_grid_points(
+    mesh: MeshLike, grid: RegularGrid, chunk_size: int = DEFAULT_CHUNK_SIZE
+) -> Float[np.ndarray, "K 3"]:
     """The grid points with winding number > 0.5 (the winding-only volume), as coordinates."""
     return grid.points_at(inside_grid_indices(mesh, grid, chunk_size))
 

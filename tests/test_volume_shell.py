@@ -143,10 +143,11 @@ def test_shell_reference_agrees_with_trimesh_distances():
 
 def test_grid_budget_refuses_before_computing_and_names_a_pitch_that_fits():
     cube, shifted = box([0, 0, 0], [0.2] * 3), box([0.05, 0, 0], [0.25, 0.2, 0.2])
-    # Each 0.2 m cube's box holds (0.2 / 1e-4)^3 = 8e9 grid points; the shells add ~1e8 more.
+    # Each 0.2 m cube's box holds (0.2 / 1e-4)^3 = 8e9 grid points; each shell adds 3 x 0.24 m^2 / 1e-8 = 7e7.
     assert estimate_grid_points([cube, shifted], 1e-4) == pytest.approx(1.6e10, rel=0.02)
     started = time.perf_counter()
-    with pytest.raises(GridTooLargeError, match=r"1\.6\de\+10 grid points.*use a pitch of ([0-9.e-]+) or coarser") as info:
+    expected = r"1\.6\de\+10 grid points.*use a pitch of ([0-9.e-]+) or coarser"
+    with pytest.raises(GridTooLargeError, match=expected) as info:
         volume_f1(cube, shifted, pitch=1e-4, max_grid_points=10_000_000)
     assert time.perf_counter() - started < 5.0
     fitting = float(str(info.value).split("use a pitch of ")[1].split(" ")[0])
