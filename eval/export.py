@@ -38,6 +38,11 @@ EXIT_INCOMPLETE = 3
 O3DRF_PACKAGES = ("o3drf_nerfstudio", "o3drf_splat")
 
 
+class RunConfigError(MissingInputError, ValueError):
+    """A ``--load-config`` that is not the config.yml of a trained o3drf run (a ValueError too, as callers of
+    ``LoadedScene.load`` caught before)."""
+
+
 @dataclass
 class Segmented:
     query: str
@@ -54,35 +59,35 @@ class Segmented:
 
 def read_run_config(load_config: Path):
     """The nerfstudio ``TrainerConfig`` of an o3drf run, checked before anything is built: a readable YAML
-    file, an o3drf method, a checkpoint to load. Raises ``MissingInputError`` saying what is wrong."""
+    file, an o3drf method, a checkpoint to load. Raises ``RunConfigError`` saying what is wrong."""
     import yaml
 
     from nerfstudio.engine.trainer import TrainerConfig
 
     load_config = Path(load_config)
     if not load_config.is_file():
-        raise MissingInputError(f"{load_config} not found: pass the config.yml of a trained run (outputs/.../config.yml)")
+        raise RunConfigError(f"{load_config} not found: pass the config.yml of a trained run (outputs/.../config.yml)")
     try:
         # Read as nerfstudio 1.1.5's eval_setup reads it (yaml.Loader), which asserts instead of explaining.
         config = yaml.load(load_config.read_text(encoding="utf-8"), Loader=yaml.Loader)
     except (yaml.YAMLError, UnicodeDecodeError, AttributeError, TypeError) as error:
-        raise MissingInputError(
+        raise RunConfigError(
             f"{load_config} is not a nerfstudio config.yml ({type(error).__name__}: {str(error).splitlines()[0]}); "
             "pass the config.yml that ns-train wrote in the run folder"
         ) from error
     if not isinstance(config, TrainerConfig):
-        raise MissingInputError(
+        raise RunConfigError(
             f"{load_config} holds a {type(config).__name__}, not a nerfstudio training config; pass the config.yml "
             "that ns-train wrote in the run folder (outputs/<experiment>/<method>/<timestamp>/config.yml)"
         )
     if type(config.pipeline.model).__module__.split(".")[0] not in O3DRF_PACKAGES:
-        raise MissingInputError(
+        raise RunConfigError(
             f"{load_config} is a {config.method_name} run, not o3drf-nerf or o3drf-splat: train one with "
             "ns-train o3drf-nerf (or o3drf-splat --load-nerf ...) to query it in 3D"
         )
     checkpoint_dir = config.get_checkpoint_dir()  # where eval_setup loads from; it sys.exit()s when absent
     if not any(Path(checkpoint_dir).glob("step-*.ckpt")):
-        raise MissingInputError(
+        raise RunConfigError(
             f"no checkpoint (step-*.ckpt) in {checkpoint_dir}: the run stopped before its first save; train it "
             "longer or pick another run"
         )
@@ -107,13 +112,13 @@ class LoadedScene:
     @classmethod
     def load(cls, load_config: Path) -> "LoadedScene":
         """Load a run; a missing, garbage or non-o3drf config, or a run without a checkpoint, raises
-        ``MissingInputError`` before any model is built."""
+        ``RunConfigError`` before any model is built."""
         from nerfstudio.utils.eval_utils import eval_setup
 
         read_run_config(load_config)
         _, pipeline, checkpoint_path, _ = eval_setup(Path(load_config), test_mode="inference")
         if not hasattr(pipeline.model, "relevancy_at_points"):
-            raise MissingInputError(f"{load_config} is a {type(pipeline.model).__name__} run, not o3drf-nerf or o3drf-splat")
+            raise RunConfigError(f"{load_config} is a {type(pipeline.model).__name__} run, not o3drf-nerf or o3drf-splat")
         return cls(load_config, pipeline, checkpoint_path)
 
     # ------------------------------------------------------------------------------------------------ 3D

@@ -146,7 +146,8 @@ def test_run_configs_are_checked_before_a_model_is_built(tmp_path):
     garbage = tmp_path / "garbage" / "config.yml"
     garbage.parent.mkdir()
     garbage.write_text("{{{ this: is: not yaml ]", encoding="utf-8")
-    with pytest.raises(MissingInputError, match="is not a nerfstudio config.yml"):
+    # A ValueError too: o3drf-demo and other callers of LoadedScene.load catch ValueError.
+    with pytest.raises(ValueError, match="is not a nerfstudio config.yml"):
         read_run_config(garbage)
     listing = _dump({"method_name": "o3drf-nerf"}, tmp_path / "dict" / "config.yml")
     with pytest.raises(MissingInputError, match="holds a dict, not a nerfstudio training config"):
