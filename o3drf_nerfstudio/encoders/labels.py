@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Literal, Optional, Sequence, Tuple, Type
@@ -215,10 +216,12 @@ class LabelSegmenter(Segmenter):
 
 
 def normalise_class_name(name: str) -> str:
-    """Case- and whitespace-insensitive form: lower case, stripped, inner whitespace runs collapsed to one space."""
-    normalised = " ".join(name.lower().split())
+    """The one form of a class name for queries, label vectors and reports: lower case, ``-`` / ``_`` and
+    whitespace runs turned into one space, stripped (Replica's ``wall-plug`` and the query "wall plug" are
+    one class)."""
+    normalised = " ".join(re.sub(r"[-_\s]+", " ", name.lower()).split())
     if not normalised:
-        raise ValueError(f"class name {name!r} is empty")
+        raise ValueError(f"class name {name!r} is empty: give it at least one word")
     return normalised
 
 
@@ -343,7 +346,8 @@ class LabelEncoder(ImageTextEncoder):
     def settings(self) -> Dict[str, Any]:
         settings: Dict[str, Any] = {
             "embedding_dim": self.embedding_dim,
-            "scheme": "shared+own/sha256-normalised-name/numpy-default_rng/normal",
+            # v2: names normalise hyphens and underscores to spaces (wall-plug = wall plug).
+            "scheme": "shared+own/sha256-normalised-name-v2/numpy-default_rng/normal",
             "generic_phrases": sorted(self.generic),
             "supervision": "realistic" if self.realistic else "clean",
         }
