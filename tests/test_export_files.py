@@ -36,8 +36,9 @@ class FakeScene:
         self.calls: list = []
 
     def segment_many(self, queries, threshold=None, num_points=30000, num_rays=1 << 20, seed=0, mesh=True,
-                     cleanup=True):
+                     cleanup=True, crop=None):
         self.calls.append((list(queries), threshold, num_points, num_rays, seed, cleanup))
+        self.crop = crop
         return {query: self.results[query] for query in queries}
 
 
@@ -166,3 +167,28 @@ def test_run_configs_are_checked_before_a_model_is_built(tmp_path):
     checkpoint_dir.mkdir(parents=True)
     (checkpoint_dir / "step-000000009.ckpt").write_bytes(b"")
     assert read_run_config(config_path).method_name == "o3drf-nerf"
+
+
+def test_fake_scene_takes_what_loaded_scene_takes():
+    """The fake must not drift from the real signature (a drifted fake hid a crash once)."""
+    import inspect
+
+    real = inspect.signature(export.LoadedScene.segment_many).parameters
+    fake = inspect.signature(FakeScene.segment_many).parameters
+    assert list(real) == list(fake)
+
+
+def test_crop_box_flags_reach_the_pool_and_must_come_together(monkeypatch, tmp_path):
+    scene = FakeScene({"chair": segmented("chair", 0, with_mesh=False)})
+    code = run_export(monkeypatch, scene, "--query", "chair", "--output-dir", str(tmp_path / "a"),
+                      "--obb-center", "0", "0", "1", "--obb-rotation", "0", "0", "0", "--obb-scale", "2", "2", "2")
+    assert scene.crop == export.CropBox((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), (2.0, 2.0, 2.0))
+    assert code == 3  # the fake's 0 points make no mesh
+    code = run_export(monkeypatch, scene, "--query", "chair", "--output-dir", str(tmp_path / "b"),
+                      "--obb-center", "0", "0", "1")
+    assert code == 2
+    box = export.CropBox((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), (2.0, 2.0, 2.0)).oriented_box()
+    import torch
+
+    inside = box.within(torch.tensor([[0.5, -0.5, 1.9], [0.0, 0.0, -0.1]]))
+    assert inside.tolist() == [True, False]
