@@ -134,7 +134,9 @@ class LoadedScene:
         """[Q, H, W] float32 relevancy maps of ``queries`` at one camera."""
         import torch
 
-        queries = [q for q in queries if q.strip()]
+        from o3drf_nerfstudio.queries import relevancy_maps
+
+        queries = [q.strip() for q in queries if q.strip()]
         if not queries:
             raise ValueError("Empty query list")
         self.model.set_queries(queries)
@@ -143,7 +145,7 @@ class LoadedScene:
                 outputs = self.model.get_outputs_for_camera(camera.to(self.model.device))
         finally:
             self.model.set_queries([])
-        return np.stack([outputs[f"relevancy_{i}"][..., 0].float().cpu().numpy() for i in range(len(queries))])
+        return relevancy_maps(outputs, queries).float().cpu().numpy()
 
     def render_relevancy_at_image(self, image_name: str, queries: Sequence[str]) -> np.ndarray:
         return self.render_relevancy(self.camera_for_image(image_name), queries)

@@ -23,8 +23,10 @@ from o3drf_nerfstudio.losses import (
     rendered_language_loss,
 )
 from o3drf_nerfstudio.offline import deferred_lpips
-from o3drf_nerfstudio.queries import QueryTexts, relevancy_images, relevancy_outputs, viewer_text_boxes
+from o3drf_nerfstudio.queries import QueryTexts, relevancy_images, relevancy_outputs
 from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES, relevancy
+from o3drf_nerfstudio.surface_query import PAPER_NERF_THRESHOLD
+from o3drf_nerfstudio.viewer_panel import QueryPanel, QueryViewMixin
 from o3drf_nerfstudio.widths import read_widths
 
 
@@ -50,13 +52,14 @@ class O3DRFModelConfig(NerfactoModelConfig):
     in a 32-d subspace, so o3drf-splat's ``subspace`` mode renders it exactly in one gsplat pass."""
     canonical_phrases: Tuple[str, ...] = DEFAULT_CANONICAL_PHRASES
     """Negatives of the relevancy score (paper eq. 3)."""
-    composite_threshold: float = 0.5
-    """Relevancy above which the ``composited`` view colours a pixel."""
+    composite_threshold: float = PAPER_NERF_THRESHOLD
+    """The viewer's starting threshold: ``composited`` colours pixels whose relevancy exceeds it, the viewer's 3D
+    segment keeps points above it (default: the paper's 3D threshold for the NeRF)."""
     query_chunk_size: int = 1 << 16
     """Points per field evaluation in 3D queries."""
 
 
-class O3DRFModel(NerfactoModel):
+class O3DRFModel(QueryViewMixin, NerfactoModel):
     config: O3DRFModelConfig
     o3drf_method = "nerf"
 
@@ -81,8 +84,8 @@ class O3DRFModel(NerfactoModel):
             bottleneck_dim=self.config.language_bottleneck_dim,
             implementation=self.config.implementation,
         )
-        self.texts = QueryTexts(canonical=self.config.canonical_phrases)
-        self.query_box, self.canonical_box = viewer_text_boxes(self.texts)
+        self.texts = QueryTexts(canonical=self.config.canonical_phrases, threshold=self.config.composite_threshold)
+        self.viewer_panel = QueryPanel(self.texts, method="o3drf-nerf")
 
     # ----------------------------------------------------------------------------------------------- texts
     def set_text_encoder_factory(self, factory: Callable[[], ImageTextEncoder]) -> None:
@@ -152,13 +155,13 @@ class O3DRFModel(NerfactoModel):
         return outputs
 
     def _relevancy_outputs(self, outputs: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
-        """``relevancy_<i>`` per query and ``composited``; the raw embedding is dropped (too wide to show)."""
+        """``relevancy: <query>`` per query and ``composited``; the raw embedding is dropped (too wide to show)."""
         embedding = outputs.pop("language")
         encoded = self.texts.encoded(embedding.device)
         if encoded is None:
             return {}
-        positives, negatives = encoded
-        return relevancy_outputs(relevancy(embedding, positives, negatives), outputs["rgb"], self.config.composite_threshold)
+        scores = relevancy(embedding, encoded.positives, encoded.negatives)
+        return relevancy_outputs(scores, outputs["rgb"], self.texts.threshold, encoded.queries)
 
     # ------------------------------------------------------------------------------------------------ loss
     def get_loss_dict(self, outputs, batch, metrics_dict=None):
@@ -206,8 +209,8 @@ class O3DRFModel(NerfactoModel):
         self, points: Float[torch.Tensor, "N 3"], queries: Sequence[str]
     ) -> Float[torch.Tensor, "Q N"]:
         """Paper eq. 3 on 3D points, for a batch of query texts at once."""
-        positives, negatives = self.texts.encode_now(queries, self.device)
-        return relevancy(self.language_at_points(points), positives, negatives)
+        encoded = self.texts.encode_now(queries, self.device)
+        return relevancy(self.language_at_points(points), encoded.positives, encoded.negatives)
 
     def query_pool(self, cameras, num_rays: int = 1 << 20, seed: int = 0):
         """The query-independent candidates of a 3D query: surface points over ``cameras``."""

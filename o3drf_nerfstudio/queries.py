@@ -1,10 +1,14 @@
-"""Query and canonical texts, and their embeddings, as the viewer's text boxes and the 3D query set them."""
+"""Query and canonical texts, their embeddings, and the camera outputs both methods show for them.
+
+The viewer's panel (``viewer_panel``) and the 3D query set the texts; the models read them while rendering.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
-from typing import Callable, Dict, Optional, Sequence, Tuple
+from typing import Callable, Dict, Iterator, NamedTuple, Optional, Sequence
 
 import torch
 from jaxtyping import Float
@@ -14,21 +18,55 @@ from o3drf_nerfstudio.relevancy import parse_queries
 
 LOGGER = logging.getLogger(__name__)
 
+COMPOSITED = "composited"
+"""The output that shows every query at once, one colour each, over the dimmed image."""
+RELEVANCY_PREFIX = "relevancy: "
+QUERY_COLOURS = ("#e6194b", "#3cb44b", "#4363d8", "#ffe119", "#911eb4", "#f58231", "#42d4f4", "#f032e6", "#9a6324", "#a9a9a9")
+"""One colour per query in ``composited`` and the viewer's legend (ten of Sasha Trubetskoy's 20 distinct colours);
+the 11th query reuses the first colour."""
+
+
+def relevancy_output_name(query: str) -> str:
+    """The camera output (and viewer "Output type") that holds one query's relevancy map: it names the text."""
+    return f"{RELEVANCY_PREFIX}{query}"
+
+
+def is_relevancy_output(name: str) -> bool:
+    return name.startswith(RELEVANCY_PREFIX)
+
+
+def query_colour(index: int) -> tuple[float, float, float]:
+    """The colour of the ``index``-th query as RGB in [0, 1]."""
+    hex_colour = QUERY_COLOURS[index % len(QUERY_COLOURS)]
+    return tuple(int(hex_colour[i : i + 2], 16) / 255 for i in (1, 3, 5))  # type: ignore[return-value]
+
 
 def _as_list(texts: Sequence[str] | str) -> list[str]:
-    return parse_queries(texts) if isinstance(texts, str) else [t.strip() for t in texts if t.strip()]
+    texts = parse_queries(texts) if isinstance(texts, str) else [t.strip() for t in texts if t.strip()]
+    return list(dict.fromkeys(texts))  # a repeated text would give two outputs of one name
+
+
+class EncodedTexts(NamedTuple):
+    """One consistent snapshot of the texts a frame is rendered with (the viewer may change them meanwhile)."""
+
+    queries: list[str]
+    positives: torch.Tensor
+    """[Q, D] unit-norm query embeddings."""
+    negatives: torch.Tensor
+    """[C, D] unit-norm canonical-phrase embeddings."""
 
 
 class QueryTexts:
-    """The current positives (queries) and negatives (canonical phrases).
+    """The current positives (queries), negatives (canonical phrases) and the threshold of ``composited``.
 
     The text encoder is built on first use from a factory, so constructing a model loads no weights; encodings
     are cached per text, so retyping a query in the viewer costs nothing.
     """
 
-    def __init__(self, canonical: Sequence[str]) -> None:
+    def __init__(self, canonical: Sequence[str], threshold: float) -> None:
         self.queries: list[str] = []
         self.canonical: list[str] = _as_list(canonical)
+        self.threshold = float(threshold)
         self.encoder_factory: Optional[Callable[[], ImageTextEncoder]] = None
         self._encoder: Optional[ImageTextEncoder] = None
         self._cache: dict[str, torch.Tensor] = {}
@@ -41,12 +79,29 @@ class QueryTexts:
     def set_queries(self, texts: Sequence[str] | str) -> None:
         self.queries = _as_list(texts)
 
-    def set_canonical(self, texts: Sequence[str] | str) -> None:
+    def set_canonical(self, texts: Sequence[str] | str) -> bool:
+        """Take new canonical phrases; False (and the old ones kept) when none is given."""
         canonical = _as_list(texts)
         if not canonical:
             LOGGER.warning("At least one canonical phrase is needed; keeping %s", self.canonical)
-            return
+            return False
         self.canonical = canonical
+        return True
+
+    def set_threshold(self, threshold: float) -> None:
+        threshold = float(threshold)
+        if not 0.0 <= threshold <= 1.0:
+            raise ValueError(f"a relevancy threshold lies in [0, 1], got {threshold}")
+        self.threshold = threshold
+
+    @contextlib.contextmanager
+    def without_queries(self) -> Iterator[None]:
+        """No query while inside (the 3D query's surface pool needs geometry only); the queries come back after."""
+        queries, self.queries = self.queries, []
+        try:
+            yield
+        finally:
+            self.queries = queries
 
     def _embed(self, texts: Sequence[str], device: torch.device | str) -> torch.Tensor:
         with self._lock:
@@ -60,14 +115,14 @@ class QueryTexts:
                     self._cache[text] = embedding.detach().float().cpu()
             return torch.stack([self._cache[t] for t in texts]).to(device)
 
-    def encode_now(self, queries: Sequence[str], device: torch.device | str) -> Tuple[torch.Tensor, torch.Tensor]:
-        """(positives [Q, D], negatives [C, D]) for the given queries and the current canonical phrases."""
+    def encode_now(self, queries: Sequence[str], device: torch.device | str) -> EncodedTexts:
+        """The given queries' and the current canonical phrases' embeddings."""
         queries = _as_list(queries)
         if not queries:
             raise ValueError("Empty query: give at least one non-empty text")
-        return self._embed(queries, device), self._embed(self.canonical, device)
+        return EncodedTexts(queries, self._embed(queries, device), self._embed(list(self.canonical), device))
 
-    def encoded(self, device: torch.device | str) -> Optional[Tuple[torch.Tensor, torch.Tensor]]:
+    def encoded(self, device: torch.device | str) -> Optional[EncodedTexts]:
         """The current queries' embeddings, or None when there is no query."""
         queries = list(self.queries)
         if not queries:
@@ -76,41 +131,38 @@ class QueryTexts:
 
 
 def relevancy_outputs(
-    scores: Float[torch.Tensor, "Q *pixels"], rgb: Float[torch.Tensor, "*pixels 3"], composite_threshold: float
+    scores: Float[torch.Tensor, "Q *pixels"],
+    rgb: Float[torch.Tensor, "*pixels 3"],
+    threshold: float,
+    queries: Sequence[str],
 ) -> Dict[str, torch.Tensor]:
-    """The camera outputs both methods show for a set of queries: ``relevancy_<i>`` per query and ``composited``
-    (the image dimmed, with a turbo heat map where the best query's relevancy exceeds the threshold)."""
-    from nerfstudio.utils import colormaps
-
-    result = {f"relevancy_{i}": scores[i][..., None] for i in range(scores.shape[0])}
-    best = scores.max(dim=0).values[..., None]
-    heat = colormaps.apply_colormap(best, colormaps.ColormapOptions(colormap="turbo"))
-    result["composited"] = torch.where(best > composite_threshold, 0.5 * rgb + 0.5 * heat, rgb * 0.3)
+    """The camera outputs both methods show for a set of queries: ``relevancy: <query>`` per query (the raw
+    score, 1 channel) and ``composited``: the image dimmed to 30 %, and where the best query's relevancy exceeds
+    ``threshold``, half image, half that query's colour (``QUERY_COLOURS``)."""
+    if scores.shape[0] != len(queries):
+        raise ValueError(f"{scores.shape[0]} relevancy maps for {len(queries)} queries")
+    result = {relevancy_output_name(q): scores[i][..., None] for i, q in enumerate(queries)}
+    best, best_index = scores.max(dim=0)
+    palette = torch.tensor([query_colour(i) for i in range(len(queries))], dtype=rgb.dtype, device=rgb.device)
+    coloured = 0.5 * rgb + 0.5 * palette[best_index]
+    result[COMPOSITED] = torch.where((best > threshold)[..., None], coloured, 0.3 * rgb)
     return result
 
 
+def relevancy_maps(outputs: Dict[str, torch.Tensor], queries: Sequence[str]) -> Float[torch.Tensor, "Q *pixels"]:
+    """The raw relevancy of each query from a model's camera outputs (the inverse of ``relevancy_outputs``)."""
+    missing = [q for q in queries if relevancy_output_name(q) not in outputs]
+    if missing:
+        raise KeyError(f"the outputs hold no relevancy map of {missing}: were the queries set before rendering?")
+    return torch.stack([outputs[relevancy_output_name(q)][..., 0] for q in queries])
+
+
 def relevancy_images(outputs: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
-    """Turbo-coloured ``relevancy_<i>`` outputs, for the evaluation images nerfstudio logs."""
+    """Turbo-coloured relevancy outputs, on the fixed 0-1 scale, for the evaluation images nerfstudio logs."""
     from nerfstudio.utils import colormaps
 
     return {
-        name: colormaps.apply_colormap(value, colormaps.ColormapOptions(colormap="turbo"))
+        name: colormaps.apply_colormap(value.clamp(0, 1), colormaps.ColormapOptions(colormap="turbo"))
         for name, value in outputs.items()
-        if name.startswith("relevancy_")
+        if is_relevancy_output(name)
     }
-
-
-def viewer_text_boxes(texts: QueryTexts):
-    """The viewer's two text boxes (queries, canonical phrases) bound to ``texts``; a model keeps them as
-    attributes, where nerfstudio's viewer finds them."""
-    from nerfstudio.viewer.viewer_elements import ViewerText
-
-    query_box = ViewerText(
-        name="Queries (;-separated)", default_value="", cb_hook=lambda el: texts.set_queries(el.value),
-        hint="e.g. mug; spoon",
-    )
-    canonical_box = ViewerText(
-        name="Canonical phrases (;-separated)", default_value="; ".join(texts.canonical),
-        cb_hook=lambda el: texts.set_canonical(el.value),
-    )
-    return query_box, canonical_box

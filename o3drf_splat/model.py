@@ -35,9 +35,10 @@ from nerfstudio.models.splatfacto import (
 from nerfstudio.utils.colors import get_color
 
 from o3drf_nerfstudio.offline import deferred_lpips
-from o3drf_nerfstudio.queries import QueryTexts, relevancy_images, relevancy_outputs, viewer_text_boxes
+from o3drf_nerfstudio.queries import QueryTexts, relevancy_images, relevancy_outputs
 from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES, relevancy
 from o3drf_nerfstudio.surface_query import SurfacePoints, segment_queries
+from o3drf_nerfstudio.viewer_panel import QueryPanel, QueryViewMixin
 from o3drf_splat.init_points import InitialGaussians, nearest_neighbour_scales
 from o3drf_splat.language_features import (
     MODE_CODES,
@@ -78,13 +79,14 @@ class O3DRFSplatModelConfig(SplatfactoModelConfig):
     """gsplat's ``channel_chunk`` when rendering features (its default; larger chunks are slower on an H100)."""
     canonical_phrases: Tuple[str, ...] = DEFAULT_CANONICAL_PHRASES
     """Negatives of the relevancy score (paper eq. 3)."""
-    composite_threshold: float = 0.5
-    """Relevancy above which the ``composited`` view colours a pixel."""
+    composite_threshold: float = PAPER_SPLAT_THRESHOLD
+    """The viewer's starting threshold: ``composited`` colours pixels whose relevancy exceeds it, the viewer's 3D
+    segment keeps centres above it (default: the paper's 3D threshold for 3DGS)."""
     query_min_opacity: float = 0.1
     """3D query: centres of Gaussians less opaque than this are not candidates (splatfacto's cull threshold)."""
 
 
-class O3DRFSplatModel(SplatfactoModel):
+class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
     config: O3DRFSplatModelConfig
     o3drf_method = "splat"
 
@@ -158,8 +160,8 @@ class O3DRFSplatModel(SplatfactoModel):
                 grid_W=self.config.grid_shape[2],
             )
 
-        self.texts = QueryTexts(canonical=self.config.canonical_phrases)
-        self.query_box, self.canonical_box = viewer_text_boxes(self.texts)
+        self.texts = QueryTexts(canonical=self.config.canonical_phrases, threshold=self.config.composite_threshold)
+        self.viewer_panel = QueryPanel(self.texts, method="o3drf-splat")
         if initial is not None:
             self._set_language_buffers(self._bake(means))
 
@@ -350,14 +352,14 @@ class O3DRFSplatModel(SplatfactoModel):
     def _relevancy_outputs(
         self, geometry: dict, channels: torch.Tensor, rgb: torch.Tensor
     ) -> Dict[str, torch.Tensor]:
-        """``relevancy_<i>`` per query and ``composited``, as o3drf-nerf names them."""
+        """``relevancy: <query>`` per query and ``composited``, as o3drf-nerf names them."""
         encoded = self.texts.encoded(self.device)
         if encoded is None:
             return {}
-        positives, negatives = encoded
         rendered, _, _ = rasterize(self.backend, colors=channels, channel_chunk=self.config.feature_channel_chunk, **geometry)
-        scores = feature_relevancy(self.config.feature_render_mode, rendered[0], self.feature_basis, positives, negatives)
-        return relevancy_outputs(scores, rgb, self.config.composite_threshold)
+        scores = feature_relevancy(self.config.feature_render_mode, rendered[0], self.feature_basis,
+                                   encoded.positives, encoded.negatives)
+        return relevancy_outputs(scores, rgb, self.texts.threshold, encoded.queries)
 
     def get_image_metrics_and_images(self, outputs, batch):
         metrics, images = super().get_image_metrics_and_images(outputs, batch)
@@ -370,7 +372,7 @@ class O3DRFSplatModel(SplatfactoModel):
         self, indices: Int[torch.Tensor, " N"], queries: Sequence[str]
     ) -> Float[torch.Tensor, "Q N"]:
         """Paper eq. 3 on the baked feature at each selected centre, in the configured feature mode."""
-        positives, negatives = self.texts.encode_now(queries, self.device)
+        _, positives, negatives = self.texts.encode_now(queries, self.device)
         if self.config.feature_render_mode == "exact":
             # The stored features are F(x), unit-norm: score them as they are stored (fp16 on CUDA takes
             # relevancy's margin path, with no float32 copy of a 1M x 512 table).

@@ -101,18 +101,17 @@ class _FixedTextEncoder:
         return torch.stack([torch.nn.functional.one_hot(torch.tensor(index.get(t, 7)), EMBED).float() for t in texts])
 
 
-def test_viewer_text_box_drives_relevancy_outputs():
+def test_viewer_query_box_drives_relevancy_outputs():
     model = _model()
     model.eval()
     model.set_text_encoder_factory(_FixedTextEncoder)
-    model.query_box.value = "a; b"
-    model.query_box.cb_hook(model.query_box)  # what the viewer calls when the box changes
+    model.viewer_panel.on_query("a; b")  # what the viewer's query box calls when it changes
     rays, _ = _batch_and_rays(8)
     with torch.no_grad():
         outputs = model(rays)
-    assert {"relevancy_0", "relevancy_1", "composited"} <= set(outputs)
+    assert {"relevancy: a", "relevancy: b", "composited"} <= set(outputs)
     assert "language" not in outputs  # 8-d embeddings are not an image to show
-    # relevancy_0 = sigmoid(10 (<phi, e0> - max_canonical <phi, e7>)) with phi the rendered embedding: every
+    # relevancy of "a" = sigmoid(10 (<phi, e0> - max_canonical <phi, e7>)) with phi the rendered embedding: every
     # canonical phrase maps to e7 here. Capture phi on its way into the relevancy head.
     captured = {}
     original = model._relevancy_outputs
@@ -126,13 +125,12 @@ def test_viewer_text_box_drives_relevancy_outputs():
         outputs = model(rays)
     phi = captured["phi"]
     expected = torch.sigmoid(10 * (phi[:, 0] - phi[:, 7]))
-    assert torch.allclose(outputs["relevancy_0"][:, 0], expected, atol=1e-6)
-    assert torch.allclose(outputs["relevancy_1"][:, 0], torch.sigmoid(10 * (phi[:, 1] - phi[:, 7])), atol=1e-6)
+    assert torch.allclose(outputs["relevancy: a"][:, 0], expected, atol=1e-6)
+    assert torch.allclose(outputs["relevancy: b"][:, 0], torch.sigmoid(10 * (phi[:, 1] - phi[:, 7])), atol=1e-6)
     assert torch.allclose(phi.norm(dim=-1), torch.ones(8), atol=1e-5)
     model.set_queries([])
     with torch.no_grad():
         again = model(rays)
     assert not any(name.startswith("relevancy") for name in again)
-    model.query_box.value = "   "
-    model.query_box.cb_hook(model.query_box)
+    model.viewer_panel.on_query("   ")
     assert not model.texts.has_queries

@@ -13,6 +13,8 @@ import pytest
 import torch
 
 import o3drf_splat.model as splat_model
+from o3drf_nerfstudio.queries import is_relevancy_output
+from o3drf_nerfstudio.queries import relevancy_maps as relevancy_maps_of
 from o3drf_splat.language_features import MODE_CODES
 from tests.splat_helpers import EMBEDDING_DIM, tiny_splat_config, train_tiny_nerf
 
@@ -56,7 +58,7 @@ def relevancy_maps(model, cameras) -> torch.Tensor:
         maps = []
         for index in range(len(cameras)):
             outputs = model.get_outputs_for_camera(cameras[index : index + 1])
-            maps.append(torch.stack([outputs[f"relevancy_{i}"][..., 0] for i in range(len(QUERIES))]))
+            maps.append(relevancy_maps_of(outputs, QUERIES))
     finally:
         model.set_queries([])
     return torch.stack(maps)
@@ -134,7 +136,7 @@ def test_many_queries_render_the_features_once(baked_exact, cameras, monkeypatch
         calls.clear()
         model.set_queries(queries)
         outputs = model.get_outputs_for_camera(cameras[0:1])
-        assert sum(name.startswith("relevancy_") for name in outputs) == len(queries)
+        assert sum(is_relevancy_output(name) for name in outputs) == len(queries)
         assert calls.count(LANGUAGE_RANK) == 1  # one language render whatever the number of queries
     model.set_queries([])
 

@@ -364,6 +364,6 @@ def test_viewer_outputs_have_the_nerf_names(loaded):
         outputs = loaded.model.get_outputs_for_camera(camera)
     finally:
         loaded.model.set_queries([])
-    assert {"rgb", "depth", "accumulation", "relevancy_0", "relevancy_1", "composited"} <= set(outputs)
+    assert {"rgb", "depth", "accumulation", "relevancy: red box", "relevancy: floor", "composited"} <= set(outputs)
     assert outputs["composited"].shape == (24, 32, 3)
-    assert "relevancy_0" not in loaded.model.get_outputs_for_camera(camera)  # no query, no language work
+    assert "relevancy: red box" not in loaded.model.get_outputs_for_camera(camera)  # no query, no language work
