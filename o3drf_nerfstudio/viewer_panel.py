@@ -82,6 +82,8 @@ class QueryPanel(ViewerControl):
         self._frame_lock = threading.Lock()
         self._frame_id = 0
         self._frame_notices: list = []
+        self.extensions: list = []
+        """What each registered extension returned (its controls)."""
 
     # ------------------------------------------------------------------------------------------------ setup
     def _setup(self, viewer) -> None:
@@ -109,7 +111,7 @@ class QueryPanel(ViewerControl):
         viewer.viser_server.on_client_connect(self._start_at_first_training_camera)
         for extension in _registered_extensions():
             try:
-                extension.load()(self)
+                self.extensions.append(extension.load()(self))
             except Exception as error:  # an extension must not take the viewer down with it
                 LOGGER.exception("viewer panel extension %s failed", extension.value)
                 self.notify("Panel extension failed", f"{extension.value}: {error}", colour="red")

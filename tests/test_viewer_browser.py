@@ -1,0 +1,89 @@
+"""A real browser on ``ns-viewer``: headless Chromium types a query into the o3drf panel of a tiny trained
+o3drf-nerf run on the CPU, sees the view switch to its relevancy map, segments it in 3D and exports it.
+
+Screenshots of each step are saved in the test's tmp dir. Without Chromium the test fails and says how to
+install it (CI installs it through ./setup.sh).
+"""
+
+from __future__ import annotations
+
+import io
+from importlib.metadata import entry_points
+
+import numpy as np
+import pytest
+
+from o3drf_nerfstudio.viewer_panel import PANEL_EXTENSIONS_GROUP
+from tests.browser import ViserPage, chromium, missing_browser, running_viewer, wait_for
+from tests.splat_helpers import train_tiny_nerf
+
+QUERY = "red box"
+FRAME_TIMEOUT = 180.0
+"""A 64-px frame of the tiny NeRF takes about a second on 2 cores; the margin is for a loaded CI machine."""
+
+
+def _pixels(png: bytes) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.float32)
+
+
+def _mean_difference(a: bytes, b: bytes) -> float:
+    first, second = _pixels(a), _pixels(b)
+    if first.shape != second.shape:
+        return float("inf")
+    return float(np.abs(first - second).mean())
+
+
+@pytest.fixture(scope="module")
+def nerf_run(tmp_path_factory):
+    return train_tiny_nerf(tmp_path_factory.mktemp("browser_nerf"))
+
+
+def test_query_switches_the_view_and_the_3d_segment_appears(nerf_run, tmp_path):
+    reason = missing_browser()
+    if reason:
+        pytest.fail(f"the browser test needs Chromium: {reason}")
+    if not any(e.name == "segment" for e in entry_points(group=PANEL_EXTENSIONS_GROUP)):
+        pytest.fail(f"the '{PANEL_EXTENSIONS_GROUP}' entry point is not installed: reinstall the package "
+                    "(./setup.sh, or pip install -e '.[test]')")
+    with running_viewer(nerf_run, tmp_path / "ns-viewer.log") as url, chromium() as driver:
+        driver.get(url)
+        page = ViserPage(driver)
+        wait_for(lambda: page.input("Query"), 120, "the o3drf panel's Query box (viser connected)")
+        assert page.text_shown("Type what to find"), "the empty query box has no prompt above it"
+        page.slide_to_minimum("Max res")  # 64-px frames: the CPU renders them in about a second
+        wait_for(lambda: page.text_shown("Last frame"), FRAME_TIMEOUT, "a first rendered frame")
+        wait_for(lambda: page.input("Output type").get_attribute("value") == "rgb", 30, "the rgb view")
+        rgb = page.canvas_png()
+        driver.save_screenshot(str(tmp_path / "1_rgb.png"))
+
+        page.type_into("Query", QUERY)
+        wait_for(lambda: page.input("Output type").get_attribute("value") == f"relevancy: {QUERY}", FRAME_TIMEOUT,
+                 f"'Output type' to switch to 'relevancy: {QUERY}'")
+        wait_for(lambda: page.text_shown("in view"), FRAME_TIMEOUT, "the legend's largest relevancy in view")
+        # The tiny run's relevancy is far below 1: on the fixed 0-1 turbo scale the map is blue, not the image.
+        wait_for(lambda: _mean_difference(page.canvas_png(), rgb) > 30, FRAME_TIMEOUT,
+                 "the canvas to show the relevancy map instead of the image")
+        driver.save_screenshot(str(tmp_path / "2_relevancy.png"))
+
+        page.type_into("Rays (NeRF)", "4096")
+        page.slide_to_minimum("Threshold")  # an untrained field: every surface point is "the red box" at 0
+        wait_for(lambda: page.input("Threshold") is not None
+                 and float(page.input("Threshold").get_attribute("value")) == 0.0, 30, "the threshold at 0")
+        page.button("Show 3D segment").click()
+        page.open_scene_tree()
+        wait_for(lambda: page.expand_scene_node("o3drf_segment"), FRAME_TIMEOUT,
+                 "'/o3drf_segment' in viser's scene tree")
+        wait_for(lambda: page.expand_scene_node("red_box"), 30, "'/o3drf_segment/red_box' in the scene tree")
+        wait_for(lambda: page.text_shown("points"), 30, "'/o3drf_segment/red_box/points' in the scene tree")
+        wait_for(lambda: page.text_shown("mesh"), FRAME_TIMEOUT, "'/o3drf_segment/red_box/mesh' (Poisson)")
+        driver.save_screenshot(str(tmp_path / "3_segment.png"))
+
+        page.close_scene_tree()
+        wait_for(lambda: page.button("Export .ply") is not None and page.button("Export .ply").is_enabled(),
+                 FRAME_TIMEOUT, "the Export button, enabled once the 3D segment is done").click()
+        exported = nerf_run.parent / "exports" / "red_box_points.ply"
+        wait_for(lambda: page.text_shown("Exported"), FRAME_TIMEOUT, "the 'Exported' notification")
+        assert exported.is_file(), f"the notification said exported, but {exported} is missing"
+        driver.save_screenshot(str(tmp_path / "4_exported.png"))
