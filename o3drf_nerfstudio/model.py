@@ -209,8 +209,8 @@ class O3DRFModel(QueryViewMixin, NerfactoModel):
         self, points: Float[torch.Tensor, "N 3"], queries: Sequence[str]
     ) -> Float[torch.Tensor, "Q N"]:
         """Paper eq. 3 on 3D points, for a batch of query texts at once."""
-        encoded = self.texts.encode_now(queries, self.device)
-        return relevancy(self.language_at_points(points), encoded.positives, encoded.negatives)
+        positives, negatives = self.texts.encode_now(queries, self.device)
+        return relevancy(self.language_at_points(points), positives, negatives)
 
     def query_pool(self, cameras, num_rays: int = 1 << 20, seed: int = 0):
         """The query-independent candidates of a 3D query: surface points over ``cameras``."""

@@ -8,7 +8,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import threading
-from typing import Callable, Dict, Iterator, NamedTuple, Optional, Sequence
+from typing import Callable, Dict, Iterator, NamedTuple, Optional, Sequence, Tuple
 
 import torch
 from jaxtyping import Float
@@ -117,19 +117,19 @@ class QueryTexts:
                     self._cache[text] = embedding.detach().float().cpu()
             return torch.stack([self._cache[t] for t in texts]).to(device)
 
-    def encode_now(self, queries: Sequence[str], device: torch.device | str) -> EncodedTexts:
-        """The given queries' and the current canonical phrases' embeddings."""
+    def encode_now(self, queries: Sequence[str], device: torch.device | str) -> Tuple[torch.Tensor, torch.Tensor]:
+        """(positives [Q, D], negatives [C, D]) for the given queries and the current canonical phrases."""
         queries = _as_list(queries)
         if not queries:
             raise ValueError("Empty query: give at least one non-empty text")
-        return EncodedTexts(queries, self._embed(queries, device), self._embed(list(self.canonical), device))
+        return self._embed(queries, device), self._embed(list(self.canonical), device)
 
     def encoded(self, device: torch.device | str) -> Optional[EncodedTexts]:
-        """The current queries' embeddings, or None when there is no query."""
+        """The current queries with their embeddings, or None when there is no query."""
         queries = list(self.queries)
         if not queries:
             return None
-        return self.encode_now(queries, device)
+        return EncodedTexts(queries, *self.encode_now(queries, device))
 
 
 def relevancy_outputs(

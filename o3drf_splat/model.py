@@ -372,7 +372,7 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
         self, indices: Int[torch.Tensor, " N"], queries: Sequence[str]
     ) -> Float[torch.Tensor, "Q N"]:
         """Paper eq. 3 on the baked feature at each selected centre, in the configured feature mode."""
-        _, positives, negatives = self.texts.encode_now(queries, self.device)
+        positives, negatives = self.texts.encode_now(queries, self.device)
         if self.config.feature_render_mode == "exact":
             # The stored features are F(x), unit-norm: score them as they are stored (fp16 on CUDA takes
             # relevancy's margin path, with no float32 copy of a 1M x 512 table).
