@@ -206,8 +206,8 @@ def screenshot(config: Path, queries: str, out: Path, max_colours: int = 128) ->
         page.type_into("Query", queries)
         wait_for(lambda: page.text_shown("in view"), 300, "a frame holding the queries")
         driver.find_element("tag name", "body").click()  # away from the box: its tooltip would cover the panel
-        wait_for(lambda: page.text_shown("Last frame") and not page.text_shown("Rendering"), 600,
-                 "the full-resolution frame")
+        wait_for(lambda: page.text_shown("Resolution: 512x") and not page.text_shown("Rendering"), 900,
+                 "the full-resolution (512 px) frame")
         raw = Path(scratch) / "raw.png"
         driver.save_screenshot(str(raw))
         image = Image.open(raw).convert("RGB").quantize(colors=max_colours)
@@ -221,7 +221,7 @@ if __name__ == "__main__":
 
     parser = argparse.ArgumentParser(description="Screenshot of ns-viewer with a query (the README's picture).")
     parser.add_argument("--load-config", type=Path, required=True)
-    parser.add_argument("--query", default="red box; blue sphere")
+    parser.add_argument("--query", default="floor; red box; blue sphere")
     parser.add_argument("--out", type=Path, default=Path("docs/viewer_query.png"))
     args = parser.parse_args()
     print(screenshot(args.load_config, args.query, args.out))
