@@ -1,8 +1,8 @@
 """The few places where o3drf's viewer panel reaches into nerfstudio 1.1.5's viewer (pinned), kept in one module.
 
 nerfstudio's ``ControlPanel`` has no setters for the output type or the colormap range, and the ``Viewer`` keeps
-its Control tab and its re-render trigger private; ``tests/test_viewer_panel.py`` builds a real viewer to check
-every name used here, so a nerfstudio upgrade fails there first.
+its Control tab and its re-render trigger private; ``tests/test_viewer_panel.py`` drives these functions on
+nerfstudio's real ``ControlPanel`` and checks the viewer's names in its source, so an upgrade fails there first.
 """
 
 from __future__ import annotations
@@ -62,8 +62,10 @@ def rerender(viewer) -> None:
     viewer._trigger_rerender()
 
 
-def notify(viewer, title: str, body: str, loading: bool = False, colour: str | None = None, auto_close_ms=8000):
-    """A notification in every connected browser; the handles, to update or remove them."""
+def notify(
+    viewer, title: str, body: str, loading: bool = False, colour: str | None = None, auto_close_ms: int = 8000
+) -> list:
+    """A notification in every connected browser (a loading one stays until removed); the handles."""
     return [
         client.add_notification(title, body, loading=loading, with_close_button=not loading,
                                 auto_close=False if loading else auto_close_ms, color=colour)
@@ -88,7 +90,7 @@ def viser_pose(camera_to_world: Float[np.ndarray, "3 4"], fy: float, height: flo
     dataparsers centre the scene there), so orbiting turns about what the camera looks at.
     """
     camera_to_world = np.asarray(camera_to_world, dtype=np.float64)
-    position = camera_to_world[:3, 3] * VISER_SCALE
+    position = camera_to_world[:3, 3] * VISER_SCALE  # as nerfstudio 1.1.5's Viewer.init_scene places the frustums
     forward = -camera_to_world[:3, 2] / np.linalg.norm(camera_to_world[:3, 2])
     distance = max(float(np.linalg.norm(position)), 1e-3 * VISER_SCALE)
     up = camera_to_world[:3, 1] / np.linalg.norm(camera_to_world[:3, 1])
