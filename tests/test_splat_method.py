@@ -288,10 +288,12 @@ def test_optimisers_leave_means_out_and_use_the_paper_rotation_lr(nerf_config, t
     keys = list(trainer.pipeline.state_dict())
     assert not any("language_field" in k or "proposal" in k or ".field." in k for k in keys)
     from nerfstudio.viewer.utils import parse_object
-    from nerfstudio.viewer.viewer_elements import ViewerElement
+    from nerfstudio.viewer.viewer_elements import ViewerControl, ViewerElement
 
-    elements = [element.name for _, element in parse_object(trainer.pipeline, ViewerElement, "Custom Elements")]
-    assert sorted(elements) == ["Canonical phrases (;-separated)", "Queries (;-separated)"]
+    # the viewer finds the splat's own panel and nothing of the NeRF's
+    assert parse_object(trainer.pipeline, ViewerElement, "Custom Elements") == []
+    panels = [control for _, control in parse_object(trainer.pipeline, ViewerControl, "Custom Elements")]
+    assert panels == [trainer.pipeline.model.viewer_panel] and panels[0].method == "o3drf-splat"
 
 
 def test_saved_config_is_self_contained(splat_run, nerf_config):

@@ -81,8 +81,11 @@ def test_query_switches_the_view_and_the_3d_segment_appears(nerf_run, tmp_path):
         driver.save_screenshot(str(tmp_path / "3_segment.png"))
 
         page.close_scene_tree()
-        wait_for(lambda: page.button("Export .ply") is not None and page.button("Export .ply").is_enabled(),
-                 FRAME_TIMEOUT, "the Export button, enabled once the 3D segment is done").click()
+        def enabled_export_button():
+            button = page.button("Export .ply")
+            return button if button is not None and button.is_enabled() else None
+
+        wait_for(enabled_export_button, FRAME_TIMEOUT, "the Export button, enabled once the 3D segment is done").click()
         exported = nerf_run.parent / "exports" / "red_box_points.ply"
         wait_for(lambda: page.text_shown("Exported"), FRAME_TIMEOUT, "the 'Exported' notification")
         assert exported.is_file(), f"the notification said exported, but {exported} is missing"
