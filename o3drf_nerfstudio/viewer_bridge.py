@@ -97,11 +97,13 @@ def viser_pose(camera_to_world: Float[np.ndarray, "3 4"], fy: float, height: flo
     return ViserPose(position, position + forward * distance, up, float(2 * np.arctan(height / (2 * fy))))
 
 
-def hide_training_frustum(viewer, index: int) -> None:
-    """Hide one training camera's frustum: seen from its own pose, its image plane covers the whole render."""
+def hide_training_frustum(viewer, index: int) -> bool:
+    """Hide one training camera's frustum (seen from its own pose, its image plane covers the whole render);
+    False while nerfstudio has not drawn the frustums yet."""
     handle = getattr(viewer, "camera_handles", {}).get(index)
     if handle is not None:
         handle.visible = False
+    return handle is not None
 
 
 def move_client_camera(client, pose: ViserPose) -> None:

@@ -82,6 +82,9 @@ class QueryPanel(ViewerControl):
         self._frame_lock = threading.Lock()
         self._frame_id = 0
         self._frame_notices: list = []
+        self._hide_start_frustum = False
+        """Set when a browser starts at the first training camera: nerfstudio may draw that camera's frustum only
+        after the browser connected, so the first frames after that hide it."""
         self.extensions: list = []
         """What each registered extension returned (its controls)."""
 
@@ -151,7 +154,7 @@ class QueryPanel(ViewerControl):
         def _(_) -> None:
             if not moved.is_set():
                 moved.set()
-                bridge.hide_training_frustum(self.viewer, 0)
+                self._hide_start_frustum = True
                 bridge.move_client_camera(client, pose)
 
     # --------------------------------------------------------------------------------------- GUI callbacks
@@ -233,6 +236,8 @@ class QueryPanel(ViewerControl):
         """Before the viewer shows ``outputs``: the legend's maxima, the view switch, the colormap range."""
         if self.viewer is None:
             return
+        if self._hide_start_frustum and bridge.hide_training_frustum(self.viewer, 0):
+            self._hide_start_frustum = False
         queries = list(self.texts.queries)
         maxima = {q: float(outputs[relevancy_output_name(q)].max()) for q in queries
                   if relevancy_output_name(q) in outputs}
