@@ -36,9 +36,10 @@ from nerfstudio.utils.colors import get_color
 
 from o3drf_nerfstudio.offline import deferred_lpips
 from o3drf_nerfstudio.point_cleanup import CleanupConfig
-from o3drf_nerfstudio.queries import QueryTexts, relevancy_images, relevancy_outputs, viewer_text_boxes
+from o3drf_nerfstudio.queries import QueryTexts, relevancy_images, relevancy_outputs
 from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES, relevancy
 from o3drf_nerfstudio.surface_query import SurfacePoints, segment_queries
+from o3drf_nerfstudio.viewer_panel import QueryPanel, QueryViewMixin
 from o3drf_splat.init_points import InitialGaussians, nearest_neighbour_scales
 from o3drf_splat.language_features import (
     MODE_CODES,
@@ -79,13 +80,14 @@ class O3DRFSplatModelConfig(SplatfactoModelConfig):
     """gsplat's ``channel_chunk`` when rendering features (its default; larger chunks are slower on an H100)."""
     canonical_phrases: Tuple[str, ...] = DEFAULT_CANONICAL_PHRASES
     """Negatives of the relevancy score (paper eq. 3)."""
-    composite_threshold: float = 0.5
-    """Relevancy above which the ``composited`` view colours a pixel."""
+    composite_threshold: float = PAPER_SPLAT_THRESHOLD
+    """The viewer's starting threshold: ``composited`` colours pixels whose relevancy exceeds it, the viewer's 3D
+    segment keeps centres above it (default: the paper's 3D threshold for 3DGS)."""
     query_min_opacity: float = 0.1
     """3D query: centres of Gaussians less opaque than this are not candidates (splatfacto's cull threshold)."""
 
 
-class O3DRFSplatModel(SplatfactoModel):
+class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
     config: O3DRFSplatModelConfig
     o3drf_method = "splat"
 
@@ -159,8 +161,8 @@ class O3DRFSplatModel(SplatfactoModel):
                 grid_W=self.config.grid_shape[2],
             )
 
-        self.texts = QueryTexts(canonical=self.config.canonical_phrases)
-        self.query_box, self.canonical_box = viewer_text_boxes(self.texts)
+        self.texts = QueryTexts(canonical=self.config.canonical_phrases, threshold=self.config.composite_threshold)
+        self.viewer_panel = QueryPanel(self.texts, method="o3drf-splat")
         if initial is not None:
             self._set_language_buffers(self._bake(means))
 
@@ -351,14 +353,14 @@ class O3DRFSplatModel(SplatfactoModel):
     def _relevancy_outputs(
         self, geometry: dict, channels: torch.Tensor, rgb: torch.Tensor
     ) -> Dict[str, torch.Tensor]:
-        """``relevancy_<i>`` per query and ``composited``, as o3drf-nerf names them."""
+        """``relevancy: <query>`` per query and ``composited``, as o3drf-nerf names them."""
         encoded = self.texts.encoded(self.device)
         if encoded is None:
             return {}
-        positives, negatives = encoded
         rendered, _, _ = rasterize(self.backend, colors=channels, channel_chunk=self.config.feature_channel_chunk, **geometry)
-        scores = feature_relevancy(self.config.feature_render_mode, rendered[0], self.feature_basis, positives, negatives)
-        return relevancy_outputs(scores, rgb, self.config.composite_threshold)
+        scores = feature_relevancy(self.config.feature_render_mode, rendered[0], self.feature_basis,
+                                   encoded.positives, encoded.negatives)
+        return relevancy_outputs(scores, rgb, self.texts.threshold, encoded.queries)
 
     def get_image_metrics_and_images(self, outputs, batch):
         metrics, images = super().get_image_metrics_and_images(outputs, batch)
