@@ -22,9 +22,9 @@ from o3drf_eval.export import (
     PAPER_NUM_POINTS,
     LoadedScene,
     Segmented,
-    slugify,
     write_segmented,
 )
+from o3drf_eval.export_files import export_stem
 from o3drf_nerfstudio.queries import query_colour
 from o3drf_nerfstudio.viewer_bridge import VISER_SCALE
 
@@ -157,7 +157,7 @@ class SegmentControls:
                 empty.append(query)
                 continue
             colour = tuple(int(round(255 * c)) for c in query_colour(index))
-            node = f"{SCENE_ROOT}/{slugify(query)}"
+            node = f"{SCENE_ROOT}/{export_stem(query)}"  # one node per exact query text, as its files
             points = (frame.to_dataparser(part.points) * VISER_SCALE).astype(np.float32)
             self._nodes.append(scene_api.add_point_cloud(
                 f"{node}/points", points=points, colors=colour, point_size=POINT_SIZE, point_shape="circle"))

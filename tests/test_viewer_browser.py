@@ -13,6 +13,7 @@ from importlib.metadata import entry_points
 import numpy as np
 import pytest
 
+from o3drf_eval.export_files import export_stem, points_path
 from o3drf_nerfstudio.viewer_panel import PANEL_EXTENSIONS_GROUP
 from tests.browser import ViserPage, chromium, missing_browser, running_viewer, wait_for
 from tests.splat_helpers import train_tiny_nerf
@@ -75,9 +76,10 @@ def test_query_switches_the_view_and_the_3d_segment_appears(nerf_run, tmp_path):
         page.open_scene_tree()
         wait_for(lambda: page.expand_scene_node("o3drf_segment"), FRAME_TIMEOUT,
                  "'/o3drf_segment' in viser's scene tree")
-        wait_for(lambda: page.expand_scene_node("red_box"), 30, "'/o3drf_segment/red_box' in the scene tree")
-        wait_for(lambda: page.text_shown("points"), 30, "'/o3drf_segment/red_box/points' in the scene tree")
-        wait_for(lambda: page.text_shown("mesh"), FRAME_TIMEOUT, "'/o3drf_segment/red_box/mesh' (Poisson)")
+        node = export_stem("red box")  # the segment's node is named as its exported files are
+        wait_for(lambda: page.expand_scene_node(node), 30, f"'/o3drf_segment/{node}' in the scene tree")
+        wait_for(lambda: page.text_shown("points"), 30, f"'/o3drf_segment/{node}/points' in the scene tree")
+        wait_for(lambda: page.text_shown("mesh"), FRAME_TIMEOUT, f"'/o3drf_segment/{node}/mesh' (Poisson)")
         driver.save_screenshot(str(tmp_path / "3_segment.png"))
 
         page.close_scene_tree()
@@ -86,7 +88,7 @@ def test_query_switches_the_view_and_the_3d_segment_appears(nerf_run, tmp_path):
             return button if button is not None and button.is_enabled() else None
 
         wait_for(enabled_export_button, FRAME_TIMEOUT, "the Export button, enabled once the 3D segment is done").click()
-        exported = nerf_run.parent / "exports" / "red_box_points.ply"
+        exported = points_path(nerf_run.parent / "exports", "red box")
         wait_for(lambda: page.text_shown("Exported"), FRAME_TIMEOUT, "the 'Exported' notification")
         assert exported.is_file(), f"the notification said exported, but {exported} is missing"
         driver.save_screenshot(str(tmp_path / "4_exported.png"))
