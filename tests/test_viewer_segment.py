@@ -12,7 +12,6 @@ from scipy.spatial import cKDTree
 
 from o3drf_eval.export import ExportArgs, LoadedScene, main
 from o3drf_eval.export_files import export_stem
-
 from o3drf_eval.viewer_segment import SCENE_ROOT, SegmentControls
 from o3drf_nerfstudio.viewer_bridge import VISER_SCALE
 from tests.splat_helpers import tiny_splat_config, train_tiny_nerf
