@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Dict, List, Optional, Sequence
 
 import numpy as np
@@ -21,7 +20,7 @@ from ps_study_jobs import LOSSES, SUPERVISIONS, check_fingerprint, evaluated_cla
 from ps_study_storage import JobPoints
 from scipy.spatial import cKDTree
 
-from o3drf_eval.export import MIN_MESH_POINTS
+from o3drf_eval.export import MIN_MESH_POINTS, Segmented
 from o3drf_eval.meshing import poisson_mesh
 
 CLEANUP_MODES = ("off", "on")
@@ -63,16 +62,26 @@ class StoredScene:
         self.class_of_query.update({name: name for name in points.points})
         self.kept: Dict[str, int] = {}
 
-    def segment(self, query: str, threshold: Optional[float] = None, num_points: int = 0) -> SimpleNamespace:
-        del threshold, num_points  # applied on the GPU machine when the points were selected
-        name = self.class_of_query[query]
-        points, views = self.points.points[name], self.points.view_points(name)
-        if self.cleanup and len(points):
-            keep = cleanup_keep_mask(points)
-            points, views = points[keep], views[keep]
-        self.kept[name] = int(len(points))
-        mesh = poisson_mesh(points, view_points=views) if len(points) >= MIN_MESH_POINTS else trimesh.Trimesh()
-        return SimpleNamespace(points=points, mesh=mesh)
+    def segment_many(self, queries: Sequence[str], threshold: Optional[float] = None, num_points: int = 0,
+                     num_rays: int = 0, seed: int = 0, mesh: bool = True, cleanup: bool = True) -> Dict[str, Segmented]:
+        """The stored points of each query, cleaned when this scene was built with ``cleanup`` (the stage's mode;
+        the caller's ``cleanup`` flag is the evaluator's default and is ignored), Poisson-meshed when ``mesh``.
+        The threshold, point cap, rays and seed were applied on the GPU machine when the points were selected."""
+        del threshold, num_points, num_rays, seed, cleanup
+        result = {}
+        for query in queries:
+            name = self.class_of_query[query]
+            points, views = self.points.points[name], self.points.view_points(name)
+            if self.cleanup and len(points):
+                keep = cleanup_keep_mask(points)
+                points, views = points[keep], views[keep]
+            self.kept[name] = int(len(points))
+            meshed = None
+            if mesh and len(points) >= MIN_MESH_POINTS:
+                meshed = poisson_mesh(points, view_points=views)
+            result[query] = Segmented(query=query, threshold=math.nan, points=points,
+                                      colors=np.zeros_like(points), view_points=views, mesh=meshed)  # fmt: skip
+        return result
 
 
 def ground_truth(scene: Path) -> Dict[str, trimesh.Trimesh]:

@@ -28,7 +28,6 @@ from o3drf_eval.datasets.lerf_ovs import read_lerf_labels
 from o3drf_eval.datasets.ovs3d import read_ovs3d_views
 from o3drf_eval.metrics2d import EmptyMaskWarning, average_precision, relevancy_iou
 from o3drf_eval.paper_results import LERF_MIOU_MAP, METHOD_NAMES, OVS3D_MIOU_MAP
-from o3drf_eval.replica_eval import class_query
 from o3drf_eval.reports import (
     MissingInputError,
     check_output_dir,
@@ -136,7 +135,9 @@ def score_views(
 
 
 def _score_view(model: RenderingScene, view: LabelledView, queries: list[str], threshold: float) -> list[MaskSample]:
-    relevancy = np.asarray(model.render_relevancy_at_image(view.image_name, [class_query(q) for q in queries]))
+    from o3drf_nerfstudio.encoders.labels import normalise_class_name  # the form the label encoder embeds
+
+    relevancy = np.asarray(model.render_relevancy_at_image(view.image_name, [normalise_class_name(q) for q in queries]))
     if relevancy.ndim != 3 or relevancy.shape[0] != len(queries):
         raise ValueError(
             f"render_relevancy_at_image({view.image_name!r}, {len(queries)} queries) returned shape "
