@@ -32,7 +32,7 @@ def train_nerf(scene: Path, out: Path, steps: int, bottleneck: int) -> Path:
 def train_splat(nerf_config: Path, out: Path, steps: int, num_gaussians: int) -> Path:
     from o3drf_splat.training import splat_config_from_nerf, train_splat as run
 
-    return run(splat_config_from_nerf(nerf_config, out, steps, num_gaussians, init_num_rays=1 << 20, device="cuda"))
+    return run(splat_config_from_nerf(nerf_config, out, steps, num_gaussians, init_max_rays=1 << 23, device="cuda"))
 
 
 def splat_timings(splat_config: Path, classes: list[str], repeats: int) -> dict:

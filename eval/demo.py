@@ -179,7 +179,7 @@ def run_splat(nerf_config: Path, classes: Dict[str, Path], args: DemoArgs, out: 
     steps = args.splat_steps if args.splat_steps is not None else (100 if small else 5000)
     num_gaussians = args.num_gaussians if args.num_gaussians is not None else (20_000 if small else 300_000)
     config = splat_config_from_nerf(nerf_config, out / "outputs", steps, num_gaussians,
-                                    init_num_rays=max(4 * num_gaussians, 1 << 16), device=device, seed=args.seed)
+                                    init_max_rays=max(8 * num_gaussians, 1 << 16), device=device, seed=args.seed)
     with timer("splat_train"):
         splat_config = train_splat(config)
     with timer("splat_query_mesh_score"):

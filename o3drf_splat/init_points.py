@@ -1,32 +1,38 @@
-"""The splat's initial Gaussians: the top-N points by NeRF density among samples along training rays (paper 3.4).
+"""The splat's initial Gaussians: the point cloud exported from the trained NeRF (paper 3.4, fig. 3).
 
-Rays go through distinct random pixels of the training cameras; each ray is sampled the way the NeRF renders it
-(collider, proposal sampler, field), and every sample is a candidate with its density, its colour (the field's
-RGB for that ray's view direction) and its ray's origin (the camera centre it was seen from, which orients
-normals when a segmented set of centres is meshed). A running top-k keeps memory at ``N + batch`` candidates
-however many rays are cast.
+"We initialize 3DGS using the point cloud exported from our learned NeRF": what ``ns-export pointcloud`` makes
+(nerfstudio 1.1.5, ``exporter_utils.generate_point_cloud``). Random rays over the training cameras, each opaque
+ray's (accumulation > 0.5) point at the NeRF's median depth, with its rendered colour, cast until N points are
+collected; then open3d's statistical outlier removal with the exporter's parameters (20 neighbours, std ratio 10).
+The rays are the NeRF 3D query's (``surface_query.surface_points``), so the centres are the surface points the
+language field was supervised at, and each keeps its ray's origin (the camera centre it was seen from, which
+orients normals when a segmented set of centres is meshed).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
-from typing import Optional, Tuple
 
 import numpy as np
 import torch
-from jaxtyping import Float, Int
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from jaxtyping import Float
 
 from nerfstudio.cameras.cameras import Cameras
-from nerfstudio.cameras.rays import RayBundle
-from nerfstudio.field_components.field_heads import FieldHeadNames
-from nerfstudio.model_components.ray_generators import RayGenerator
+
+from o3drf_nerfstudio.point_cleanup import statistical_inliers
+from o3drf_nerfstudio.surface_query import SurfacePoints, surface_points
 
 LOGGER = logging.getLogger(__name__)
 
 MIN_NEIGHBOUR_DISTANCE = 1e-7
-"""Floor of the nearest-neighbour distance that sets initial scales: two coincident candidates would get log(0)."""
+"""Floor of the nearest-neighbour distance that sets initial scales: coincident points would get log(0)."""
+EXPORTER_OUTLIER_NEIGHBOURS = 20
+EXPORTER_OUTLIER_STD_RATIO = 10.0
+"""``ns-export pointcloud``'s outlier removal (``remove_statistical_outlier(nb_neighbors=20, std_ratio=10.0)``)."""
+RAY_MARGIN = 1.05
+"""Rays cast after the first round: 5% more than the hit rate so far says are needed (fewer extra rounds)."""
 
 
 @dataclass
@@ -37,125 +43,60 @@ class InitialGaussians:
     means: Float[torch.Tensor, "N 3"]
     colors: Float[torch.Tensor, "N 3"]
     origins: Float[torch.Tensor, "N 3"]
-    densities: Float[torch.Tensor, " N"]
 
     def __len__(self) -> int:
         return int(self.means.shape[0])
 
 
-class RunningTopK:
-    """The ``k`` largest scores seen so far over batches, with per-candidate payload rows carried along.
-
-    Equal to one ``torch.topk`` over the concatenation of all batches (as a set; ties at the k-th score may
-    resolve to other candidates of that same score).
-    """
-
-    def __init__(self, k: int) -> None:
-        if k <= 0:
-            raise ValueError(f"k must be positive, got {k}")
-        self.k = k
-        self.scores: Optional[torch.Tensor] = None
-        self.payload: Optional[torch.Tensor] = None
-
-    def update(self, scores: Float[torch.Tensor, " B"], payload: Float[torch.Tensor, "B P"]) -> None:
-        if scores.shape[0] != payload.shape[0]:
-            raise ValueError(f"{scores.shape[0]} scores but {payload.shape[0]} payload rows")
-        if self.scores is not None:
-            scores = torch.cat([self.scores, scores])
-            payload = torch.cat([self.payload, payload])
-        keep = torch.topk(scores, min(self.k, scores.shape[0]), sorted=False).indices
-        self.scores, self.payload = scores[keep], payload[keep]
-
-    def result(self) -> Tuple[Float[torch.Tensor, " K"], Float[torch.Tensor, "K P"]]:
-        """Scores in descending order and their payload rows."""
-        if self.scores is None or self.payload is None:
-            raise ValueError("RunningTopK saw no candidates")
-        order = torch.argsort(self.scores, descending=True)
-        return self.scores[order], self.payload[order]
-
-
-def distinct_pixel_indices(cameras: Cameras, count: int, generator: torch.Generator) -> Int[torch.Tensor, "R 3"]:
-    """``[R, 3]`` (camera, y, x) of ``min(count, all pixels)`` distinct pixels, spread over cameras by their size.
-
-    Distinct so that no two rays are the same: a repeated ray would give coincident candidates (zero
-    nearest-neighbour distance, hence degenerate scales).
-    """
-    heights = cameras.height.reshape(-1).long()
-    widths = cameras.width.reshape(-1).long()
-    sizes = heights * widths
-    total = int(sizes.sum())
-    if count >= total:
-        per_camera = sizes
-    else:
-        # Multinomial split of ``count`` over cameras, capped at each camera's size (redistributing the excess).
-        picks = torch.multinomial(sizes.double(), count, replacement=True, generator=generator)
-        per_camera = torch.minimum(torch.bincount(picks, minlength=len(sizes)), sizes)
-        while int(per_camera.sum()) < count:
-            room = sizes - per_camera
-            extra = torch.multinomial(room.double(), count - int(per_camera.sum()), replacement=True, generator=generator)
-            per_camera = torch.minimum(per_camera + torch.bincount(extra, minlength=len(sizes)), sizes)
-    rows = []
-    for camera, (num, width, size) in enumerate(zip(per_camera.tolist(), widths.tolist(), sizes.tolist())):
-        if num == 0:
-            continue
-        flat = torch.randperm(size, generator=generator)[:num]
-        rows.append(torch.stack([torch.full_like(flat, camera), flat // width, flat % width], dim=-1))
-    return torch.cat(rows)
-
-
 @torch.no_grad()
-def nerf_ray_samples(
-    model, ray_bundle: RayBundle
-) -> Tuple[Float[torch.Tensor, "R S 3"], Float[torch.Tensor, "R S"], Float[torch.Tensor, "R S 3"]]:
-    """Positions, densities and colours of the NeRF's final samples along each ray (as it renders them).
-
-    ``model`` is an o3drf-nerf (nerfacto) model in eval mode, so sampling is deterministic.
-    """
-    ray_bundle = model.collider(ray_bundle)
-    ray_samples, _, _ = model.proposal_sampler(ray_bundle, density_fns=model.density_fns)
-    field_outputs = model.field.forward(ray_samples)
-    positions = ray_samples.frustums.get_positions()
-    return positions, field_outputs[FieldHeadNames.DENSITY][..., 0], field_outputs[FieldHeadNames.RGB]
-
-
-@torch.no_grad()
-def densest_points(
+def exported_point_cloud(
     model,
     cameras: Cameras,
     num_points: int,
-    num_rays: int,
+    max_rays: int,
     rays_per_batch: int = 1 << 14,
     seed: int = 0,
     progress: bool = True,
 ) -> InitialGaussians:
-    """The ``num_points`` samples of highest density among the samples of ``num_rays`` distinct training rays."""
-    device = model.device
-    generator = torch.Generator().manual_seed(seed)
-    pixels = distinct_pixel_indices(cameras, num_rays, generator)
-    if len(pixels) < num_rays:
-        LOGGER.info("Only %d training pixels: casting one ray through each instead of %d", len(pixels), num_rays)
-    ray_generator = RayGenerator(cameras.to(device)).to(device)  # its pixel-coordinate buffer starts on the CPU
-    top = RunningTopK(num_points)
-    was_training = model.training
-    model.eval()
-    columns = (TextColumn("[bold]NeRF densest points"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
-    try:
-        with Progress(*columns, disable=not progress, transient=True) as bar:
-            task = bar.add_task("rays", total=len(pixels))
-            for batch in pixels.split(rays_per_batch):
-                ray_bundle = ray_generator(batch.to(device))
-                positions, densities, colors = nerf_ray_samples(model, ray_bundle)
-                origins = ray_bundle.origins[:, None, :].expand_as(positions)
-                payload = torch.cat([positions, colors, origins], dim=-1).reshape(-1, 9)
-                top.update(densities.reshape(-1), payload)
-                bar.update(task, advance=len(batch))
-    finally:
-        model.train(was_training)
-    densities, payload = top.result()
-    if len(densities) < num_points:
-        LOGGER.warning("Only %d NeRF samples for %d Gaussians: raise the number of initialisation rays", len(densities), num_points)
-    payload = payload.float().cpu()
-    return InitialGaussians(payload[:, :3], payload[:, 3:6].clamp(0, 1), payload[:, 6:9], densities.float().cpu())
+    """``ns-export pointcloud`` of an o3drf-nerf: ``num_points`` median-depth surface points, outliers removed.
+
+    Rays are cast in rounds (round ``r`` is ``surface_points`` with seed ``seed + r``; the first round casts
+    ``num_points`` rays rounded up to whole batches, later ones what the hit rate so far says is missing) until
+    ``num_points`` points survive the outlier removal, which is run on everything collected, or ``max_rays`` rays
+    are spent. The first ``num_points`` inliers are kept (the rays are random, so they are a random subset).
+    """
+    if num_points < 1 or max_rays < 1:
+        raise ValueError(f"num_points and max_rays must be >= 1, got {num_points} and {max_rays}")
+    parts: list[SurfacePoints] = []
+    cast = 0
+    wanted = num_points
+    while True:
+        count = min(math.ceil(wanted / rays_per_batch) * rays_per_batch, max_rays - cast)
+        parts.append(surface_points(model, cameras, num_rays=count, rays_per_batch=rays_per_batch,
+                                    seed=seed + len(parts), progress=progress))
+        cast += count
+        cloud = SurfacePoints(*(torch.cat([getattr(p, name) for p in parts]) for name in ("points", "colors", "origins")))
+        inliers = np.flatnonzero(
+            statistical_inliers(cloud.points.numpy(), EXPORTER_OUTLIER_NEIGHBOURS, EXPORTER_OUTLIER_STD_RATIO)
+        )
+        if len(inliers) >= num_points or cast >= max_rays:
+            break
+        hit_rate = len(inliers) / cast
+        wanted = max_rays if hit_rate == 0 else math.ceil((num_points - len(inliers)) / hit_rate * RAY_MARGIN)
+    if len(inliers) < 2:
+        raise ValueError(
+            f"the NeRF's point cloud has {len(inliers)} points after {cast} rays over the training cameras: it sees "
+            "(almost) nothing opaque; check that the o3drf-nerf run trained (its renders), or raise "
+            "--pipeline.init-max-rays"
+        )
+    if len(inliers) < num_points:
+        LOGGER.warning(
+            "The NeRF's point cloud has %d points after %d rays (the ray budget), fewer than the %d Gaussians asked "
+            "for: o3drf-splat starts with %d; raise --pipeline.init-max-rays or lower --pipeline.num-gaussians",
+            len(inliers), cast, num_points, len(inliers),
+        )  # fmt: skip
+    keep = torch.from_numpy(inliers[:num_points])
+    return InitialGaussians(cloud.points[keep].float(), cloud.colors[keep].float().clamp(0, 1), cloud.origins[keep].float())
 
 
 def nearest_neighbour_scales(means: Float[torch.Tensor, "N 3"], k: int = 3) -> Float[torch.Tensor, "N 3"]:

@@ -81,8 +81,10 @@ class O3DRFSplatModelConfig(SplatfactoModelConfig):
     """Negatives of the relevancy score (paper eq. 3)."""
     composite_threshold: float = 0.5
     """Relevancy above which the ``composited`` view colours a pixel."""
-    query_min_opacity: float = 0.1
-    """3D query: centres of Gaussians less opaque than this are not candidates (splatfacto's cull threshold)."""
+    query_min_opacity: float = 0.005
+    """3D query: centres of Gaussians less opaque than this are not candidates: the ones training made
+    transparent (the official 3DGS's pruning threshold). It must stay well below the initial opacity (0.1): a centre
+    that training never touched keeps exactly that, and splatfacto's cull threshold of 0.1 put it on the cut."""
 
 
 class O3DRFSplatModel(SplatfactoModel):

@@ -1,7 +1,7 @@
 """The o3drf-splat pipeline: builds the Gaussians from the trained NeRF when training, plain splats when loading.
 
-When training (``test_mode="val"``, what ``ns-train`` uses) the NeRF is loaded, its densest ray samples become
-the Gaussians and its language field is baked at them; then it is released. When loading a trained splat
+When training (``test_mode="val"``, what ``ns-train`` uses) the NeRF is loaded, its exported surface point cloud
+becomes the Gaussians and its language field is baked at them; then it is released. When loading a trained splat
 (``ns-viewer``, ``o3drf-export``, ``ns-eval``: ``test``/``inference``) nothing is initialised: the checkpoint
 sizes the Gaussians and holds the baked features, and the NeRF is touched only if those are missing.
 """
@@ -23,8 +23,12 @@ from nerfstudio.pipelines.base_pipeline import Pipeline, VanillaPipeline, Vanill
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from o3drf_nerfstudio.backends import BackendsConfig
-from o3drf_splat.init_points import densest_points
+from o3drf_splat.density_init import densest_points
+from o3drf_splat.init_points import InitialGaussians, exported_point_cloud
 from o3drf_splat.nerf_source import NeRFSource, check_same_frame
+
+
+InitMethod = Literal["surface", "density"]
 
 
 @dataclass
@@ -35,9 +39,16 @@ class O3DRFSplatPipelineConfig(VanillaPipelineConfig):
     backends: BackendsConfig = field(default_factory=BackendsConfig)
     """The NeRF's backends (copied by ``--load-nerf``): the query text encoder must be the one it was trained with."""
     num_gaussians: int = 1_000_000
-    """N: the Gaussians are the N densest NeRF samples (paper: 1M)."""
-    init_num_rays: int = 1 << 21
-    """Distinct training rays whose samples compete for the N places (capped at the number of training pixels)."""
+    """N, the number of Gaussians (paper: 1M; ``ns-export pointcloud --num-points``' default too)."""
+    init_method: InitMethod = "surface"
+    """``surface``: the NeRF's exported point cloud (the paper's: median-depth points of opaque training rays,
+    outliers removed, as ``ns-export pointcloud``); ``density``: the N densest NeRF samples along training rays (the
+    former initialisation, kept as the ablation's baseline: its centres lie inside objects too, where the language
+    field was never supervised)."""
+    init_max_rays: int = 1 << 23
+    """Ray budget of the initialisation. ``surface``: rays are cast until N points are collected or this many are
+    spent (fewer Gaussians then, with a warning); ``density``: this many distinct training rays' samples compete
+    for the N places (capped at the number of training pixels)."""
     init_rays_per_batch: int = 1 << 14
     """Rays per NeRF evaluation during initialisation (bounds memory with the running top-k)."""
     init_seed: int = 0
@@ -71,14 +82,9 @@ class O3DRFSplatPipeline(VanillaPipeline):
         if test_mode == "val":
             outputs = self.datamanager.train_dataparser_outputs
             check_same_frame(config.load_nerf, outputs.dataparser_transform, outputs.dataparser_scale)
-            CONSOLE.log(f"Initialising {config.num_gaussians} Gaussians from {config.load_nerf}")
-            initial_gaussians = densest_points(
-                nerf_source.model(),
-                self.datamanager.train_dataset.cameras,
-                num_points=config.num_gaussians,
-                num_rays=config.init_num_rays,
-                rays_per_batch=config.init_rays_per_batch,
-                seed=config.init_seed,
+            CONSOLE.log(f"Initialising {config.num_gaussians} Gaussians ({config.init_method}) from {config.load_nerf}")
+            initial_gaussians = initial_gaussians_from_nerf(
+                config, nerf_source.model(), self.datamanager.train_dataset.cameras
             )
         self._model = config.model.setup(
             scene_box=self.datamanager.train_dataset.scene_box,
@@ -96,3 +102,13 @@ class O3DRFSplatPipeline(VanillaPipeline):
         if world_size > 1:
             self._model = typing.cast(Model, DDP(self._model, device_ids=[local_rank], find_unused_parameters=True))
             dist.barrier(device_ids=[local_rank])
+
+
+def initial_gaussians_from_nerf(config: O3DRFSplatPipelineConfig, nerf_model, cameras) -> InitialGaussians:
+    """The configured initialisation (``init_method``) over the NeRF's training ``cameras``."""
+    kwargs = dict(rays_per_batch=config.init_rays_per_batch, seed=config.init_seed)
+    if config.init_method == "surface":
+        return exported_point_cloud(nerf_model, cameras, config.num_gaussians, config.init_max_rays, **kwargs)
+    if config.init_method == "density":
+        return densest_points(nerf_model, cameras, config.num_gaussians, config.init_max_rays, **kwargs)[0]
+    raise ValueError(f"unknown init_method '{config.init_method}'; choose 'surface' or 'density'")

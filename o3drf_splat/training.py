@@ -6,6 +6,7 @@ import copy
 import dataclasses
 from pathlib import Path
 
+from o3drf_splat.pipeline import InitMethod
 from o3drf_splat.splat_config import O3DRFSplatTrainerConfig, o3drf_splat_config
 
 
@@ -14,9 +15,10 @@ def splat_config_from_nerf(
     output_dir: Path,
     steps: int,
     num_gaussians: int,
-    init_num_rays: int,
+    init_max_rays: int,
     device: str = "cpu",
     seed: int = 42,
+    init_method: InitMethod = "surface",
 ) -> O3DRFSplatTrainerConfig:
     """``ns-train o3drf-splat --load-nerf nerf_config`` with the given size, no viewer, one save at the end."""
     config = dataclasses.replace(copy.deepcopy(o3drf_splat_config()), load_nerf=Path(nerf_config))
@@ -30,7 +32,8 @@ def splat_config_from_nerf(
     config.machine.device_type = device
     config.machine.seed = seed
     config.pipeline.num_gaussians = num_gaussians
-    config.pipeline.init_num_rays = init_num_rays
+    config.pipeline.init_max_rays = init_max_rays
+    config.pipeline.init_method = init_method
     return config
 
 

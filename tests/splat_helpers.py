@@ -15,7 +15,7 @@ NERF_STEPS = 4
 EMBEDDING_DIM = 64
 """Wider than the tiny language head's rank (hidden 16 + bias = 17), so the exact subspace is a real reduction."""
 NUM_GAUSSIANS = 300
-INIT_NUM_RAYS = 1000
+INIT_MAX_RAYS = 2048
 
 
 def train_tiny_nerf(root: Path) -> Path:
@@ -45,7 +45,7 @@ def tiny_splat_config(nerf_config: Path, output_dir: Path, steps: int = 3, **mod
     config.machine.seed = 7
     pipeline = config.pipeline
     pipeline.num_gaussians = NUM_GAUSSIANS
-    pipeline.init_num_rays = INIT_NUM_RAYS
+    pipeline.init_max_rays = INIT_MAX_RAYS
     pipeline.init_rays_per_batch = 256
     model = pipeline.model
     model.rasterizer = "reference"

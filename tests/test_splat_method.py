@@ -21,12 +21,16 @@ from nerfstudio.model_components.ray_generators import RayGenerator
 from nerfstudio.models.splatfacto import SH2RGB
 
 from o3drf_nerfstudio.relevancy import relevancy
-from o3drf_splat.init_points import RunningTopK, densest_points, distinct_pixel_indices, nerf_ray_samples
+from o3drf_nerfstudio.point_cleanup import statistical_inliers
+from o3drf_nerfstudio.surface_query import surface_points
+from o3drf_splat.density_init import RunningTopK, densest_points, distinct_pixel_indices, nerf_ray_samples
+from o3drf_splat.init_points import exported_point_cloud
+from o3drf_splat.model import INITIAL_OPACITY
 from o3drf_splat.nerf_source import NeRFSource
 from o3drf_splat.rasterizer import rasterize, resolve_backend, sh_to_rgb, world_to_camera_opencv
 from o3drf_splat.reference_rasterizer import rasterize_reference
 from o3drf_splat.splat_config import o3drf_splat_config
-from tests.splat_helpers import INIT_NUM_RAYS, NUM_GAUSSIANS, tiny_splat_config, train_tiny_nerf
+from tests.splat_helpers import INIT_MAX_RAYS, NUM_GAUSSIANS, tiny_splat_config, train_tiny_nerf
 
 STEPS = 3
 
@@ -217,20 +221,47 @@ def test_load_nerf_fills_the_pipeline_config(nerf_config):
 
 
 # ------------------------------------------------------------------------------------------- initialisation
-def test_initial_points_are_the_densest_samples(cameras, nerf_model):
-    found = densest_points(nerf_model, cameras, num_points=50, num_rays=300, rays_per_batch=64, seed=3, progress=False)
+def test_initial_centres_are_the_nerfs_surface_points_after_outlier_removal(cameras, nerf_model):
+    # 300 points in 256-ray batches: one round of 512 rays (the tiny NeRF is opaque everywhere).
+    found = exported_point_cloud(nerf_model, cameras, num_points=NUM_GAUSSIANS, max_rays=INIT_MAX_RAYS,
+                                 rays_per_batch=256, seed=3, progress=False)  # fmt: skip
+    pool = surface_points(nerf_model, cameras, num_rays=512, rays_per_batch=256, seed=3, progress=False)
+    assert len(pool) == 512
+    inliers = torch.from_numpy(statistical_inliers(pool.points.numpy(), neighbours=20, std_ratio=10.0))
+    expected = pool.select(torch.nonzero(inliers)[:NUM_GAUSSIANS, 0])
+    assert torch.equal(found.means, expected.points) and torch.equal(found.origins, expected.origins)
+    assert torch.equal(found.colors, expected.colors.clamp(0, 1))
+    # Independently of surface_points: a ray from each centre's camera through the centre renders a median depth
+    # equal to the centre's distance (the centre is where that ray's accumulated weight reaches one half).
+    from nerfstudio.cameras.rays import RayBundle
+
+    offsets = found.means - found.origins
+    distances = offsets.norm(dim=-1, keepdim=True)
+    bundle = RayBundle(origins=found.origins, directions=offsets / distances,
+                       pixel_area=torch.full_like(distances, 1e-4), camera_indices=torch.zeros_like(distances).long())
+    with torch.no_grad():
+        outputs = nerf_model.get_outputs(nerf_model.collider(bundle))
+    torch.testing.assert_close(outputs["depth"], distances, atol=1e-4, rtol=1e-4)
+    assert bool((outputs["accumulation"] > 0.5).all())
+    origins = cameras.camera_to_worlds[:, :3, 3]
+    assert bool((torch.cdist(found.origins, origins).min(dim=1).values < 1e-5).all())  # each origin is a camera
+
+
+def test_density_initialisation_takes_the_densest_samples(cameras, nerf_model):
+    found, densities = densest_points(nerf_model, cameras, num_points=50, num_rays=300, rays_per_batch=64, seed=3,
+                                      progress=False)  # fmt: skip
     # brute force: the same rays in one batch, every sample, one top-50
     pixels = distinct_pixel_indices(cameras, 300, torch.Generator().manual_seed(3))
     with torch.no_grad():
         bundle = RayGenerator(cameras)(pixels)
-        positions, densities, _ = nerf_ray_samples(nerf_model, bundle)
-    expected = torch.topk(densities.reshape(-1), 50)
-    assert torch.allclose(found.densities, expected.values, rtol=1e-5)
+        positions, all_densities, _ = nerf_ray_samples(nerf_model, bundle)
+    expected = torch.topk(all_densities.reshape(-1), 50)
+    assert torch.allclose(densities, expected.values, rtol=1e-5)
     assert torch.allclose(found.means, positions.reshape(-1, 3)[expected.indices], atol=1e-5)
     # the density at each chosen point is the field's own density there (independent of the sampler)
     with torch.no_grad():
         direct, _ = nerf_model.field.get_density(_samples_at(found.means))
-    assert torch.allclose(direct.reshape(-1), found.densities, rtol=1e-4, atol=1e-5)
+    assert torch.allclose(direct.reshape(-1), densities, rtol=1e-4, atol=1e-5)
     assert bool(((found.colors >= 0) & (found.colors <= 1)).all())
     origins = cameras.camera_to_worlds[:, :3, 3]
     assert bool((torch.cdist(found.origins, origins).min(dim=1).values < 1e-5).all())  # each origin is a camera
@@ -257,9 +288,9 @@ def test_field_rgb_colours_come_from_the_ray_direction(cameras, nerf_model):
 
 # ---------------------------------------------------------------------------------------------- training
 def test_training_keeps_means_and_count_and_trains_the_rest(splat_state, cameras, nerf_model):
-    initial = densest_points(
-        nerf_model, cameras, num_points=NUM_GAUSSIANS, num_rays=INIT_NUM_RAYS,
-        rays_per_batch=256, seed=0, progress=False,
+    initial = exported_point_cloud(
+        nerf_model, cameras, num_points=NUM_GAUSSIANS, max_rays=INIT_MAX_RAYS, rays_per_batch=256, seed=0,
+        progress=False,
     )  # fmt: skip
     means = splat_state["gauss_params.means"]
     assert means.shape == (NUM_GAUSSIANS, 3)
@@ -329,6 +360,22 @@ def test_loaded_splat_answers_3d_queries(loaded, splat_state):
         assert torch.equal(found[query].points, splat_state["gauss_params.means"][found[query].indices])
     with pytest.raises(ValueError, match="Empty query"):
         loaded.segment("  ")
+
+
+def test_gaussians_training_left_at_the_initial_opacity_are_query_candidates(loaded):
+    # A Gaussian that no training view reached keeps its initial opacity; a hair off it either way (another
+    # sigmoid's rounding, one tiny optimiser step) must not decide whether it is a candidate, as it did when the
+    # cut was the initial opacity itself. A Gaussian that training made transparent is no candidate.
+    opacities = loaded.model.gauss_params["opacities"]
+    saved = opacities.data.clone()
+    initial_logit = torch.logit(torch.tensor(INITIAL_OPACITY))
+    try:
+        for offset in (-1e-6, 0.0, 1e-6):
+            opacities.data[:] = initial_logit + offset
+            opacities.data[0] = torch.logit(torch.tensor(1e-3))
+            assert loaded.model.query_pool().indices.tolist() == list(range(1, len(saved))), offset
+    finally:
+        opacities.data.copy_(saved)
 
 
 def test_relevancy_at_points_is_that_of_the_nearest_centre(loaded, splat_state):

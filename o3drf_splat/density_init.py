@@ -1,0 +1,146 @@
+"""The splat's former initialisation, kept as the baseline of the ablation (``--pipeline.init-method density``):
+the top-N points by NeRF density among samples along training rays.
+
+It puts centres inside objects as much as on their surfaces, where the language field was never supervised
+(docs/DESIGN.md, "o3drf-splat"); the default is the NeRF's exported surface point cloud (``init_points``).
+
+Rays go through distinct random pixels of the training cameras; each ray is sampled the way the NeRF renders it
+(collider, proposal sampler, field), and every sample is a candidate with its density, its colour (the field's
+RGB for that ray's view direction) and its ray's origin (the camera centre it was seen from, which orients
+normals when a segmented set of centres is meshed). A running top-k keeps memory at ``N + batch`` candidates
+however many rays are cast.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Optional, Tuple
+
+import torch
+from jaxtyping import Float, Int
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.cameras.rays import RayBundle
+from nerfstudio.field_components.field_heads import FieldHeadNames
+from nerfstudio.model_components.ray_generators import RayGenerator
+
+from o3drf_splat.init_points import InitialGaussians
+
+LOGGER = logging.getLogger(__name__)
+
+
+class RunningTopK:
+    """The ``k`` largest scores seen so far over batches, with per-candidate payload rows carried along.
+
+    Equal to one ``torch.topk`` over the concatenation of all batches (as a set; ties at the k-th score may
+    resolve to other candidates of that same score).
+    """
+
+    def __init__(self, k: int) -> None:
+        if k <= 0:
+            raise ValueError(f"k must be positive, got {k}")
+        self.k = k
+        self.scores: Optional[torch.Tensor] = None
+        self.payload: Optional[torch.Tensor] = None
+
+    def update(self, scores: Float[torch.Tensor, " B"], payload: Float[torch.Tensor, "B P"]) -> None:
+        if scores.shape[0] != payload.shape[0]:
+            raise ValueError(f"{scores.shape[0]} scores but {payload.shape[0]} payload rows")
+        if self.scores is not None:
+            scores = torch.cat([self.scores, scores])
+            payload = torch.cat([self.payload, payload])
+        keep = torch.topk(scores, min(self.k, scores.shape[0]), sorted=False).indices
+        self.scores, self.payload = scores[keep], payload[keep]
+
+    def result(self) -> Tuple[Float[torch.Tensor, " K"], Float[torch.Tensor, "K P"]]:
+        """Scores in descending order and their payload rows."""
+        if self.scores is None or self.payload is None:
+            raise ValueError("RunningTopK saw no candidates")
+        order = torch.argsort(self.scores, descending=True)
+        return self.scores[order], self.payload[order]
+
+
+def distinct_pixel_indices(cameras: Cameras, count: int, generator: torch.Generator) -> Int[torch.Tensor, "R 3"]:
+    """``[R, 3]`` (camera, y, x) of ``min(count, all pixels)`` distinct pixels, spread over cameras by their size.
+
+    Distinct so that no two rays are the same: a repeated ray would give coincident candidates (zero
+    nearest-neighbour distance, hence degenerate scales).
+    """
+    heights = cameras.height.reshape(-1).long()
+    widths = cameras.width.reshape(-1).long()
+    sizes = heights * widths
+    total = int(sizes.sum())
+    if count >= total:
+        per_camera = sizes
+    else:
+        # Multinomial split of ``count`` over cameras, capped at each camera's size (redistributing the excess).
+        picks = torch.multinomial(sizes.double(), count, replacement=True, generator=generator)
+        per_camera = torch.minimum(torch.bincount(picks, minlength=len(sizes)), sizes)
+        while int(per_camera.sum()) < count:
+            room = sizes - per_camera
+            extra = torch.multinomial(room.double(), count - int(per_camera.sum()), replacement=True, generator=generator)
+            per_camera = torch.minimum(per_camera + torch.bincount(extra, minlength=len(sizes)), sizes)
+    rows = []
+    for camera, (num, width, size) in enumerate(zip(per_camera.tolist(), widths.tolist(), sizes.tolist())):
+        if num == 0:
+            continue
+        flat = torch.randperm(size, generator=generator)[:num]
+        rows.append(torch.stack([torch.full_like(flat, camera), flat // width, flat % width], dim=-1))
+    return torch.cat(rows)
+
+
+@torch.no_grad()
+def nerf_ray_samples(
+    model, ray_bundle: RayBundle
+) -> Tuple[Float[torch.Tensor, "R S 3"], Float[torch.Tensor, "R S"], Float[torch.Tensor, "R S 3"]]:
+    """Positions, densities and colours of the NeRF's final samples along each ray (as it renders them).
+
+    ``model`` is an o3drf-nerf (nerfacto) model in eval mode, so sampling is deterministic.
+    """
+    ray_bundle = model.collider(ray_bundle)
+    ray_samples, _, _ = model.proposal_sampler(ray_bundle, density_fns=model.density_fns)
+    field_outputs = model.field.forward(ray_samples)
+    positions = ray_samples.frustums.get_positions()
+    return positions, field_outputs[FieldHeadNames.DENSITY][..., 0], field_outputs[FieldHeadNames.RGB]
+
+
+@torch.no_grad()
+def densest_points(
+    model,
+    cameras: Cameras,
+    num_points: int,
+    num_rays: int,
+    rays_per_batch: int = 1 << 14,
+    seed: int = 0,
+    progress: bool = True,
+) -> Tuple[InitialGaussians, Float[torch.Tensor, " N"]]:
+    """The ``num_points`` samples of highest density among the samples of ``num_rays`` distinct training rays,
+    and their densities (descending)."""
+    device = model.device
+    generator = torch.Generator().manual_seed(seed)
+    pixels = distinct_pixel_indices(cameras, num_rays, generator)
+    if len(pixels) < num_rays:
+        LOGGER.info("Only %d training pixels: casting one ray through each instead of %d", len(pixels), num_rays)
+    ray_generator = RayGenerator(cameras.to(device)).to(device)  # its pixel-coordinate buffer starts on the CPU
+    top = RunningTopK(num_points)
+    was_training = model.training
+    model.eval()
+    columns = (TextColumn("[bold]NeRF densest points"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    try:
+        with Progress(*columns, disable=not progress, transient=True) as bar:
+            task = bar.add_task("rays", total=len(pixels))
+            for batch in pixels.split(rays_per_batch):
+                ray_bundle = ray_generator(batch.to(device))
+                positions, densities, colors = nerf_ray_samples(model, ray_bundle)
+                origins = ray_bundle.origins[:, None, :].expand_as(positions)
+                payload = torch.cat([positions, colors, origins], dim=-1).reshape(-1, 9)
+                top.update(densities.reshape(-1), payload)
+                bar.update(task, advance=len(batch))
+    finally:
+        model.train(was_training)
+    densities, payload = top.result()
+    if len(densities) < num_points:
+        LOGGER.warning("Only %d NeRF samples for %d Gaussians: raise the number of initialisation rays", len(densities), num_points)
+    payload = payload.float().cpu()
+    return InitialGaussians(payload[:, :3], payload[:, 3:6].clamp(0, 1), payload[:, 6:9]), densities.float().cpu()
