@@ -1,11 +1,17 @@
-"""End to end on the GPU: o3drf-nerf then o3drf-splat on the synthetic scene, and the trained splat's timings.
+"""End to end on the GPU: o3drf-nerf then o3drf-splat on the synthetic scene; timings and both methods' volume F1.
 
-The scene is generated beforehand (``o3drf-synth``: it needs embree, which the GPU machine lacks) and passed
-with ``--scene``. Reports the NeRF's and the splat's training time, the bake time and count of Gaussians, the
-3D query over the centres, and relevancy render times through gsplat for each feature mode (one and ten
-queries) against the RGB render of the same model, all in this one run. Meshing is skipped (no open3d there).
+The scene is generated beforehand (``o3drf-synth``: it needs embree, which the GPU machine lacks) and passed with
+``--scene``. The run trains the NeRF once and one o3drf-splat per ``--init`` from it, and reports the training
+times, the count of Gaussians, the trained splat's render times through gsplat for each feature mode (one and ten
+queries) against its RGB render, and every class's 3D query: the points selected above the threshold (before
+cleanup and the 30K cap) and what ``LoadedScene.segment_many`` keeps and meshes. The GPU machine has no open3d or
+libigl (no Poisson, no winding numbers), so the segmented points and the export protocol's mesh input go to a
+compact file (``--points-out``, uint16-quantised, at most 16 MiB) and ``--score`` meshes and scores them on a CPU
+machine, exactly as ``o3drf-export`` + ``o3drf-eval f1`` would.
 
-    python benchmarks/gpu_e2e.py --scene data/synthetic --out result.json
+    python benchmarks/gpu_e2e.py --scene data/synthetic --num-gaussians 1000000 --init surface density \\
+        --points-out points.npz --out result.json                                 # GPU
+    python benchmarks/gpu_e2e.py --score points.npz --scene data/synthetic --out f1.json      # CPU, open3d
 """
 
 from __future__ import annotations
@@ -14,31 +20,87 @@ import argparse
 import json
 import time
 from pathlib import Path
+from typing import Dict, List, Optional
 
+import numpy as np
 import torch
+from _segmented_points import ClassPoints, read_points_file, write_points_file
+from _timing import environment, print_table, resolve_device, time_call, write_json
 
-from benchmarks._timing import environment, time_call, write_json
+INITS = ("surface", "density")
+PAPER_THRESHOLDS = {"nerf": 0.55, "splat": 0.6}
 
 
-def train_nerf(scene: Path, out: Path, steps: int, bottleneck: int) -> Path:
+def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--scene", type=Path, required=True, help="an o3drf-synth scene (labels.json, GT meshes)")
+    parser.add_argument("--score", type=Path, help="CPU step: mesh and score this --points-out file, then stop")
+    parser.add_argument("--work", type=Path, default=Path("/tmp/o3drf_e2e"), help="the runs go here")
+    parser.add_argument("--device", default="cuda", help="cuda: the benchmark; cpu: the smoke mode (small NeRF)")
+    parser.add_argument("--nerf-steps", "--steps", type=int, default=3000)
+    parser.add_argument("--splat-steps", type=int, default=2000)
+    parser.add_argument("--num-gaussians", type=int, default=1_000_000)
+    parser.add_argument("--init", nargs="+", choices=INITS, default=["surface"],
+                        help="o3drf-splat initialisation(s), each trained from the same NeRF")  # fmt: skip
+    parser.add_argument("--init-max-rays", type=int, default=1 << 23)
+    parser.add_argument("--num-rays", type=int, default=1 << 20, help="rays of the NeRF's 3D-query pool")
+    parser.add_argument("--num-points", type=int, default=30000, help="at most this many points per class (paper)")
+    parser.add_argument("--embedding-dim", type=int, default=512, help="label embedding width (CLIP's: 512)")
+    parser.add_argument("--bottleneck", type=int, default=31,
+                        help="language_bottleneck_dim of the NeRF (31: the exact subspace is 32-d, one gsplat pass; "
+                             "0: the paper's head)")  # fmt: skip
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--points-out", type=Path, help="write the segmented points for --score here")
+    parser.add_argument("--pitch", type=float, default=0.01, help="--score: volume F1 grid spacing (m)")
+    parser.add_argument("--radius", type=float, default=0.02, help="--score: volume F1 match radius (m)")
+    parser.add_argument("--out", type=Path, help="write the results as JSON to this path")
+    return parser.parse_args(argv)
+
+
+def evaluated_classes(scene: Path) -> Dict[str, Path]:
+    labels = json.loads((scene / "labels.json").read_text())
+    return {c["name"]: scene / c["mesh"] for c in labels["classes"] if c.get("evaluate", True)}
+
+
+# ----------------------------------------------------------------------------------------------- training
+def train_nerf(args: argparse.Namespace, device: torch.device) -> Path:
     from o3drf_nerfstudio.training import synthetic_config, train
 
-    config = synthetic_config(scene, out, steps=steps, device="cuda", small=False, embedding_dim=512)
+    small = device.type == "cpu"
+    config = synthetic_config(args.scene, args.work / "nerf", steps=args.nerf_steps, device=device.type, small=small,
+                              embedding_dim=args.embedding_dim)  # fmt: skip
     config.pipeline.model.implementation = "torch"
-    config.pipeline.model.language_bottleneck_dim = bottleneck
+    config.pipeline.model.language_bottleneck_dim = args.bottleneck
     return train(config)
 
 
-def train_splat(nerf_config: Path, out: Path, steps: int, num_gaussians: int) -> Path:
+def train_splat(args: argparse.Namespace, nerf_config: Path, init: str, device: torch.device) -> Path:
     from o3drf_splat.training import splat_config_from_nerf, train_splat as run
 
-    return run(splat_config_from_nerf(nerf_config, out, steps, num_gaussians, init_max_rays=1 << 23, device="cuda"))
+    config = splat_config_from_nerf(nerf_config, args.work / f"splat_{init}", args.splat_steps, args.num_gaussians,
+                                    init_max_rays=args.init_max_rays, device=device.type, init_method=init)  # fmt: skip
+    return run(config)
 
 
-def splat_timings(splat_config: Path, classes: list[str], repeats: int) -> dict:
-    from o3drf_eval.export import LoadedScene
+# ------------------------------------------------------------------------------------------------ queries
+def query_classes(scene, classes: List[str], args: argparse.Namespace) -> tuple[dict, Dict[str, ClassPoints]]:
+    """Per class: how many pool points the query selects (before cleanup and cap) and what segment_many keeps."""
+    model = scene.model
+    threshold = scene.default_threshold
+    cameras = scene.pipeline.datamanager.train_dataset.cameras
+    start = time.perf_counter()
+    segmented = scene.segment_many(classes, num_points=args.num_points, num_rays=args.num_rays, mesh=False)
+    query_ms = (time.perf_counter() - start) * 1e3
+    pool = model.query_pool(cameras, num_rays=args.num_rays, seed=0)
+    raw = model.segment_queries(pool, classes, threshold=threshold, num_points=len(pool) + 1, cleanup=None)
+    counts = {name: {"selected": len(raw[name]), "kept": len(segmented[name].points),
+                     "meshed": 0 if segmented[name].mesh_points is None else len(segmented[name].mesh_points)}
+              for name in classes}  # fmt: skip
+    points = {name: ClassPoints(s.points, s.mesh_points, s.mesh_view_points) for name, s in segmented.items()}
+    return {"threshold": threshold, "pool": len(pool), "query_3d_ms": query_ms, "per_class": counts}, points
 
-    scene = LoadedScene.load(splat_config)
+
+def splat_timings(scene, classes: List[str], repeats: int, device: torch.device) -> dict:
     model = scene.model
     camera = scene.pipeline.datamanager.train_dataset.cameras[0:1].to(model.device)
     result = {"num_gaussians": int(model.means.shape[0])}
@@ -48,9 +110,10 @@ def splat_timings(splat_config: Path, classes: list[str], repeats: int) -> dict:
         with torch.no_grad():
             model.get_outputs_for_camera(camera)
 
-    result["rgb_ms"] = time_call(rgb, "cuda", repeats=repeats).median_ms
+    result["rgb_ms"] = time_call(rgb, device, repeats=repeats).median_ms
+    width = int(model.baked_language.shape[1])
     for mode in ("exact", "subspace", "pca"):
-        model.set_feature_render_mode(mode)
+        model.set_feature_render_mode(mode, pca_components=min(model.config.pca_components, width))
         result[f"{mode}_channels"] = int(model.render_channels().shape[1])
         for count in (1, 10):
             queries = (classes * 10)[:count]
@@ -60,36 +123,86 @@ def splat_timings(splat_config: Path, classes: list[str], repeats: int) -> dict:
                 with torch.no_grad():
                     model.get_outputs_for_camera(camera)
 
-            result[f"{mode}_{count}q_ms"] = time_call(render, "cuda", repeats=repeats).median_ms
-    start = time.perf_counter()
-    segmented = scene.segment_many(classes, mesh=False)
-    result["query_3d_ms"] = (time.perf_counter() - start) * 1e3
-    result["query_3d_points"] = {q: int(len(s.points)) for q, s in segmented.items()}
+            result[f"{mode}_{count}q_ms"] = time_call(render, device, repeats=repeats).median_ms
+    model.set_queries([])
     return result
 
 
-def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scene", type=Path, required=True)
-    parser.add_argument("--work", type=Path, default=Path("/tmp/o3drf_e2e"))
-    parser.add_argument("--nerf-steps", type=int, default=3000)
-    parser.add_argument("--splat-steps", type=int, default=2000)
-    parser.add_argument("--num-gaussians", type=int, default=300_000)
-    parser.add_argument("--repeats", type=int, default=20)
-    parser.add_argument("--bottleneck", type=int, default=31,
-                        help="language_bottleneck_dim of the NeRF (31: the exact subspace is 32-d, one gsplat pass)")
-    parser.add_argument("--out", type=Path, default=None)
-    args = parser.parse_args(argv)
-    classes = [c["name"] for c in json.loads((args.scene / "labels.json").read_text())["classes"] if c["evaluate"]]
-    result = {"environment": environment(torch.device("cuda")), "args": {k: str(v) for k, v in vars(args).items()}}
+def camera_centres(scene) -> np.ndarray:
+    """The training cameras' centres in the dataset's original frame (the view points of every query's points)."""
+    from o3drf_eval.frames import to_original_frame
+
+    centres = scene.pipeline.datamanager.train_dataset.cameras.camera_to_worlds[:, :3, 3]
+    return to_original_frame(centres.cpu().numpy(), scene.frame.transform, scene.frame.scale)
+
+
+def run(args: argparse.Namespace) -> dict:
+    from o3drf_eval.export import LoadedScene
+
+    device = resolve_device(args.device)
+    classes = list(evaluated_classes(args.scene))
+    result: dict = {"environment": environment(device), "args": {k: str(v) for k, v in vars(args).items()}}
+    methods: Dict[str, Dict[str, ClassPoints]] = {}
     start = time.perf_counter()
-    nerf_config = train_nerf(args.scene, args.work / "nerf", args.nerf_steps, args.bottleneck)
+    nerf_config = train_nerf(args, device)
     result["nerf_train_s"] = time.perf_counter() - start
-    start = time.perf_counter()
-    splat_config = train_splat(nerf_config, args.work / "splat", args.splat_steps, args.num_gaussians)
-    result["splat_train_s"] = time.perf_counter() - start
-    result["splat"] = splat_timings(splat_config, classes, args.repeats)
-    result["configs"] = {"nerf": str(nerf_config), "splat": str(splat_config)}
+    nerf = LoadedScene.load(nerf_config)
+    result["nerf"], methods["nerf"] = query_classes(nerf, classes, args)
+    cameras = camera_centres(nerf)
+    del nerf
+    result["configs"] = {"nerf": str(nerf_config)}
+    for init in args.init:
+        start = time.perf_counter()
+        splat_config = train_splat(args, nerf_config, init, device)
+        name = f"splat_{init}"
+        result[f"{name}_train_s"] = time.perf_counter() - start
+        splat = LoadedScene.load(splat_config)
+        result[name], methods[name] = query_classes(splat, classes, args)
+        result[name]["timings"] = splat_timings(splat, classes, args.repeats, device)
+        result["configs"][name] = str(splat_config)
+        del splat
+    if args.points_out is not None:
+        meta = {"scene": str(args.scene), "thresholds": {m: result[m]["threshold"] for m in methods}}
+        result["points_file_bytes"] = write_points_file(args.points_out, cameras, methods, meta)
+    rows = [[name] + [result[m]["per_class"][name]["selected"] for m in methods] for name in classes]
+    print_table("points selected per class (before cleanup and the cap)", ["class", *methods], rows)
+    return result
+
+
+# -------------------------------------------------------------------------------------------------- score
+def score(args: argparse.Namespace) -> dict:
+    """Mesh every class's mesh input as segment_many does and score it against the scene's GT mesh."""
+    from o3drf_eval.export import MIN_MESH_POINTS
+    from o3drf_eval.meshing import poisson_mesh
+    from o3drf_eval.volume import volume_f1
+
+    header, methods = read_points_file(args.score)
+    gt = evaluated_classes(args.scene)
+    result: dict = {"environment": environment(torch.device("cpu")), "header": header, "methods": {}}
+    for method, classes in methods.items():
+        per_class = {}
+        for name, found in classes.items():
+            if name not in gt:
+                raise ValueError(f"'{name}' has no GT mesh in {args.scene}: pass the scene the run was made on")
+            if found.mesh_points is None or len(found.points) < MIN_MESH_POINTS:
+                per_class[name] = {"precision": 0.0, "recall": 0.0, "f1": 0.0, "points": len(found.points)}
+                continue
+            mesh = poisson_mesh(found.mesh_points, view_points=found.mesh_view_points)
+            f1 = volume_f1(mesh, gt[name], pitch=args.pitch, radius=args.radius)
+            per_class[name] = {"precision": float(f1.precision), "recall": float(f1.recall), "f1": float(f1.f1),
+                               "points": len(found.points)}  # fmt: skip
+        mean = float(np.mean([s["f1"] for s in per_class.values()]))
+        result["methods"][method] = {"per_class": per_class, "mean_f1": mean}
+    names = list(next(iter(methods.values())))
+    rows = [[name] + [result["methods"][m]["per_class"][name]["f1"] for m in methods] for name in names]
+    rows.append(["**mean**"] + [result["methods"][m]["mean_f1"] for m in methods])
+    print_table(f"volume F1 (pitch {args.pitch} m, radius {args.radius} m)", ["class", *methods], rows)
+    return result
+
+
+def main(argv: Optional[List[str]] = None) -> dict:
+    args = parse_args(argv)
+    result = score(args) if args.score is not None else run(args)
     print(json.dumps(result, indent=2))
     if args.out is not None:
         write_json(args.out, result)

@@ -72,7 +72,12 @@ class Segmented:
     view_points: np.ndarray
     """[N, 3] the camera centre (original frame) each point was seen from."""
     mesh: Optional[trimesh.Trimesh]
-    """Poisson mesh of the points; None when fewer points than Poisson needs were found."""
+    """Poisson mesh of ``mesh_points``; None when fewer points than Poisson needs were found (or not asked for)."""
+    mesh_points: Optional[np.ndarray] = None
+    """[M, 3] what the export protocol meshes, original frame: the segmented points (NeRF), or samples on the
+    segmented Gaussians (3DGS, ``O3DRFSplatModel.mesh_input``); None when too few points were found."""
+    mesh_view_points: Optional[np.ndarray] = None
+    """[M, 3] the camera centre each of ``mesh_points`` was seen from (orients the Poisson normals)."""
 
 
 class LoadedScene:
@@ -125,9 +130,16 @@ class LoadedScene:
         for query, part in found.items():
             points = self._to_original(part.points.numpy())
             view_points = self._to_original(part.origins.numpy())
-            surface = poisson_mesh(points, view_points=view_points) if mesh and len(points) >= MIN_MESH_POINTS else None
+            mesh_points = mesh_view_points = surface = None
+            if len(points) >= MIN_MESH_POINTS:
+                # The 3DGS export protocol meshes samples on the segmented Gaussians, not their centres (README).
+                source = self.model.mesh_input(part, num_points, seed) if self.method == "splat" else part
+                mesh_points = self._to_original(source.points.numpy())
+                mesh_view_points = self._to_original(source.origins.numpy())
+                surface = poisson_mesh(mesh_points, view_points=mesh_view_points) if mesh else None
             colors = part.colors.numpy().clip(0, 1)
-            result[query] = Segmented(query, threshold, points.astype(np.float32), colors, view_points, surface)
+            result[query] = Segmented(query, threshold, points.astype(np.float32), colors, view_points, surface,
+                                      mesh_points, mesh_view_points)
         return result
 
     def segment(self, query: str, threshold: Optional[float] = None, num_points: int = PAPER_NUM_POINTS,

@@ -51,6 +51,7 @@ from o3drf_splat.language_features import (
 )
 from o3drf_splat.nerf_source import NeRFSource
 from o3drf_splat.rasterizer import RasterBackend, rasterize, resolve_backend, world_to_camera_opencv
+from o3drf_splat.surface_samples import gaussian_surface_samples
 
 PAPER_SPLAT_THRESHOLD = 0.6
 TRAINED_GAUSSIAN_PARAMS = ("scales", "quats", "features_dc", "features_rest", "opacities")
@@ -81,6 +82,8 @@ class O3DRFSplatModelConfig(SplatfactoModelConfig):
     """Negatives of the relevancy score (paper eq. 3)."""
     composite_threshold: float = 0.5
     """Relevancy above which the ``composited`` view colours a pixel."""
+    mesh_sample_radius: float = 1.0
+    """3DGS export: the Mahalanobis radius of the ellipsoid each segmented Gaussian is sampled on for meshing."""
     query_min_opacity: float = 0.005
     """3D query: centres of Gaussians less opaque than this are not candidates: the ones training made
     transparent (the official 3DGS's pruning threshold). It must stay well below the initial opacity (0.1): a centre
@@ -433,3 +436,10 @@ class O3DRFSplatModel(SplatfactoModel):
             raise ValueError("the pool holds no Gaussian indices: build it with this model's query_pool")
         return segment_queries(lambda texts: self.relevancy_of_gaussians(pool.indices, texts), pool, queries,
                                threshold=threshold, num_points=num_points, seed=seed, cleanup=cleanup)
+
+    @torch.no_grad()
+    def mesh_input(self, segmented: SurfacePoints, num_points: int, seed: int = 0) -> SurfacePoints:
+        """What the 3DGS export protocol meshes for a query's segmented Gaussians (``surface_samples``):
+        ``num_points`` points on their ellipsoids at Mahalanobis radius ``mesh_sample_radius``, shared by opacity."""
+        parameters = {name: self.gauss_params[name].detach() for name in ("means", "quats", "scales", "opacities")}
+        return gaussian_surface_samples(segmented, parameters, num_points, self.config.mesh_sample_radius, seed)

@@ -267,6 +267,21 @@ def test_density_initialisation_takes_the_densest_samples(cameras, nerf_model):
     assert bool((torch.cdist(found.origins, origins).min(dim=1).values < 1e-5).all())  # each origin is a camera
 
 
+def test_init_method_picks_the_initialisation(cameras, nerf_model):
+    from o3drf_splat.pipeline import O3DRFSplatPipelineConfig, initial_gaussians_from_nerf
+
+    config = O3DRFSplatPipelineConfig(num_gaussians=50, init_max_rays=300, init_rays_per_batch=64, init_seed=3)
+    assert config.init_method == "surface"
+    surface = exported_point_cloud(nerf_model, cameras, 50, 300, rays_per_batch=64, seed=3, progress=False)
+    assert torch.equal(initial_gaussians_from_nerf(config, nerf_model, cameras).means, surface.means)
+    config.init_method = "density"
+    density, _ = densest_points(nerf_model, cameras, 50, 300, rays_per_batch=64, seed=3, progress=False)
+    assert torch.equal(initial_gaussians_from_nerf(config, nerf_model, cameras).means, density.means)
+    config.init_method = "sfm"  # type: ignore[assignment]
+    with pytest.raises(ValueError, match="unknown init_method 'sfm'"):
+        initial_gaussians_from_nerf(config, nerf_model, cameras)
+
+
 def _samples_at(points: torch.Tensor):
     from nerfstudio.cameras.rays import Frustums, RaySamples
 
@@ -376,6 +391,29 @@ def test_gaussians_training_left_at_the_initial_opacity_are_query_candidates(loa
             assert loaded.model.query_pool().indices.tolist() == list(range(1, len(saved))), offset
     finally:
         opacities.data.copy_(saved)
+
+
+def test_mesh_input_samples_each_segmented_gaussian_by_opacity_at_the_mahalanobis_radius(loaded, splat_state):
+    from o3drf_splat.reference_rasterizer import quat_scale_to_covar
+
+    model = loaded.model
+    segmented = model.segment_queries(model.query_pool(), ["floor"], threshold=0.0, num_points=10_000)["floor"]
+    samples = model.mesh_input(segmented, num_points=5000, seed=1)
+    assert len(samples) == 5000
+    # Counts: each Gaussian's share of 5000 by opacity, to within one sample, from the checkpoint's own tensors.
+    index = segmented.indices
+    opacity = torch.sigmoid(splat_state["gauss_params.opacities"][index, 0]).double()
+    counts = torch.stack([(samples.indices == i).sum() for i in index.tolist()])
+    assert int(counts.sum()) == 5000 and bool(((counts - 5000 * opacity / opacity.sum()).abs() < 1).all())
+    # Every sample lies at Mahalanobis distance 1 of its Gaussian, and carries that Gaussian's camera centre.
+    means = splat_state["gauss_params.means"].double()[samples.indices]
+    covariance = quat_scale_to_covar(splat_state["gauss_params.quats"].double()[samples.indices],
+                                     torch.exp(splat_state["gauss_params.scales"].double()[samples.indices]))
+    offsets = samples.points.double() - means
+    distance = torch.einsum("mi,mij,mj->m", offsets, torch.linalg.inv(covariance), offsets).sqrt()
+    assert model.config.mesh_sample_radius == 1.0
+    torch.testing.assert_close(distance, torch.ones_like(distance), atol=1e-4, rtol=1e-4)  # float32 points
+    assert torch.equal(samples.origins, splat_state["init_origins"][samples.indices])
 
 
 def test_relevancy_at_points_is_that_of_the_nearest_centre(loaded, splat_state):
