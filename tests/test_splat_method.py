@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -20,8 +21,8 @@ from nerfstudio.field_components.field_heads import FieldHeadNames
 from nerfstudio.model_components.ray_generators import RayGenerator
 from nerfstudio.models.splatfacto import SH2RGB
 
+from o3drf_nerfstudio.point_cleanup import CleanupConfig, statistical_inliers
 from o3drf_nerfstudio.relevancy import relevancy
-from o3drf_nerfstudio.point_cleanup import statistical_inliers
 from o3drf_nerfstudio.surface_query import surface_points
 from o3drf_splat.density_init import RunningTopK, densest_points, distinct_pixel_indices, nerf_ray_samples
 from o3drf_splat.init_points import exported_point_cloud
@@ -414,6 +415,20 @@ def test_mesh_input_samples_each_segmented_gaussian_by_opacity_at_the_mahalanobi
     assert model.config.mesh_sample_radius == 1.0
     torch.testing.assert_close(distance, torch.ones_like(distance), atol=1e-4, rtol=1e-4)  # float32 points
     assert torch.equal(samples.origins, splat_state["init_origins"][samples.indices])
+
+
+def test_export_meshes_the_ellipsoid_samples_and_writes_the_centres(loaded):
+    from o3drf_eval.frames import to_original_frame
+
+    segmented = loaded.segment_many(["floor"], threshold=0.0, num_points=2000)["floor"]
+    found = loaded.model.segment_queries(loaded.model.query_pool(), ["floor"], threshold=0.0, num_points=2000,
+                                         cleanup=CleanupConfig())["floor"]  # fmt: skip
+    centres = to_original_frame(found.points.numpy(), loaded.frame.transform, loaded.frame.scale)
+    np.testing.assert_allclose(segmented.points, centres, atol=1e-5)
+    samples = loaded.model.mesh_input(found, num_points=2000, seed=0)
+    np.testing.assert_allclose(segmented.mesh_points,
+                               to_original_frame(samples.points.numpy(), loaded.frame.transform, loaded.frame.scale))
+    assert len(segmented.mesh_points) == 2000 != len(segmented.points) and segmented.mesh is not None
 
 
 def test_relevancy_at_points_is_that_of_the_nearest_centre(loaded, splat_state):
