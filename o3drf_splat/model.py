@@ -407,6 +407,8 @@ class O3DRFSplatModel(SplatfactoModel):
         ``cameras``, ``num_rays`` and ``seed`` are the NeRF's pool arguments (its pool is cast rays); a splat's
         pool is its Gaussians, so they do not change it.
         """
+        if not 0.0 <= self.config.query_min_opacity < 1.0:
+            raise ValueError(f"query_min_opacity must lie in [0, 1), got {self.config.query_min_opacity}")
         opacity = torch.sigmoid(self.opacities.detach()[:, 0])
         candidate = opacity >= self.config.query_min_opacity
         if crop is not None:

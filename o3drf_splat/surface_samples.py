@@ -74,6 +74,8 @@ def gaussian_surface_samples(
     index. ``gauss_params`` are splatfacto's stored ``means``, ``quats``, log ``scales`` and logit ``opacities``."""
     if segmented.indices is None:
         raise ValueError("the segmented points hold no Gaussian indices: segment a query_pool of an o3drf-splat model")
+    if not radius > 0:
+        raise ValueError(f"mesh_sample_radius must be > 0 (pipeline.model.mesh_sample_radius of the run), got {radius}")
     if len(segmented) == 0:
         return segmented
     index = segmented.indices.to(gauss_params["means"].device)

@@ -392,6 +392,13 @@ def test_gaussians_training_left_at_the_initial_opacity_are_query_candidates(loa
             assert loaded.model.query_pool().indices.tolist() == list(range(1, len(saved))), offset
     finally:
         opacities.data.copy_(saved)
+    cut = loaded.model.config.query_min_opacity
+    try:
+        loaded.model.config.query_min_opacity = 1.0
+        with pytest.raises(ValueError, match="query_min_opacity must lie in"):
+            loaded.model.query_pool()
+    finally:
+        loaded.model.config.query_min_opacity = cut
 
 
 def test_mesh_input_samples_each_segmented_gaussian_by_opacity_at_the_mahalanobis_radius(loaded, splat_state):

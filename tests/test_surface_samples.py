@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from o3drf_splat.reference_rasterizer import quat_scale_to_covar
-from o3drf_splat.surface_samples import ellipsoid_samples, opacity_weighted_counts
+from o3drf_splat.surface_samples import ellipsoid_samples, gaussian_surface_samples, opacity_weighted_counts
 
 
 def _mahalanobis(points, means, quats, scales) -> np.ndarray:
@@ -62,3 +62,16 @@ def test_bad_opacities_and_shapes_are_named():
     with pytest.raises(ValueError, match="disagree"):
         ellipsoid_samples(np.zeros((2, 3)), np.ones((3, 4)), np.ones((2, 3)), np.ones(2, dtype=int), 1.0,
                           np.random.default_rng(0))  # fmt: skip
+
+
+def test_a_non_positive_mesh_sample_radius_is_named():
+    from o3drf_nerfstudio.surface_query import SurfacePoints
+
+    segmented = SurfacePoints(torch.zeros(1, 3), torch.zeros(1, 3), torch.zeros(1, 3), torch.zeros(1, dtype=torch.long))
+    params = {"means": torch.zeros(1, 3), "quats": torch.tensor([[1.0, 0, 0, 0]]), "scales": torch.zeros(1, 3),
+              "opacities": torch.zeros(1, 1)}  # fmt: skip
+    with pytest.raises(ValueError, match="mesh_sample_radius must be > 0"):
+        gaussian_surface_samples(segmented, params, 10, 0.0)
+    # The same call with a valid radius: 10 points on the unit sphere around the origin (scales exp(0) = 1).
+    samples = gaussian_surface_samples(segmented, params, 10, 1.0)
+    torch.testing.assert_close(samples.points.norm(dim=-1), torch.ones(10))
