@@ -52,6 +52,7 @@ from o3drf_splat.language_features import (
 )
 from o3drf_splat.nerf_source import NeRFSource
 from o3drf_splat.rasterizer import RasterBackend, rasterize, resolve_backend, world_to_camera_opencv
+from o3drf_splat.surface_samples import gaussian_surface_samples
 
 PAPER_SPLAT_THRESHOLD = 0.6
 TRAINED_GAUSSIAN_PARAMS = ("scales", "quats", "features_dc", "features_rest", "opacities")
@@ -83,8 +84,12 @@ class O3DRFSplatModelConfig(SplatfactoModelConfig):
     composite_threshold: float = PAPER_SPLAT_THRESHOLD
     """The viewer's starting threshold: ``composited`` colours pixels whose relevancy exceeds it, the viewer's 3D
     segment keeps centres above it (default: the paper's 3D threshold for 3DGS)."""
-    query_min_opacity: float = 0.1
-    """3D query: centres of Gaussians less opaque than this are not candidates (splatfacto's cull threshold)."""
+    mesh_sample_radius: float = 1.0
+    """3DGS export: the Mahalanobis radius of the ellipsoid each segmented Gaussian is sampled on for meshing."""
+    query_min_opacity: float = 0.005
+    """3D query: centres of Gaussians less opaque than this are not candidates: the ones training made
+    transparent (the official 3DGS's pruning threshold). It must stay well below the initial opacity (0.1): a centre
+    that training never touched keeps exactly that, and splatfacto's cull threshold of 0.1 put it on the cut."""
 
 
 class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
@@ -404,6 +409,8 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
         ``cameras``, ``num_rays`` and ``seed`` are the NeRF's pool arguments (its pool is cast rays); a splat's
         pool is its Gaussians, so they do not change it.
         """
+        if not 0.0 <= self.config.query_min_opacity < 1.0:
+            raise ValueError(f"query_min_opacity must lie in [0, 1), got {self.config.query_min_opacity}")
         opacity = torch.sigmoid(self.opacities.detach()[:, 0])
         candidate = opacity >= self.config.query_min_opacity
         if crop is not None:
@@ -433,3 +440,10 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
             raise ValueError("the pool holds no Gaussian indices: build it with this model's query_pool")
         return segment_queries(lambda texts: self.relevancy_of_gaussians(pool.indices, texts), pool, queries,
                                threshold=threshold, num_points=num_points, seed=seed, cleanup=cleanup)
+
+    @torch.no_grad()
+    def mesh_input(self, segmented: SurfacePoints, num_points: int, seed: int = 0) -> SurfacePoints:
+        """What the 3DGS export protocol meshes for a query's segmented Gaussians (``surface_samples``):
+        ``num_points`` points on their ellipsoids at Mahalanobis radius ``mesh_sample_radius``, shared by opacity."""
+        parameters = {name: self.gauss_params[name].detach() for name in ("means", "quats", "scales", "opacities")}
+        return gaussian_surface_samples(segmented, parameters, num_points, self.config.mesh_sample_radius, seed)

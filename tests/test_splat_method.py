@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -20,13 +21,17 @@ from nerfstudio.field_components.field_heads import FieldHeadNames
 from nerfstudio.model_components.ray_generators import RayGenerator
 from nerfstudio.models.splatfacto import SH2RGB
 
+from o3drf_nerfstudio.point_cleanup import CleanupConfig, statistical_inliers
 from o3drf_nerfstudio.relevancy import relevancy
-from o3drf_splat.init_points import RunningTopK, densest_points, distinct_pixel_indices, nerf_ray_samples
+from o3drf_nerfstudio.surface_query import surface_points
+from o3drf_splat.density_init import RunningTopK, densest_points, distinct_pixel_indices, nerf_ray_samples
+from o3drf_splat.init_points import exported_point_cloud
+from o3drf_splat.model import INITIAL_OPACITY
 from o3drf_splat.nerf_source import NeRFSource
 from o3drf_splat.rasterizer import rasterize, resolve_backend, sh_to_rgb, world_to_camera_opencv
 from o3drf_splat.reference_rasterizer import rasterize_reference
 from o3drf_splat.splat_config import o3drf_splat_config
-from tests.splat_helpers import INIT_NUM_RAYS, NUM_GAUSSIANS, tiny_splat_config, train_tiny_nerf
+from tests.splat_helpers import INIT_MAX_RAYS, NUM_GAUSSIANS, tiny_splat_config, train_tiny_nerf
 
 STEPS = 3
 
@@ -217,23 +222,65 @@ def test_load_nerf_fills_the_pipeline_config(nerf_config):
 
 
 # ------------------------------------------------------------------------------------------- initialisation
-def test_initial_points_are_the_densest_samples(cameras, nerf_model):
-    found = densest_points(nerf_model, cameras, num_points=50, num_rays=300, rays_per_batch=64, seed=3, progress=False)
+def test_initial_centres_are_the_nerfs_surface_points_after_outlier_removal(cameras, nerf_model):
+    # 300 points in 256-ray batches: one round of 512 rays (the tiny NeRF is opaque everywhere).
+    found = exported_point_cloud(nerf_model, cameras, num_points=NUM_GAUSSIANS, max_rays=INIT_MAX_RAYS,
+                                 rays_per_batch=256, seed=3, progress=False)  # fmt: skip
+    pool = surface_points(nerf_model, cameras, num_rays=512, rays_per_batch=256, seed=3, progress=False)
+    assert len(pool) == 512
+    inliers = torch.from_numpy(statistical_inliers(pool.points.numpy(), neighbours=20, std_ratio=10.0))
+    expected = pool.select(torch.nonzero(inliers)[:NUM_GAUSSIANS, 0])
+    assert torch.equal(found.means, expected.points) and torch.equal(found.origins, expected.origins)
+    assert torch.equal(found.colors, expected.colors.clamp(0, 1))
+    # Independently of surface_points: a ray from each centre's camera through the centre renders a median depth
+    # equal to the centre's distance (the centre is where that ray's accumulated weight reaches one half).
+    from nerfstudio.cameras.rays import RayBundle
+
+    offsets = found.means - found.origins
+    distances = offsets.norm(dim=-1, keepdim=True)
+    bundle = RayBundle(origins=found.origins, directions=offsets / distances,
+                       pixel_area=torch.full_like(distances, 1e-4), camera_indices=torch.zeros_like(distances).long())
+    with torch.no_grad():
+        outputs = nerf_model.get_outputs(nerf_model.collider(bundle))
+    torch.testing.assert_close(outputs["depth"], distances, atol=1e-4, rtol=1e-4)
+    assert bool((outputs["accumulation"] > 0.5).all())
+    origins = cameras.camera_to_worlds[:, :3, 3]
+    assert bool((torch.cdist(found.origins, origins).min(dim=1).values < 1e-5).all())  # each origin is a camera
+
+
+def test_density_initialisation_takes_the_densest_samples(cameras, nerf_model):
+    found, densities = densest_points(nerf_model, cameras, num_points=50, num_rays=300, rays_per_batch=64, seed=3,
+                                      progress=False)  # fmt: skip
     # brute force: the same rays in one batch, every sample, one top-50
     pixels = distinct_pixel_indices(cameras, 300, torch.Generator().manual_seed(3))
     with torch.no_grad():
         bundle = RayGenerator(cameras)(pixels)
-        positions, densities, _ = nerf_ray_samples(nerf_model, bundle)
-    expected = torch.topk(densities.reshape(-1), 50)
-    assert torch.allclose(found.densities, expected.values, rtol=1e-5)
+        positions, all_densities, _ = nerf_ray_samples(nerf_model, bundle)
+    expected = torch.topk(all_densities.reshape(-1), 50)
+    assert torch.allclose(densities, expected.values, rtol=1e-5)
     assert torch.allclose(found.means, positions.reshape(-1, 3)[expected.indices], atol=1e-5)
     # the density at each chosen point is the field's own density there (independent of the sampler)
     with torch.no_grad():
         direct, _ = nerf_model.field.get_density(_samples_at(found.means))
-    assert torch.allclose(direct.reshape(-1), found.densities, rtol=1e-4, atol=1e-5)
+    assert torch.allclose(direct.reshape(-1), densities, rtol=1e-4, atol=1e-5)
     assert bool(((found.colors >= 0) & (found.colors <= 1)).all())
     origins = cameras.camera_to_worlds[:, :3, 3]
     assert bool((torch.cdist(found.origins, origins).min(dim=1).values < 1e-5).all())  # each origin is a camera
+
+
+def test_init_method_picks_the_initialisation(cameras, nerf_model):
+    from o3drf_splat.pipeline import O3DRFSplatPipelineConfig, initial_gaussians_from_nerf
+
+    config = O3DRFSplatPipelineConfig(num_gaussians=50, init_max_rays=300, init_rays_per_batch=64, init_seed=3)
+    assert config.init_method == "surface"
+    surface = exported_point_cloud(nerf_model, cameras, 50, 300, rays_per_batch=64, seed=3, progress=False)
+    assert torch.equal(initial_gaussians_from_nerf(config, nerf_model, cameras).means, surface.means)
+    config.init_method = "density"
+    density, _ = densest_points(nerf_model, cameras, 50, 300, rays_per_batch=64, seed=3, progress=False)
+    assert torch.equal(initial_gaussians_from_nerf(config, nerf_model, cameras).means, density.means)
+    config.init_method = "sfm"  # type: ignore[assignment]
+    with pytest.raises(ValueError, match="unknown init_method 'sfm'"):
+        initial_gaussians_from_nerf(config, nerf_model, cameras)
 
 
 def _samples_at(points: torch.Tensor):
@@ -257,9 +304,9 @@ def test_field_rgb_colours_come_from_the_ray_direction(cameras, nerf_model):
 
 # ---------------------------------------------------------------------------------------------- training
 def test_training_keeps_means_and_count_and_trains_the_rest(splat_state, cameras, nerf_model):
-    initial = densest_points(
-        nerf_model, cameras, num_points=NUM_GAUSSIANS, num_rays=INIT_NUM_RAYS,
-        rays_per_batch=256, seed=0, progress=False,
+    initial = exported_point_cloud(
+        nerf_model, cameras, num_points=NUM_GAUSSIANS, max_rays=INIT_MAX_RAYS, rays_per_batch=256, seed=0,
+        progress=False,
     )  # fmt: skip
     means = splat_state["gauss_params.means"]
     assert means.shape == (NUM_GAUSSIANS, 3)
@@ -331,6 +378,66 @@ def test_loaded_splat_answers_3d_queries(loaded, splat_state):
         assert torch.equal(found[query].points, splat_state["gauss_params.means"][found[query].indices])
     with pytest.raises(ValueError, match="Empty query"):
         loaded.segment("  ")
+
+
+def test_gaussians_training_left_at_the_initial_opacity_are_query_candidates(loaded):
+    # A Gaussian that no training view reached keeps its initial opacity; a hair off it either way (another
+    # sigmoid's rounding, one tiny optimiser step) must not decide whether it is a candidate, as it did when the
+    # cut was the initial opacity itself. A Gaussian that training made transparent is no candidate.
+    opacities = loaded.model.gauss_params["opacities"]
+    saved = opacities.data.clone()
+    initial_logit = torch.logit(torch.tensor(INITIAL_OPACITY))
+    try:
+        for offset in (-1e-6, 0.0, 1e-6):
+            opacities.data[:] = initial_logit + offset
+            opacities.data[0] = torch.logit(torch.tensor(1e-3))
+            assert loaded.model.query_pool().indices.tolist() == list(range(1, len(saved))), offset
+    finally:
+        opacities.data.copy_(saved)
+    cut = loaded.model.config.query_min_opacity
+    try:
+        loaded.model.config.query_min_opacity = 1.0
+        with pytest.raises(ValueError, match="query_min_opacity must lie in"):
+            loaded.model.query_pool()
+    finally:
+        loaded.model.config.query_min_opacity = cut
+
+
+def test_mesh_input_samples_each_segmented_gaussian_by_opacity_at_the_mahalanobis_radius(loaded, splat_state):
+    from o3drf_splat.reference_rasterizer import quat_scale_to_covar
+
+    model = loaded.model
+    segmented = model.segment_queries(model.query_pool(), ["floor"], threshold=0.0, num_points=10_000)["floor"]
+    samples = model.mesh_input(segmented, num_points=5000, seed=1)
+    assert len(samples) == 5000
+    # Counts: each Gaussian's share of 5000 by opacity, to within one sample, from the checkpoint's own tensors.
+    index = segmented.indices
+    opacity = torch.sigmoid(splat_state["gauss_params.opacities"][index, 0]).double()
+    counts = torch.stack([(samples.indices == i).sum() for i in index.tolist()])
+    assert int(counts.sum()) == 5000 and bool(((counts - 5000 * opacity / opacity.sum()).abs() < 1).all())
+    # Every sample lies at Mahalanobis distance 1 of its Gaussian, and carries that Gaussian's camera centre.
+    means = splat_state["gauss_params.means"].double()[samples.indices]
+    covariance = quat_scale_to_covar(splat_state["gauss_params.quats"].double()[samples.indices],
+                                     torch.exp(splat_state["gauss_params.scales"].double()[samples.indices]))
+    offsets = samples.points.double() - means
+    distance = torch.einsum("mi,mij,mj->m", offsets, torch.linalg.inv(covariance), offsets).sqrt()
+    assert model.config.mesh_sample_radius == 1.0
+    torch.testing.assert_close(distance, torch.ones_like(distance), atol=1e-4, rtol=1e-4)  # float32 points
+    assert torch.equal(samples.origins, splat_state["init_origins"][samples.indices])
+
+
+def test_export_meshes_the_ellipsoid_samples_and_writes_the_centres(loaded):
+    from o3drf_eval.frames import to_original_frame
+
+    segmented = loaded.segment_many(["floor"], threshold=0.0, num_points=2000)["floor"]
+    found = loaded.model.segment_queries(loaded.model.query_pool(), ["floor"], threshold=0.0, num_points=2000,
+                                         cleanup=CleanupConfig())["floor"]  # fmt: skip
+    centres = to_original_frame(found.points.numpy(), loaded.frame.transform, loaded.frame.scale)
+    np.testing.assert_allclose(segmented.points, centres, atol=1e-5)
+    samples = loaded.model.mesh_input(found, num_points=2000, seed=0)
+    np.testing.assert_allclose(segmented.mesh_points,
+                               to_original_frame(samples.points.numpy(), loaded.frame.transform, loaded.frame.scale))
+    assert len(segmented.mesh_points) == 2000 != len(segmented.points) and segmented.mesh is not None
 
 
 def test_relevancy_at_points_is_that_of_the_nearest_centre(loaded, splat_state):
