@@ -1,21 +1,27 @@
 """The splat's language features: baked once from the NeRF's field at the Gaussian centres, rendered in one of
-three representations (``feature_render_mode``), and turned into relevancy.
+four representations (``feature_render_mode``), and turned into relevancy.
 
+- ``query`` (default): the channels the current texts' relevancy reads (``query_channels``): coefficients in the
+  texts' span (exact dot products), k residual principal directions and the residual norm (a bounded norm), with
+  k chosen per set of texts so that every pixel's error bound stays within a target; rebuilt only when the texts
+  change, and replaced by ``subspace`` when that needs fewer channels.
 - ``exact``: the D-dimensional baked features themselves.
 - ``subspace``: their coefficients in an orthonormal basis of the span of the field's final linear layer
   ``[W | b]`` (every feature is ``normalize(W h + b)``, so this loses nothing; k = rank <= hidden + 1).
 - ``pca``: coefficients in the top-k uncentred principal directions of the baked features (approximate).
 
 Rendering alpha-composites whichever channels are chosen; relevancy reads the result through
-``feature_subspace.relevancy_from_coefficients`` (or plain ``relevancy`` for ``exact``), so several queries cost
-one matmul on the rendered image. The basis is derived from what the checkpoint stores (the baked features
-and the field's ``[W | b]``), so switching modes on a trained run needs no NeRF.
+``feature_subspace.relevancy_from_coefficients``, ``query_channels.relevancy_from_query_channels`` (or plain
+``relevancy`` for ``exact``), so several queries cost one matmul on the rendered image. Every basis is derived
+from what the checkpoint stores (the baked features and the field's ``[W | b]``), so switching modes on a trained
+run needs no NeRF.
 """
 
 from __future__ import annotations
 
 import time
-from typing import Literal
+from dataclasses import dataclass
+from typing import Callable, Literal, Optional
 
 import torch
 import torch.nn.functional as F
@@ -26,9 +32,16 @@ from nerfstudio.utils.rich_utils import CONSOLE
 
 from o3drf_nerfstudio.relevancy import relevancy
 from o3drf_splat.feature_subspace import exact_span_basis, pca_basis, project, relevancy_from_coefficients
+from o3drf_splat.query_channels import (
+    build_query_channels,
+    feature_gram,
+    relevancy_from_query_channels,
+    residual_rank_candidates,
+    text_span_basis,
+)
 
-FeatureRenderMode = Literal["exact", "subspace", "pca"]
-MODE_CODES = {"exact": 0, "subspace": 1, "pca": 2}
+FeatureRenderMode = Literal["query", "exact", "subspace", "pca"]
+MODE_CODES = {"exact": 0, "subspace": 1, "pca": 2, "query": 3}
 """How the mode is stored in the checkpoint (a buffer holds a tensor, not a string)."""
 
 
@@ -75,14 +88,14 @@ def feature_basis(
     head: Float[torch.Tensor, "D h1"],
     pca_components: int,
 ) -> Float[torch.Tensor, "D k"]:
-    """The rendering basis of ``mode``; ``exact`` has none (``k = 0``)."""
-    if mode == "exact":
+    """The stored rendering basis of ``mode``; ``exact`` and ``query`` (whose basis follows the texts) have none."""
+    if mode in ("exact", "query"):
         return baked.new_zeros((baked.shape[1], 0), dtype=torch.float32)
     if mode == "subspace":
         return exact_span_basis(head[:, :-1], head[:, -1]).float()
     if mode == "pca":
         return pca_basis(baked.float(), pca_components).float()
-    raise ValueError(f"unknown feature_render_mode {mode!r}: choose exact, subspace or pca")
+    raise ValueError(f"unknown feature_render_mode {mode!r}: choose query, exact, subspace or pca")
 
 
 def coefficients(baked: Float[torch.Tensor, "N D"], basis: Float[torch.Tensor, "D k"]) -> Float[torch.Tensor, "N k"]:
@@ -105,3 +118,93 @@ def feature_relevancy(
     if mode == "exact":
         return relevancy(F.normalize(channels, dim=-1), positives, negatives)
     return relevancy_from_coefficients(channels, basis.to(channels.device), positives, negatives)
+
+
+@dataclass
+class LanguageChannels:
+    """One frame's language: the per-Gaussian channels to render, and how their render becomes relevancy."""
+
+    channels: Float[torch.Tensor, "N c"]
+    to_relevancy: Callable[[torch.Tensor], torch.Tensor]
+    """Rendered ``[*batch, c]`` -> ``[Q, *batch]`` relevancy."""
+    description: str
+
+
+class QueryChannelSelector:
+    """The ``query`` mode's channels for the current texts: rebuilt when the texts change, reused every other frame.
+
+    Keeps the baked features' Gram matrix (once per feature table) and the last texts' channels. The residual rank
+    k is the smallest that fills a pass (``residual_rank_candidates``) and keeps the per-Gaussian error bound within
+    ``max_error`` (``build_query_channels``); when only as many channels as the exact subspace has would do, the
+    exact subspace is rendered instead (logged once per set of texts).
+    """
+
+    def __init__(self, max_error: float) -> None:
+        if not 0.0 < max_error < 0.5:
+            raise ValueError(f"query_max_error must be in (0, 0.5) (a relevancy difference), got {max_error}")
+        self.max_error = max_error
+        self._gram: Optional[tuple[tuple, torch.Tensor]] = None
+        self._subspace: Optional[tuple[tuple, torch.Tensor]] = None
+        self._last: Optional[tuple[tuple, torch.Tensor, torch.Tensor, LanguageChannels]] = None
+
+    def channels(
+        self,
+        baked: Float[torch.Tensor, "N D"],
+        head: Float[torch.Tensor, "D h1"],
+        positives: Float[torch.Tensor, "Q D"],
+        negatives: Float[torch.Tensor, "Cn D"],
+        extra_channels: int = 0,
+    ) -> LanguageChannels:
+        """Channels for these texts; ``extra_channels`` are rendered in the same call (RGB and depth)."""
+        key = (_tensor_key(baked), _tensor_key(head), extra_channels)
+        if self._last is not None and self._last[0] == key and _same(self._last[1], positives) \
+                and _same(self._last[2], negatives):  # fmt: skip
+            return self._last[3]
+        result = self._build(baked, head, positives, negatives, extra_channels)
+        self._last = (key, positives.clone(), negatives.clone(), result)
+        return result
+
+    def _build(self, baked, head, positives, negatives, extra_channels) -> LanguageChannels:
+        subspace_basis = self._subspace_basis(head).to(baked.device)
+        text_basis = text_span_basis(torch.cat([positives, negatives]).float()).to(baked.device)
+        # Strictly fewer channels than the exact subspace, or the exact subspace is both cheaper and exact.
+        candidates = residual_rank_candidates(
+            text_basis.shape[1], extra_channels, max_channels=extra_channels + subspace_basis.shape[1] - 1
+        )
+        query = build_query_channels(baked, self._feature_gram(baked), positives, negatives, candidates, self.max_error)
+        if query is None:
+            CONSOLE.log(
+                f"query channels: no k with fewer than {subspace_basis.shape[1]} channels keeps the relevancy error "
+                f"bound within {self.max_error} for these {positives.shape[0]} queries; rendering the exact subspace"
+            )
+            return LanguageChannels(
+                coefficients(baked, subspace_basis),
+                lambda rendered: relevancy_from_coefficients(rendered, subspace_basis, positives, negatives),
+                f"subspace k={subspace_basis.shape[1]} (query fallback)",
+            )
+        return LanguageChannels(
+            query.channels,
+            lambda rendered: relevancy_from_query_channels(rendered, query),
+            f"query m={query.text_rank} k={query.residual_rank} (+1 residual norm)",
+        )
+
+    def _feature_gram(self, baked: torch.Tensor) -> torch.Tensor:
+        key = _tensor_key(baked)
+        if self._gram is None or self._gram[0] != key:
+            self._gram = (key, feature_gram(baked))
+        return self._gram[1]
+
+    def _subspace_basis(self, head: torch.Tensor) -> torch.Tensor:
+        key = _tensor_key(head)
+        if self._subspace is None or self._subspace[0] != key:
+            self._subspace = (key, exact_span_basis(head[:, :-1].float(), head[:, -1].float()))
+        return self._subspace[1]
+
+
+def _tensor_key(tensor: torch.Tensor) -> tuple:
+    """Identity of a stored tensor: a refilled or moved buffer gets a new key (``_version`` counts in-place writes)."""
+    return (tensor.data_ptr(), tensor.device, tensor.dtype, tuple(tensor.shape), tensor._version)
+
+
+def _same(cached: torch.Tensor, current: torch.Tensor) -> bool:
+    return cached.shape == current.shape and cached.device == current.device and bool(torch.equal(cached, current))

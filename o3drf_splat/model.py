@@ -42,6 +42,8 @@ from o3drf_splat.init_points import InitialGaussians, nearest_neighbour_scales
 from o3drf_splat.language_features import (
     MODE_CODES,
     FeatureRenderMode,
+    LanguageChannels,
+    QueryChannelSelector,
     bake_language,
     coefficients,
     feature_basis,
@@ -49,7 +51,7 @@ from o3drf_splat.language_features import (
     language_head,
 )
 from o3drf_splat.nerf_source import NeRFSource
-from o3drf_splat.rasterizer import RasterBackend, rasterize, resolve_backend, world_to_camera_opencv
+from o3drf_splat.rasterizer import RasterBackend, render_colour_and_channels, resolve_backend, world_to_camera_opencv
 
 PAPER_SPLAT_THRESHOLD = 0.6
 TRAINED_GAUSSIAN_PARAMS = ("scales", "quats", "features_dc", "features_rest", "opacities")
@@ -63,11 +65,19 @@ class O3DRFSplatModelConfig(SplatfactoModelConfig):
     _target: Type = field(default_factory=lambda: O3DRFSplatModel)
     rasterizer: RasterBackend = "auto"
     """``auto``: gsplat on CUDA, the pure-torch reference rasterizer elsewhere; or force one."""
-    feature_render_mode: FeatureRenderMode = "subspace"
-    """``exact``: render the D-d baked features; ``subspace`` (default): their coefficients in the exact span of
-    the language field's final linear layer (the same relevancy to ~1e-5, k = its rank channels: 257 passes'
-    worth for the paper's 256-wide head, 32 = one gsplat pass when the NeRF has ``language_bottleneck_dim`` 31);
-    ``pca``: ``pca_components`` uncentred-PCA coefficients (approximate). BENCHMARKS.md has their speed/error."""
+    feature_render_mode: FeatureRenderMode = "query"
+    """``query`` (default): only the channels the current texts' relevancy reads (their span, k residual principal
+    directions, the residual norm; k chosen per set of texts so every pixel's error bound is within
+    ``query_max_error``; the exact subspace when that needs fewer channels); ``exact``: the D-d baked features (the
+    reference); ``subspace``: their coefficients in the exact span of the language field's final linear layer
+    (257 channels for the paper's 256-wide head); ``pca``: ``pca_components`` uncentred-PCA coefficients
+    (approximate). The 3D query scores the baked features in ``query`` and ``exact``. BENCHMARKS.md has their
+    speed and error."""
+    query_max_error: float = 0.01
+    """``query`` mode: the relevancy error bound (against the exact render) that chooses k."""
+    single_rasterization: bool = True
+    """With a query set, render RGB and language channels in one rasterization call (projection, tile
+    intersection and sort shared) instead of two."""
     pca_components: int = 32
     """k of the ``pca`` mode (32: one gsplat pass; at 1280x720 no faster than 24 and more accurate)."""
     baked_dtype: Literal["float16", "float32"] = "float16"
@@ -99,6 +109,7 @@ class O3DRFSplatModel(SplatfactoModel):
         self._initial_gaussians = initial_gaussians
         self._nerf_source = nerf_source
         self._float_channels: Optional[Tuple[tuple, torch.Tensor]] = None
+        self._query_selector: Optional[QueryChannelSelector] = None
         super().__init__(*args, seed_points=None, **kwargs)
 
     # ------------------------------------------------------------------------------------------------ setup
@@ -268,7 +279,8 @@ class O3DRFSplatModel(SplatfactoModel):
         return resolve_backend(self.config.rasterizer, self.gauss_params["means"].device)
 
     def render_channels(self) -> Float[torch.Tensor, "N C"]:
-        """Per-Gaussian channels the language is rendered from: features (``exact``) or coefficients."""
+        """Stored per-Gaussian channels of ``exact`` (features), ``subspace`` and ``pca`` (coefficients); ``query``
+        mode's channels follow the texts (``language_channels``)."""
         if self.config.feature_render_mode == "exact":
             return self.baked_language
         return self.feature_coefficients
@@ -327,9 +339,16 @@ class O3DRFSplatModel(SplatfactoModel):
             height=height,
             rasterize_mode=self.config.rasterize_mode,
         )
-        render, alpha, self.info = rasterize(
-            self.backend, colors=colors, sh_degree=sh_degree, render_mode=render_mode, **geometry
-        )
+        language = None
+        if not self.training and self.texts.has_queries:  # no query, no language work
+            # In one call the language shares the colour render's pass budget with RGB (and depth).
+            extra = 3 + (render_mode == "RGB+ED") if self.config.single_rasterization else 0
+            language = self.language_channels(extra_channels=extra)
+        render, language_render, alpha, self.info = render_colour_and_channels(
+            self.backend, colors=colors, channels=None if language is None else crop(language.channels),
+            single_call=self.config.single_rasterization, sh_degree=sh_degree, render_mode=render_mode,
+            channel_chunk=self.config.feature_channel_chunk, **geometry,
+        )  # fmt: skip
         background = self._get_background_color()
         rgb = torch.clamp(render[..., :3] + (1 - alpha) * background, 0.0, 1.0)
         if self.config.use_bilateral_grid and self.training:
@@ -342,22 +361,30 @@ class O3DRFSplatModel(SplatfactoModel):
         if background.shape[0] == 3 and not self.training:
             background = background.expand(height, width, 3)
         outputs = {"rgb": rgb.squeeze(0), "depth": depth, "accumulation": alpha.squeeze(0), "background": background}
-        if not self.training and self.texts.has_queries:  # no query, no language work
-            channels = crop(self.float_render_channels())
-            outputs.update(self._relevancy_outputs(geometry, channels, outputs["rgb"]))
+        if language is not None:
+            scores = language.to_relevancy(language_render[0])
+            outputs.update(relevancy_outputs(scores, outputs["rgb"], self.config.composite_threshold))
         return outputs
 
-    def _relevancy_outputs(
-        self, geometry: dict, channels: torch.Tensor, rgb: torch.Tensor
-    ) -> Dict[str, torch.Tensor]:
-        """``relevancy_<i>`` per query and ``composited``, as o3drf-nerf names them."""
+    def language_channels(self, extra_channels: int = 0) -> Optional[LanguageChannels]:
+        """The per-Gaussian channels that render the current queries' relevancy, and how to read their render;
+        None without a query. ``extra_channels`` are rendered in the same call (``query`` mode sizes k to fit)."""
         encoded = self.texts.encoded(self.device)
         if encoded is None:
-            return {}
+            return None
         positives, negatives = encoded
-        rendered, _, _ = rasterize(self.backend, colors=channels, channel_chunk=self.config.feature_channel_chunk, **geometry)
-        scores = feature_relevancy(self.config.feature_render_mode, rendered[0], self.feature_basis, positives, negatives)
-        return relevancy_outputs(scores, rgb, self.config.composite_threshold)
+        mode = self.config.feature_render_mode
+        if mode == "query":
+            selector = self._query_selector
+            if selector is None or selector.max_error != self.config.query_max_error:
+                selector = self._query_selector = QueryChannelSelector(self.config.query_max_error)
+            return selector.channels(self.baked_language, self.language_head, positives, negatives, extra_channels)
+        basis = self.feature_basis
+
+        def to_relevancy(rendered: torch.Tensor) -> torch.Tensor:
+            return feature_relevancy(mode, rendered, basis, positives, negatives)
+
+        return LanguageChannels(self.float_render_channels(), to_relevancy, mode)
 
     def get_image_metrics_and_images(self, outputs, batch):
         metrics, images = super().get_image_metrics_and_images(outputs, batch)
@@ -369,9 +396,10 @@ class O3DRFSplatModel(SplatfactoModel):
     def relevancy_of_gaussians(
         self, indices: Int[torch.Tensor, " N"], queries: Sequence[str]
     ) -> Float[torch.Tensor, "Q N"]:
-        """Paper eq. 3 on the baked feature at each selected centre, in the configured feature mode."""
+        """Paper eq. 3 on the baked feature at each selected centre: the stored features themselves in ``exact`` and
+        ``query`` modes (so the default renders fast and loses nothing in 3D), the mode's coefficients otherwise."""
         positives, negatives = self.texts.encode_now(queries, self.device)
-        if self.config.feature_render_mode == "exact":
+        if self.config.feature_render_mode in ("exact", "query"):
             # The stored features are F(x), unit-norm: score them as they are stored (fp16 on CUDA takes
             # relevancy's margin path, with no float32 copy of a 1M x 512 table).
             scores = relevancy(self.baked_language, positives, negatives)

@@ -1,8 +1,9 @@
-"""feature_render_mode (issue 5): the exact span and PCA coefficients against the exact 512-d-style render.
+"""feature_render_mode: the query channels, the exact span and PCA coefficients against the exact render.
 
 One splat is initialised and baked from a tiny trained NeRF (float32 storage so the comparison is not blurred by
 fp16 rounding); the other modes are that checkpoint loaded with another mode, which also checks that switching
-modes needs no NeRF.
+modes needs no NeRF. The 4-step NeRF's features are nearly alike, so the default ``query`` mode is also checked
+on the same splat with features of a realistic spectrum put in their place.
 """
 
 from __future__ import annotations
@@ -12,9 +13,10 @@ import dataclasses
 import pytest
 import torch
 
-import o3drf_splat.model as splat_model
+import o3drf_splat.rasterizer as splat_rasterizer
 from o3drf_splat.language_features import MODE_CODES
 from tests.splat_helpers import EMBEDDING_DIM, tiny_splat_config, train_tiny_nerf
+from tests.test_query_channels import spectrum_features, texts_near
 
 QUERIES = ["floor", "red box", "blue sphere", "green cylinder"]
 LANGUAGE_RANK = 16 + 1
@@ -120,23 +122,133 @@ def test_3d_query_uses_the_mode_and_agrees(baked_exact):
                  .abs().max()) > 1e-3  # fmt: skip
 
 
-def test_many_queries_render_the_features_once(baked_exact, cameras, monkeypatch):
-    model = model_with_mode(baked_exact, feature_render_mode="subspace")
+@pytest.mark.parametrize("single_rasterization", [True, False])
+def test_many_queries_render_the_features_once(baked_exact, cameras, monkeypatch, single_rasterization):
+    model = model_with_mode(baked_exact, feature_render_mode="subspace", single_rasterization=single_rasterization)
     calls = []
-    original = splat_model.rasterize
+    original = splat_rasterizer.rasterize
 
     def counting(*args, **kwargs):
         calls.append(kwargs["colors"].shape[-1])
         return original(*args, **kwargs)
 
-    monkeypatch.setattr(splat_model, "rasterize", counting)
+    monkeypatch.setattr(splat_rasterizer, "rasterize", counting)
     for queries in (QUERIES[:1], QUERIES):
         calls.clear()
         model.set_queries(queries)
         outputs = model.get_outputs_for_camera(cameras[0:1])
         assert sum(name.startswith("relevancy_") for name in outputs) == len(queries)
-        assert calls.count(LANGUAGE_RANK) == 1  # one language render whatever the number of queries
+        # One language render whatever the number of queries: with the RGB (evaluated from the SH) in one call, or a
+        # call of its own after the colour's (SH coefficients [N, 4, 3]).
+        assert calls == ([3 + LANGUAGE_RANK] if single_rasterization else [3, LANGUAGE_RANK])
     model.set_queries([])
+
+
+def score(maps: torch.Tensor, exact: torch.Tensor) -> tuple[float, float]:
+    """Max abs error and the worst IoU of the masks at the paper thresholds 0.5 and 0.6."""
+    ious = []
+    for threshold in (0.5, 0.6):
+        mine, theirs = maps > threshold, exact > threshold
+        union = (mine | theirs).sum()
+        ious.append(1.0 if union == 0 else float((mine & theirs).sum() / union))
+    return float((maps - exact).abs().max()), min(ious)
+
+
+def test_default_query_mode_matches_exact_and_one_call_equals_two(baked_exact, cameras, exact_maps):
+    assert splat_model_default_mode() == "query"
+    single = model_with_mode(baked_exact, feature_render_mode="query", single_rasterization=True)
+    separate = model_with_mode(baked_exact, feature_render_mode="query", single_rasterization=False)
+    maps = relevancy_maps(single, cameras)
+    error, iou = score(maps, exact_maps)
+    assert error <= 0.01 and iou >= 0.99
+    separate.set_queries(QUERIES)
+    single.set_queries(QUERIES)
+    for index in range(len(cameras)):
+        a = single.get_outputs_for_camera(cameras[index : index + 1])
+        b = separate.get_outputs_for_camera(cameras[index : index + 1])
+        for name in ("rgb", "depth", "accumulation", "relevancy_0", "relevancy_3"):
+            torch.testing.assert_close(a[name], b[name], atol=1e-5, rtol=1e-5)
+    assert single.language_channels(extra_channels=4).description.startswith("query")
+    single.set_queries([])
+    separate.set_queries([])
+
+
+def splat_model_default_mode() -> str:
+    from o3drf_splat.model import O3DRFSplatModelConfig
+
+    return O3DRFSplatModelConfig().feature_render_mode
+
+
+class SceneTexts:
+    """A text encoder for synthetic features: each query near the features of one Gaussian, each canonical phrase
+    near their mean (``texts_near``), so the maps have masks of many pixels at both thresholds."""
+
+    def __init__(self, features: torch.Tensor, canonical: list[str]) -> None:
+        positives, negatives = texts_near(features, len(QUERIES), len(canonical), seed=22)
+        self.table = dict(zip(QUERIES + canonical, torch.cat([positives, negatives])))
+
+    def encode_text(self, texts):
+        return torch.stack([self.table[text] for text in texts])
+
+
+def with_spectrum_features(model, seed: int):
+    """``model`` with realistic-spectrum features baked at its centres (the head's span is then all of R^D) and
+    texts that match them."""
+    features = spectrum_features(model.num_points, seed=seed, dim=EMBEDDING_DIM)
+    model.baked_language = features
+    model.language_head = torch.cat([torch.eye(EMBEDDING_DIM), torch.zeros(EMBEDDING_DIM, 1)], dim=1)
+    model._float_channels = None
+    encoder = SceneTexts(features, model.texts.canonical)
+    model.set_text_encoder_factory(lambda: encoder)  # a fresh model: nothing encoded yet
+    return model
+
+
+def test_query_mode_on_realistic_features_meets_the_targets(baked_exact, cameras):
+    exact = with_spectrum_features(model_with_mode(baked_exact, feature_render_mode="exact"), seed=21)
+    reference = relevancy_maps(exact, cameras)
+    assert float((reference > 0.6).float().mean()) > 0.05 and float((reference < 0.5).float().mean()) > 0.05
+    fast = with_spectrum_features(model_with_mode(baked_exact, feature_render_mode="query"), seed=21)
+    error, iou = score(relevancy_maps(fast, cameras), reference)
+    assert error <= 0.01 and iou >= 0.99
+    fast.set_queries(QUERIES[:1])
+    chosen = fast.language_channels(extra_channels=4)
+    fast.set_queries([])
+    # 1 query: 5 text channels + k + 1 in one 16-channel pass with RGB and depth (k = 6) would miss the
+    # target on these features; the rule takes the next candidate that fills a pass (32 channels, k = 22).
+    assert chosen.description == "query m=5 k=22 (+1 residual norm)"
+    # A looser target takes the first candidate, and that costs accuracy (the rule matters).
+    loose = with_spectrum_features(model_with_mode(baked_exact, feature_render_mode="query", query_max_error=0.2),
+                                   seed=21)  # fmt: skip
+    loose_error, _ = score(relevancy_maps(loose, cameras), reference)
+    assert loose_error > error
+
+
+def test_query_mode_falls_back_to_the_exact_subspace(baked_exact, cameras, exact_maps):
+    # A target no k below the subspace's 17 channels can meet: the exact subspace is rendered instead.
+    model = model_with_mode(baked_exact, feature_render_mode="query", query_max_error=1e-9)
+    maps = relevancy_maps(model, cameras)
+    model.set_queries(QUERIES)
+    assert model.language_channels(extra_channels=4).description == f"subspace k={LANGUAGE_RANK} (query fallback)"
+    model.set_queries([])
+    assert float((maps - exact_maps).abs().max()) <= 1e-4
+
+
+def test_query_channels_are_rebuilt_only_when_the_texts_change(baked_exact):
+    model = model_with_mode(baked_exact, feature_render_mode="query")
+    model.set_queries(QUERIES[:2])
+    first = model.language_channels(extra_channels=4)
+    assert model.language_channels(extra_channels=4) is first  # the next frame reuses them
+    model.set_queries(QUERIES[:3])
+    assert model.language_channels(extra_channels=4) is not first
+    model.set_queries([])
+    assert model.language_channels() is None
+
+
+def test_query_mode_3d_query_scores_the_baked_features(baked_exact):
+    exact = baked_exact[1].model
+    query = model_with_mode(baked_exact, feature_render_mode="query")
+    indices = torch.arange(exact.num_points)
+    assert torch.equal(query.relevancy_of_gaussians(indices, QUERIES), exact.relevancy_of_gaussians(indices, QUERIES))
 
 
 def test_missing_features_are_rebaked_from_the_nerf_or_named(baked_exact, nerf_config):
