@@ -15,6 +15,7 @@ from nerfstudio.model_components.losses import scale_gradients_by_distance_squar
 from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
 
 from o3drf_nerfstudio.encoders.base import ImageTextEncoder
+from o3drf_nerfstudio.head_space import head_space_relevancy
 from o3drf_nerfstudio.language_field import LanguageField
 from o3drf_nerfstudio.losses import (
     pointwise_dino_loss,
@@ -52,6 +53,10 @@ class O3DRFModelConfig(NerfactoModelConfig):
     """Negatives of the relevancy score (paper eq. 3)."""
     composite_threshold: float = 0.5
     """Relevancy above which the ``composited`` view colours a pixel."""
+    relevancy_render: Literal["head_space", "exact"] = "head_space"
+    """How the viewer's relevancy maps are computed. ``head_space`` (default): from the field's hidden features,
+    never forming the D-d sample embeddings (the same numbers to float rounding, fewer operations); ``exact``:
+    render the normalised embedding and score it (the reference)."""
     query_chunk_size: int = 1 << 16
     """Points per field evaluation in 3D queries."""
 
@@ -127,18 +132,26 @@ class O3DRFModel(NerfactoModel):
         if self.training:
             outputs.update(self._language_outputs(ray_samples, weights))
         elif self.texts.has_queries:  # no query, no language work: the viewer renders at nerfacto's speed
-            outputs.update(self._language_outputs(ray_samples, weights))
-            outputs.update(self._relevancy_outputs(outputs))
+            if self.config.relevancy_render == "head_space":
+                outputs.update(self._head_space_relevancy_outputs(ray_samples, weights, outputs["rgb"]))
+            else:
+                outputs.update(self._language_outputs(ray_samples, weights))
+                outputs.update(self._relevancy_outputs(outputs))
         return outputs
 
-    def _language_outputs(self, ray_samples: RaySamples, weights: torch.Tensor) -> Dict[str, torch.Tensor]:
-        """Language field on the top-k samples of each ray; the rendered (normalised) embedding."""
+    def _top_language_samples(
+        self, ray_samples: RaySamples, weights: torch.Tensor
+    ) -> Tuple[Float[torch.Tensor, "R k 3"], Float[torch.Tensor, "R k 1"]]:
+        """Positions and weights of the top-k samples of each ray by weight, where the language field is evaluated."""
         weights = weights.detach()
         k = min(self.config.num_language_samples, weights.shape[-2])
         top = torch.topk(weights, k, dim=-2, sorted=False).indices  # [R, k, 1]
         positions = ray_samples.frustums.get_positions().detach()
-        top_positions = torch.gather(positions, -2, top.expand(-1, -1, 3))
-        top_weights = torch.gather(weights, -2, top)
+        return torch.gather(positions, -2, top.expand(-1, -1, 3)), torch.gather(weights, -2, top)
+
+    def _language_outputs(self, ray_samples: RaySamples, weights: torch.Tensor) -> Dict[str, torch.Tensor]:
+        """Language field on the top-k samples of each ray; the rendered (normalised) embedding."""
+        top_positions, top_weights = self._top_language_samples(ray_samples, weights)
         need_dino = self.training and self.language_field.dino_dim > 0
         field_out = self.language_field(top_positions, with_dino=need_dino)
         rendered = torch.nn.functional.normalize((top_weights * field_out["language"]).sum(dim=-2), dim=-1)
@@ -150,6 +163,21 @@ class O3DRFModel(NerfactoModel):
                 outputs["dino_points"] = field_out["dino"]
                 outputs["dino"] = (top_weights * field_out["dino"]).sum(dim=-2)
         return outputs
+
+    def _head_space_relevancy_outputs(
+        self, ray_samples: RaySamples, weights: torch.Tensor, rgb: torch.Tensor
+    ) -> Dict[str, torch.Tensor]:
+        """What ``_language_outputs`` + ``_relevancy_outputs`` give, from the field's hidden features
+        (``head_space``): no D-d embedding is formed, per sample or per ray."""
+        encoded = self.texts.encoded(rgb.device)
+        if encoded is None:
+            return {}
+        positives, negatives = encoded
+        top_positions, top_weights = self._top_language_samples(ray_samples, weights)
+        hidden = self.language_field.hidden_features(top_positions)
+        linear = self.language_field.final_linear
+        scores = head_space_relevancy(hidden, top_weights, linear.weight, linear.bias, positives, negatives)
+        return relevancy_outputs(scores, rgb, self.config.composite_threshold)
 
     def _relevancy_outputs(self, outputs: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
         """``relevancy_<i>`` per query and ``composited``; the raw embedding is dropped (too wide to show)."""

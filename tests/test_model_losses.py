@@ -102,7 +102,7 @@ class _FixedTextEncoder:
 
 
 def test_viewer_text_box_drives_relevancy_outputs():
-    model = _model()
+    model = _model(relevancy_render="exact")  # the reference path, whose rendered embedding is captured below
     model.eval()
     model.set_text_encoder_factory(_FixedTextEncoder)
     model.query_box.value = "a; b"
