@@ -1,216 +1,132 @@
-"""Relevancy-map render time and error of each feature mode against stock 512-d gsplat (issue 5).
+"""Relevancy-map render time and error of each feature mode against stock 512-d gsplat.
 
     python benchmarks/render_speed.py --out render_speed.json                       # GPU: 1M Gaussians, gsplat
-    python benchmarks/render_speed.py --load-config outputs/.../config.yml --out r.json   # also a trained scene
+    python benchmarks/render_speed.py --load-config outputs/.../config.yml --queries "chair; table" --out r.json
     python benchmarks/render_speed.py --device cpu --check --out smoke.json          # CPU: reference rasterizer
 
-Modes are o3drf-splat's ``feature_render_mode``s, rendered and scored through its own ``rasterize`` and
-``feature_relevancy`` (gsplat's ``rasterization`` with gsplat's defaults on CUDA, the reference rasterizer on the
-CPU), each timed from rendering to the ``[Q, H, W]`` relevancy maps, for 1 query and for 10 at once:
+Modes are o3drf-splat's ``feature_render_mode``s, rendered and scored through its own code (``rasterize``,
+``rasterize_with_channels``, ``feature_relevancy`` and the ``query`` mode's ``QueryChannelSelector``; gsplat's
+``rasterization`` on CUDA, the reference rasterizer on the CPU), each timed from rendering to the ``[Q, H, W]``
+relevancy maps, for 1 query and for 10 at once:
 
-- ``exact``: the 512-d features in float32 through ``rasterization`` (``channel_chunk`` 32: 16 passes),
-  normalised, then ``relevancy``. Its maps are the reference every other mode is scored against. ``exact, fp16
-  storage`` renders them rounded to fp16, as o3drf-splat stores them (the model converts its stored channels to
-  float32 once, not per frame, so only the error differs).
-- ``subspace``: the coefficients of the features in the exact span of the field's final linear layer
-  (``exact_span_basis``; width 256 gives k = 257, i.e. 9 passes) and, as a bottleneck variant, of a field whose
-  final layer reads 31 hidden units (k = 32, one pass); ``relevancy_from_coefficients`` on the rendered ``z``.
-- ``pca``: the top-k uncentred principal directions of the features (``pca_basis``), k in {8, 16, 24, 32}, fp32
-  coefficients, and k = 32 with its coefficients rounded to fp16.
-- ``rgb``: a 3-channel render, the floor; ``stock 512-d, render only``: the baseline of gpu/README.md.
+- ``exact``: the 512-d features in float32 (``channel_chunk`` 32: 16 passes), normalised, then ``relevancy``. Its
+  maps are the reference every other mode is scored against; ``exact, fp16 storage`` renders them rounded to fp16.
+- ``query`` (the default): the channels the texts' relevancy reads, k chosen by the model's rule for a 0.01 error
+  bound; the time excludes building the channels (once per change of the texts: ``build_ms``).
+- ``subspace``: coefficients in the exact span of the field's final layer (k = 257 for a 256-wide head; k = 32
+  for a 31-wide bottleneck, a feature set of its own).
+- ``pca``: the top-k uncentred principal directions, k in {8, 16, 24, 32}, and k = 32 rounded to fp16.
+- ``rgb (floor)``: a 3-channel render; ``rgb+depth``: what the viewer renders without a query;
+  ``stock 512-d, render only``: the baseline.
 
-Scene (a): 1M random Gaussians drawn as ``/work/shared/gpu/bench_gsplat_baseline.py`` draws them (identity
-camera, f = 0.8 W, centres uniform in [-2.5, 2.5] x [-1.5, 1.5] x [2, 6], log-scales U(-5.5, -3.9), opacities
-U(0.1, 0.9)). Their features are SYNTHETIC, not from a ``LanguageField``: a random field (checked: its outputs
-have cosine 0.977 to 1.0 with their mean for hash tables drawn in +-1e-3 to +-1) would make relevancy flat and its
-thresholded masks meaningless. Instead each Gaussian belongs to one of 24 objects (the Voronoi cell of 24 random
-anchors, so objects are spatially coherent) and its feature is ``normalize(W h + b)`` as the field's last layer
-makes it: ``W`` a random ``[512, width]`` matrix with orthonormal columns, ``b`` a shared dominant direction
-(norm 1.2: features of different objects have cosine ~0.6, roughly as CLIP image embeddings do), ``h`` the
-object's random code plus per-Gaussian noise (norm 0.2: cosine ~0.98 inside an object). Query texts are
-``normalize(f + noise)`` around the features of random Gaussians, canonical phrases ``normalize(mean f + noise)``.
-The exact span is exact by construction; PCA errors on these features are only indicative: ``--load-config``
-scores every mode on a trained o3drf-splat scene too (its baked features ``baked_language`` are the reference,
-its ``language_head`` ``[W | b]`` gives the exact span; first training camera, at its resolution).
+Frames (``query``, ``subspace``, ``exact``): what the viewer renders with a query, RGB + depth + relevancy, as two
+rasterization calls (``two_calls``) or one (``one_call``, the model's default; ``query`` then sizes k to share the
+pass with the 4 colour channels). The moonshot is a one-call frame within 1.5x of the RGB floor.
 
-Errors: max abs relevancy difference to ``exact`` over all pixels (and queries), and the IoU of the masks
-thresholded at 0.5 and 0.6 (worst query). A 1-query map is the first row of the 10-query map (a query's relevancy
-does not depend on the others), so its errors are those of query 0. ``--check`` exits 1 unless the subspace modes of
-the random scene match ``exact`` to 1e-4 (they are exact up to float32 rounding).
+Feature sets (``render_features``): ``main`` (a 256-wide head, exact in 257 dimensions), ``bottleneck width 31``,
+``clip-like`` (an assumed CLIP-like spectrum, exact only in 512); ``--load-config`` adds a trained o3drf-splat scene
+(its baked features and ``[W | b]``, first training camera, its own text encoder with ``--queries``).
+
+Errors: max abs relevancy difference to ``exact`` (all pixels, all queries), and the worst query's IoU of the masks
+at 0.5 and 0.6. ``--check`` exits 1 unless the random scene's subspace modes match ``exact`` to 1e-4 and its
+``query`` rows (maps and frames) meet the error and IoU targets.
 """
 
 from __future__ import annotations
 
 import math
 import sys
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional
+from typing import Any, Dict, List, Optional
 
 import torch
 import torch.nn.functional as F
 from _timing import base_parser, environment, print_table, repeats_and_warmup, resolve_device, time_call, write_json
+from render_features import (
+    NUM_QUERIES, Camera, FeatureSet, Gaussians, clip_like_features, head_features, object_ids, pinhole_camera,
+    random_gaussians, trained_scene,
+)  # fmt: skip
 
 from o3drf_splat.feature_subspace import exact_span_basis, explained_energy, pca_basis, project
-from o3drf_splat.language_features import feature_relevancy
-from o3drf_splat.rasterizer import rasterize, resolve_backend, world_to_camera_opencv
+from o3drf_splat.language_features import LanguageChannels, QueryChannelSelector, language_layout, stored_channels
+from o3drf_splat.rasterizer import rasterize, rasterize_with_channels, resolve_backend
 
-EMBEDDING_DIM = 512
-NUM_QUERIES, NUM_CANONICAL = 10, 4
-NUM_OBJECTS = 24
 FIELD_WIDTH, BOTTLENECK_WIDTH = 256, 31
-SHARED_DIRECTION_NORM, POINT_NOISE_NORM, TEXT_NOISE_NORM = 1.2, 0.2, 0.8
 PCA_RANKS = (8, 16, 24, 32)
 THRESHOLDS = (0.5, 0.6)
 CHANNEL_CHUNK = 32
+QUERY_COUNTS = (1, NUM_QUERIES)
+COLOUR_CHANNELS = 4
+"""RGB and depth: what the viewer's frame renders besides the language (``render_mode="RGB+ED"``)."""
 SUBSPACE_TOLERANCE = 1e-4
-TARGETS = {"speedup_vs_stock_1_query": 10.0, "max_abs_error": 0.01, "iou": 0.99, "ten_over_one_query": 1.5}
-GPU_SCENE = {"num_gaussians": 1_000_000, "resolutions": ((640, 480), (1280, 720))}
-CPU_SCENE = {"num_gaussians": 3000, "resolutions": ((64, 48), (96, 54))}
-
-
-@dataclass
-class Gaussians:
-    means: torch.Tensor
-    quats: torch.Tensor
-    scales: torch.Tensor
-    opacities: torch.Tensor
-    rgb: torch.Tensor
-
-
-@dataclass
-class Camera:
-    viewmats: torch.Tensor  # [1, 4, 4] world-to-camera, OpenCV axes
-    Ks: torch.Tensor  # [1, 3, 3]
-    width: int
-    height: int
-
-
-@dataclass
-class FeatureSet:
-    """The features of one scene at full precision, with the texts that query them."""
-
-    name: str
-    features: torch.Tensor  # [N, D] float32
-    positives: torch.Tensor  # [Q, D]
-    negatives: torch.Tensor  # [C, D]
-    span: Optional[tuple[torch.Tensor, torch.Tensor]] = None  # (weight [D, h], bias [D]) of the last layer
+QUERY_MAX_ERROR = 0.01
+MIN_MASK_PIXELS = 500
+"""``--check`` holds a mask's IoU to 0.99 only when the exact mask has this many pixels (below, 0.99 is 1-5 pixels)."""
+TARGETS = {"speedup_vs_stock_1_query": 10.0, "max_abs_error": 0.01, "iou": 0.99, "ten_over_one_query": 1.5,
+           "moonshot_one_call_frame_over_rgb": 1.5}  # fmt: skip
+GPU_SCENE = {"num_gaussians": 1_000_000, "resolutions": ((640, 480), (1280, 720)), "pca_ranks": PCA_RANKS,
+             "frames_of": ("query", "subspace", "exact")}  # fmt: skip
+CPU_SCENE = {"num_gaussians": 3000, "resolutions": ((64, 48),), "pca_ranks": (8, 32), "frames_of": ("query",)}
+"""The CPU smoke mode renders with the pure-torch reference: fewer PCA ranks, frames of the default mode only."""
 
 
 @dataclass
 class Mode:
     name: str
-    kind: str  # o3drf-splat's feature_render_mode: exact, subspace or pca
+    kind: str  # o3drf-splat's feature_render_mode
     feature_set: FeatureSet
-    colors: torch.Tensor  # what is rendered: features or coefficients, [N, c] float32
-    basis: Optional[torch.Tensor] = None  # [D, k]; None renders the features themselves
+    colors: Optional[torch.Tensor] = None  # static modes: features or coefficients [N, c]; None for query
+    basis: Optional[torch.Tensor] = None
     reference: bool = False  # the maps every mode of this feature set is scored against
+    frames: bool = False  # also timed as the viewer's frame, in two calls and in one
+    build_ms: Dict[tuple, float] = field(default_factory=dict)
 
-    @property
-    def channels(self) -> int:
-        return int(self.colors.shape[1])
-
-
-def random_gaussians(n: int, seed: int, device: torch.device) -> Gaussians:
-    generator = torch.Generator(device=device).manual_seed(seed)
-    means = torch.empty(n, 3, device=device)
-    means[:, 0].uniform_(-2.5, 2.5, generator=generator)
-    means[:, 1].uniform_(-1.5, 1.5, generator=generator)
-    means[:, 2].uniform_(2.0, 6.0, generator=generator)
-    quats = F.normalize(torch.randn(n, 4, device=device, generator=generator), dim=-1)
-    scales = torch.exp(torch.empty(n, 3, device=device).uniform_(-5.5, -3.9, generator=generator))
-    opacities = torch.empty(n, device=device).uniform_(0.1, 0.9, generator=generator)
-    rgb = torch.rand(n, 3, device=device, generator=generator)
-    return Gaussians(means, quats, scales, opacities, rgb)
-
-
-def pinhole_camera(width: int, height: int, device: torch.device) -> Camera:
-    K = torch.tensor([[0.8 * width, 0.0, width / 2], [0.0, 0.8 * width, height / 2], [0.0, 0.0, 1.0]], device=device)
-    return Camera(torch.eye(4, device=device)[None], K[None], width, height)
+    def prepare(self, num_queries: int, extra_channels: int, device: torch.device) -> LanguageChannels:
+        """What a frame renders for ``num_queries`` and how its render becomes relevancy; ``build_ms`` is how long
+        the ``query`` mode took to build its channels (once per change of the texts)."""
+        positives, negatives = self.feature_set.positives[:num_queries], self.feature_set.negatives
+        if self.kind != "query":
+            basis = self.basis if self.basis is not None else self.colors.new_zeros((self.colors.shape[1], 0))
+            return stored_channels(self.kind, self.colors, basis, positives, negatives)
+        selector = QueryChannelSelector(QUERY_MAX_ERROR)
+        _synchronize(device)
+        start = time.perf_counter()
+        channels = selector.channels(self.feature_set.features, self.feature_set.head(), positives, negatives,
+                                     extra_channels)  # fmt: skip
+        _synchronize(device)
+        self.build_ms[(num_queries, extra_channels)] = 1e3 * (time.perf_counter() - start)
+        return channels
 
 
-def object_ids(means: torch.Tensor, seed: int) -> torch.Tensor:
-    """Index of the nearest of ``NUM_OBJECTS`` random anchors in the Gaussians' bounding box."""
-    generator = torch.Generator().manual_seed(seed)
-    low, high = means.amin(0).cpu(), means.amax(0).cpu()
-    anchors = (low + torch.rand(NUM_OBJECTS, 3, generator=generator) * (high - low)).to(means.device)
-    return torch.cat([torch.cdist(chunk, anchors).argmin(-1) for chunk in means.split(1 << 18)])
+def _synchronize(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
 
 
-def synthetic_features(objects: torch.Tensor, width: int, seed: int, name: str) -> FeatureSet:
-    """``normalize(W h + b)`` per Gaussian (see the module docstring), float32."""
-    device = objects.device
-    generator = torch.Generator().manual_seed(seed)
-    weight = torch.linalg.qr(torch.randn(EMBEDDING_DIM, width, generator=generator)).Q
-    bias = SHARED_DIRECTION_NORM * F.normalize(torch.randn(EMBEDDING_DIM, generator=generator), dim=0)
-    codes = F.normalize(torch.randn(NUM_OBJECTS, width, generator=generator), dim=-1).to(device)
-    weight, bias = weight.to(device), bias.to(device)
-    noise_generator = torch.Generator(device=device).manual_seed(seed + 1)
-    chunks = []
-    for ids in objects.split(1 << 18):
-        noise = torch.randn(ids.shape[0], width, device=device, generator=noise_generator)
-        hidden = codes[ids] + POINT_NOISE_NORM * noise / math.sqrt(width)
-        chunks.append(F.normalize(hidden @ weight.T + bias, dim=-1))
-    features = torch.cat(chunks)
-    positives, negatives = query_texts(features, seed + 2)
-    return FeatureSet(name, features, positives, negatives, span=(weight, bias))
-
-
-def query_texts(features: torch.Tensor, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Queries near the features of random Gaussians; canonical phrases near the mean feature."""
-    generator = torch.Generator().manual_seed(seed)
-    rows = torch.randint(0, features.shape[0], (NUM_QUERIES,), generator=generator).to(features.device)
-    noise = TEXT_NOISE_NORM * torch.randn(NUM_QUERIES + NUM_CANONICAL, features.shape[1], generator=generator)
-    noise = (noise / math.sqrt(features.shape[1])).to(features.device)
-    mean = features.float().mean(0, keepdim=True)
-    positives = F.normalize(features[rows].float() + noise[:NUM_QUERIES], dim=-1)
-    negatives = F.normalize(mean + noise[NUM_QUERIES:], dim=-1)
-    return positives, negatives
-
-
-def make_renderer(device: torch.device) -> Callable:
-    """``(gaussians, colors, camera) -> [1, H, W, c]`` through o3drf-splat's own ``rasterize``: gsplat's
-    ``rasterization`` on CUDA, the reference rasterizer on the CPU."""
-    backend = resolve_backend("auto", device)
-
-    def render(g: Gaussians, colors: torch.Tensor, cam: Camera) -> torch.Tensor:
-        return rasterize(backend, g.means, g.quats, g.scales, g.opacities, colors, cam.viewmats, cam.Ks, cam.width,
-                         cam.height, channel_chunk=CHANNEL_CHUNK)[0]  # fmt: skip
-
-    return render
-
-
-def relevancy_maps(render: Callable, g: Gaussians, mode: Mode, cam: Camera, num_queries: int) -> torch.Tensor:
-    """``[Q, H, W]`` from one render of the mode's channels, as o3drf-splat's viewer output computes them."""
-    rendered = render(g, mode.colors, cam)[0]
-    basis = mode.basis if mode.basis is not None else rendered.new_zeros((rendered.shape[-1], 0))
-    return feature_relevancy(mode.kind, rendered, basis, mode.feature_set.positives[:num_queries],
-                             mode.feature_set.negatives)  # fmt: skip
-
-
-def build_modes(feature_sets: List[FeatureSet]) -> List[Mode]:
+def build_modes(feature_sets: List[FeatureSet], pca_ranks=PCA_RANKS, frames_of=("query",)) -> List[Mode]:
     modes: List[Mode] = []
     for feature_set in feature_sets:
-        features = feature_set.features
-        exact = f"exact {features.shape[1]}-d"
-        modes.append(Mode(f"{exact}{_suffix(feature_set)}", "exact", feature_set, features.float(), reference=True))
-        if feature_set is feature_sets[0]:
-            modes.append(Mode(f"{exact}, fp16 storage", "exact", feature_set, features.half().float()))
+        features, main = feature_set.features, feature_set is feature_sets[0]
+        suffix = "" if feature_set.name == "main" else f" ({feature_set.name})"
+        modes.append(Mode(f"exact {features.shape[1]}-d{suffix}", "exact", feature_set, features.float(),
+                          reference=True, frames=main and "exact" in frames_of))  # fmt: skip
+        modes.append(Mode(f"query (default){suffix}", "query", feature_set, frames=True))
+        if main:
+            modes.append(Mode(f"exact {features.shape[1]}-d, fp16 storage", "exact", feature_set,
+                              features.half().float()))  # fmt: skip
         if feature_set.span is not None:
             basis = exact_span_basis(*feature_set.span)
-            modes.append(Mode(f"subspace k={basis.shape[1]}{_suffix(feature_set)}", "subspace", feature_set,
-                              project(features, basis), basis))  # fmt: skip
-        if feature_set is feature_sets[0]:
-            for k in PCA_RANKS:
+            modes.append(Mode(f"subspace k={basis.shape[1]}{suffix}", "subspace", feature_set, project(features, basis),
+                              basis, frames=main and "subspace" in frames_of))  # fmt: skip
+        if main:
+            for k in pca_ranks:
                 basis = pca_basis(features, k)
                 modes.append(Mode(f"pca k={k}", "pca", feature_set, project(features, basis), basis))
-            modes.append(Mode(f"pca k={PCA_RANKS[-1]}, fp16 coefficients", "pca", feature_set,
+            modes.append(Mode(f"pca k={pca_ranks[-1]}, fp16 coefficients", "pca", feature_set,
                               modes[-1].colors.half().float(), modes[-1].basis))  # fmt: skip
     return modes
-
-
-def _suffix(feature_set: FeatureSet) -> str:
-    return "" if feature_set.name == "main" else f" ({feature_set.name})"
 
 
 def score(maps: torch.Tensor, exact: torch.Tensor) -> Dict[str, float]:
@@ -225,128 +141,190 @@ def score(maps: torch.Tensor, exact: torch.Tensor) -> Dict[str, float]:
     return result
 
 
+class Renderer:
+    """o3drf-splat's own ``rasterize`` / ``rasterize_with_channels`` on one scene (gsplat on CUDA)."""
+
+    def __init__(self, g: Gaussians, device: torch.device) -> None:
+        self.g, self.backend = g, resolve_backend("auto", device)
+
+    def __call__(self, colors: torch.Tensor, cam: Camera, render_mode: str = "RGB") -> torch.Tensor:
+        g = self.g
+        return rasterize(self.backend, g.means, g.quats, g.scales, g.opacities, colors, cam.viewmats, cam.Ks,
+                         cam.width, cam.height, render_mode=render_mode, channel_chunk=CHANNEL_CHUNK)[0]  # fmt: skip
+
+    def maps(self, language: LanguageChannels, cam: Camera) -> torch.Tensor:
+        return language.to_relevancy(self(language.channels, cam)[0])
+
+    def frame_two_calls(self, language: LanguageChannels, cam: Camera) -> torch.Tensor:
+        self(self.g.rgb, cam, "RGB+ED")
+        return self.maps(language, cam)
+
+    def frame_one_call(self, language: LanguageChannels, cam: Camera) -> torch.Tensor:
+        g = self.g
+        _, rendered, _, _ = rasterize_with_channels(
+            self.backend, g.means, g.quats, g.scales, g.opacities, g.rgb, language.channels, cam.viewmats, cam.Ks,
+            cam.width, cam.height, render_mode="RGB+ED", channel_chunk=CHANNEL_CHUNK,
+        )  # fmt: skip
+        return language.to_relevancy(rendered[0])
+
+
 def benchmark_scene(
-    label: str, g: Gaussians, feature_sets: List[FeatureSet], cameras: List[Camera], device, repeats, warmup
+    label: str, g: Gaussians, feature_sets: List[FeatureSet], cameras: List[Camera], device, repeats, warmup, sizes
 ) -> List[Dict[str, Any]]:
-    render = make_renderer(device)
-    modes = build_modes(feature_sets)
+    render = Renderer(g, device)
+    modes = build_modes(feature_sets, sizes["pca_ranks"], sizes["frames_of"])
+    timed = lambda fn: time_call(fn, device, repeats, warmup).median_ms  # noqa: E731
     rows: List[Dict[str, Any]] = []
     for cam in cameras:
         resolution = f"{cam.width}x{cam.height}"
         print(f"{label} {resolution}: {len(modes)} modes", flush=True)
-        floor = time_call(lambda: render(g, g.rgb, cam), device, repeats, warmup)
-        stock = time_call(lambda: render(g, modes[0].colors, cam), device, repeats, warmup)
-        rows.append({"scene": label, "resolution": resolution, "mode": "rgb (floor)", "channels": 3,
-                     "ms_1_query": floor.median_ms})  # fmt: skip
-        rows.append({"scene": label, "resolution": resolution, "mode": f"stock {modes[0].channels}-d, render only",
-                     "channels": modes[0].channels, "ms_1_query": stock.median_ms})  # fmt: skip
-        exact_maps = {m.feature_set.name: relevancy_maps(render, g, m, cam, NUM_QUERIES) for m in modes if m.reference}
+        base = {"scene": label, "resolution": resolution}
+        floor = timed(lambda: render(g.rgb, cam))
+        stock = timed(lambda: render(modes[0].colors, cam))
+        rows.append({**base, "mode": "rgb (floor)", "channels": 3, "ms_1_query": floor})
+        rows.append({**base, "mode": "rgb+depth (viewer, no query)", "channels": 4,
+                     "ms_1_query": timed(lambda: render(g.rgb, cam, "RGB+ED"))})  # fmt: skip
+        width = int(modes[0].colors.shape[1])
+        rows.append({**base, "mode": f"stock {width}-d, render only", "channels": width, "ms_1_query": stock})
+        exact_maps = {}
+        for mode in (m for m in modes if m.reference):
+            exact_maps[mode.feature_set.name] = render.maps(mode.prepare(NUM_QUERIES, 0, device), cam)
         for mode in modes:
-            one = time_call(lambda: relevancy_maps(render, g, mode, cam, 1), device, repeats, warmup)
-            ten = time_call(lambda: relevancy_maps(render, g, mode, cam, NUM_QUERIES), device, repeats, warmup)
-            maps = relevancy_maps(render, g, mode, cam, NUM_QUERIES)
             reference = exact_maps[mode.feature_set.name]
-            row = {"scene": label, "resolution": resolution, "mode": mode.name, "channels": mode.channels,
-                   "passes": math.ceil(mode.channels / CHANNEL_CHUNK), "ms_1_query": one.median_ms,
-                   "ms_10_queries": ten.median_ms, "ten_over_one": ten.median_ms / one.median_ms,
-                   "speedup_vs_stock_1_query": stock.median_ms / one.median_ms,
-                   "over_rgb_floor": one.median_ms / floor.median_ms,
-                   "error_1_query": score(maps[:1], reference[:1]),
-                   "error_10_queries": score(maps, reference)}  # fmt: skip
+            row: Dict[str, Any] = {**base, "mode": mode.name}
+            for q in QUERY_COUNTS:
+                alone = mode.prepare(q, 0, device)
+                tag = "1_query" if q == 1 else f"{q}_queries"
+                row[f"ms_{tag}"] = timed(lambda: render.maps(alone, cam))
+                row[f"error_{tag}"] = score(render.maps(alone, cam), reference[:q])
+                row[f"channels_{tag}"] = int(alone.channels.shape[1])
+                row[f"layout_{tag}"] = alone.description
+                row[f"build_ms_{tag}"] = mode.build_ms.get((q, 0), 0.0)
+                if mode.frames:
+                    row[f"frame_two_calls_ms_{tag}"] = timed(lambda: render.frame_two_calls(alone, cam))
+                    one = mode.prepare(q, COLOUR_CHANNELS, device)
+                    row[f"frame_one_call_ms_{tag}"] = timed(lambda: render.frame_one_call(one, cam))
+                    row[f"frame_one_call_error_{tag}"] = score(render.frame_one_call(one, cam), reference[:q])
+                    row[f"frame_one_call_layout_{tag}"] = one.description
+                    # The model's rule: one call when sharing it takes no more passes than the language alone.
+                    chosen = {0: alone, COLOUR_CHANNELS: one}
+                    _, single = language_layout(chosen.__getitem__, COLOUR_CHANNELS, CHANNEL_CHUNK)
+                    row[f"frame_default_{tag}"] = "one call" if single else "two calls"
+                    row[f"frame_default_ms_{tag}"] = row[f"frame_{'one_call' if single else 'two_calls'}_ms_{tag}"]
+            row["channels"] = row["channels_1_query"]
+            row["passes"] = math.ceil(row["channels"] / CHANNEL_CHUNK)
+            row["ten_over_one"] = row[f"ms_{NUM_QUERIES}_queries"] / row["ms_1_query"]
+            row["speedup_vs_stock_1_query"] = stock / row["ms_1_query"]
+            row["over_rgb_floor"] = row["ms_1_query"] / floor
+            if mode.frames:
+                row["one_call_frame_over_rgb_1_query"] = row["frame_one_call_ms_1_query"] / floor
+                row["default_frame_over_rgb_1_query"] = row["frame_default_ms_1_query"] / floor
             if mode.basis is not None:
                 row["explained_energy"] = explained_energy(mode.feature_set.features, mode.basis)
             rows.append(row)
-            del maps
         del exact_maps
     return rows
 
 
-def trained_scene(config: Path, device: torch.device) -> tuple[Gaussians, FeatureSet, Camera]:
-    """A trained o3drf-splat run: its Gaussians, baked features and final-layer span, its first training camera."""
-    from nerfstudio.utils.eval_utils import eval_setup
-
-    _, pipeline, _, _ = eval_setup(config, test_mode="inference")
-    model = pipeline.model
-    if getattr(model, "baked_language", None) is None or model.baked_language.numel() == 0:
-        raise SystemExit(f"--load-config {config}: not an o3drf-splat run with baked language features")
-    with torch.no_grad():
-        g = Gaussians(model.means.detach().to(device), model.quats.detach().to(device),
-                      torch.exp(model.scales.detach()).to(device),
-                      torch.sigmoid(model.opacities.detach()).reshape(-1).to(device),
-                      torch.zeros(model.means.shape[0], 3, device=device))  # fmt: skip
-    features = model.baked_language.detach().to(device).float()  # the stored values are the truth here
-    head = model.language_head.detach().to(device).float()
-    positives, negatives = query_texts(features, seed=5)
-    camera = pipeline.datamanager.train_dataset.cameras[0:1].to(device)
-    cam = Camera(world_to_camera_opencv(camera.camera_to_worlds), camera.get_intrinsics_matrices(),
-                 int(camera.width[0, 0]), int(camera.height[0, 0]))  # fmt: skip
-    return g, FeatureSet("main", features, positives, negatives, span=(head[:, :-1], head[:, -1])), cam
-
-
-def subspace_failures(rows: List[Dict[str, Any]]) -> List[str]:
-    return [
-        f"{row['scene']} {row['resolution']} {row['mode']}: max abs error "
-        f"{row['error_10_queries']['max_abs_error']:.2e}"
-        for row in rows
-        if row["scene"].startswith("random") and row["mode"].startswith("subspace")
-        and row["error_10_queries"]["max_abs_error"] > SUBSPACE_TOLERANCE
-    ]  # a trained scene's fp16 baked features lie in the span only up to their rounding
+def check_failures(rows: List[Dict[str, Any]]) -> List[str]:
+    """Subspace rows off the exact maps by more than rounding; query rows missing the error or IoU target."""
+    failures = []
+    for row in rows:
+        if not row["scene"].startswith("random") or "error_1_query" not in row:
+            continue
+        width, height = (int(x) for x in row["resolution"].split("x"))
+        errors = {k: v for k, v in row.items() if "error" in k and isinstance(v, dict)}
+        for name, error in errors.items():
+            where = f"{row['scene']} {row['resolution']} {row['mode']} {name}"
+            if row["mode"].startswith("subspace") and error["max_abs_error"] > SUBSPACE_TOLERANCE:
+                failures.append(f"{where}: max abs error {error['max_abs_error']:.2e} (exact to rounding expected)")
+            if not row["mode"].startswith("query"):
+                continue
+            ious = [error[f"iou_{t}"] for t in THRESHOLDS
+                    if error[f"exact_mask_share_{t}"] * width * height >= MIN_MASK_PIXELS]  # fmt: skip
+            if error["max_abs_error"] > QUERY_MAX_ERROR or min(ious, default=1.0) < TARGETS["iou"]:
+                failures.append(f"{where}: max abs error {error['max_abs_error']:.2e}, IoU "
+                                f"{error['iou_0.5']:.4f} / {error['iou_0.6']:.4f}")  # fmt: skip
+    return failures  # a trained scene's fp16 baked features lie in its span only up to their rounding
 
 
 def print_rows(rows: List[Dict[str, Any]]) -> None:
     table = []
     for r in rows:
-        e1, e10 = r.get("error_1_query", {}), r.get("error_10_queries", {})
+        e1, e10 = r.get("error_1_query", {}), r.get(f"error_{NUM_QUERIES}_queries", {})
         table.append([r["scene"], r["resolution"], r["mode"], r["channels"], r["ms_1_query"],
-                      r.get("ms_10_queries", ""), r.get("speedup_vs_stock_1_query", ""), r.get("over_rgb_floor", ""),
-                      e1.get("max_abs_error", ""), e1.get("iou_0.5", ""), e10.get("max_abs_error", ""),
+                      r.get(f"ms_{NUM_QUERIES}_queries", ""), r.get("speedup_vs_stock_1_query", ""),
+                      r.get("over_rgb_floor", ""), e1.get("max_abs_error", ""), e10.get("max_abs_error", ""),
                       e10.get("iou_0.5", ""), e10.get("iou_0.6", "")])  # fmt: skip
-    headers = ["scene", "WxH", "mode", "ch", "ms 1q", "ms 10q", "x stock", "x rgb", "err 1q", "IoU.5 1q", "err 10q",
+    headers = ["scene", "WxH", "mode", "ch 1q", "ms 1q", "ms 10q", "x stock", "x rgb", "err 1q", "err 10q",
                "IoU.5 10q", "IoU.6 10q"]  # fmt: skip
     print_table("relevancy maps: time (render + relevancy) and error against the exact render", headers,
                 table, digits=4)  # fmt: skip
+    frames = []
+    for r in (r for r in rows if "frame_one_call_ms_1_query" in r):
+        q = f"{NUM_QUERIES}_queries"
+        frames.append([r["scene"], r["resolution"], r["mode"], r["frame_two_calls_ms_1_query"],
+                       r["frame_one_call_ms_1_query"], r[f"frame_two_calls_ms_{q}"], r[f"frame_one_call_ms_{q}"],
+                       r["frame_default_1_query"], r["default_frame_over_rgb_1_query"],
+                       r["one_call_frame_over_rgb_1_query"], r["frame_one_call_layout_1_query"],
+                       r[f"frame_one_call_error_{q}"]["max_abs_error"]])  # fmt: skip
+    print_table("viewer frames (RGB + depth + relevancy): two rasterization calls or one", ["scene", "WxH", "mode",
+                "2 calls 1q", "1 call 1q", "2 calls 10q", "1 call 10q", "model's choice 1q", "choice / rgb",
+                "1 call / rgb", "1-call layout 1q", "1-call err 10q"], frames, digits=4)  # fmt: skip
 
 
 def main(argv: Optional[List[str]] = None) -> Dict[str, Any]:
     parser = base_parser(__doc__.split("\n\n")[0])
-    parser.add_argument("--check", action="store_true", help="exit 1 unless the subspace modes match exact to 1e-4")
+    parser.add_argument("--check", action="store_true",
+                        help="exit 1 unless the subspace modes match exact to 1e-4 and query meets its targets")
     parser.add_argument("--load-config", type=Path, help="also a trained o3drf-splat scene (its config.yml)")
+    parser.add_argument("--queries", help="';'-separated texts for the trained scene, encoded by its own encoder")
     parser.add_argument("--num-gaussians", type=int, help="random scene size (default 1M on GPU, 3000 on CPU)")
     args = parser.parse_args(argv)
     device = resolve_device(args.device)
     repeats, warmup = repeats_and_warmup(args, device)
     sizes = GPU_SCENE if device.type == "cuda" else CPU_SCENE
     n = args.num_gaussians or sizes["num_gaussians"]
+    if args.queries is not None and args.load_config is None:
+        parser.error("--queries needs --load-config (the random scene's texts are synthetic)")
 
     g = random_gaussians(n, seed=0, device=device)
     objects = object_ids(g.means, seed=1)
     feature_sets = [
-        synthetic_features(objects, FIELD_WIDTH, seed=10, name="main"),
-        synthetic_features(objects, BOTTLENECK_WIDTH, seed=20, name=f"bottleneck width {BOTTLENECK_WIDTH}"),
+        head_features(objects, FIELD_WIDTH, seed=10, name="main"),
+        head_features(objects, BOTTLENECK_WIDTH, seed=20, name=f"bottleneck width {BOTTLENECK_WIDTH}"),
+        clip_like_features(g.means, seed=30),
     ]
     cameras = [pinhole_camera(w, h, device) for w, h in sizes["resolutions"]]
-    rows = benchmark_scene(f"random {n}", g, feature_sets, cameras, device, repeats, warmup)
+    rows = benchmark_scene(f"random {n}", g, feature_sets, cameras, device, repeats, warmup, sizes)
     del g, feature_sets
     if args.load_config is not None:
-        trained, features, cam = trained_scene(args.load_config, device)
+        from o3drf_nerfstudio.relevancy import parse_queries
+
+        queries = parse_queries(args.queries) if args.queries else None
+        trained, features, cam = trained_scene(args.load_config, device, queries)
         rows += benchmark_scene(f"trained {args.load_config.parent.name}", trained, [features], [cam], device,
-                                repeats, warmup)  # fmt: skip
+                                repeats, warmup, sizes)  # fmt: skip
     print_rows(rows)
-    failures = subspace_failures(rows)
+    failures = check_failures(rows)
+    frames = [r["default_frame_over_rgb_1_query"] for r in rows if r.get("mode", "").startswith("query")
+              and "default_frame_over_rgb_1_query" in r]  # fmt: skip
     payload = {
         "benchmark": "render_speed",
         "environment": environment(device),
         "renderer": resolve_backend("auto", device),
         "num_gaussians": n,
-        "features": "synthetic normalize(W h + b), 24 spatial objects (module docstring)",
+        "features": "synthetic (benchmarks/render_features.py)" + (f" + {args.load_config}" if args.load_config else ""),
         "channel_chunk": CHANNEL_CHUNK,
+        "query_max_error": QUERY_MAX_ERROR,
         "targets": TARGETS,
+        "moonshot_best_default_frame_over_rgb": min(frames) if frames else None,
         "rows": rows,
-        "subspace_failures": failures,
+        "check_failures": failures,
     }
     write_json(args.out, payload)
     if failures:
-        print("subspace modes do not match exact:\n  " + "\n  ".join(failures))
+        print("targets missed:\n  " + "\n  ".join(failures))
         if args.check:
             sys.exit(1)
     return payload

@@ -19,6 +19,7 @@ run needs no NeRF.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Callable, Literal, Optional
@@ -145,7 +146,8 @@ class QueryChannelSelector:
         self.max_error = max_error
         self._gram: Optional[tuple[tuple, torch.Tensor]] = None
         self._subspace: Optional[tuple[tuple, torch.Tensor]] = None
-        self._last: Optional[tuple[tuple, torch.Tensor, torch.Tensor, LanguageChannels]] = None
+        self._last: dict[int, tuple[tuple, torch.Tensor, torch.Tensor, LanguageChannels]] = {}
+        """Per number of extra channels (the model asks for both layouts), the last texts' channels."""
 
     def channels(
         self,
@@ -156,12 +158,12 @@ class QueryChannelSelector:
         extra_channels: int = 0,
     ) -> LanguageChannels:
         """Channels for these texts; ``extra_channels`` are rendered in the same call (RGB and depth)."""
-        key = (_tensor_key(baked), _tensor_key(head), extra_channels)
-        if self._last is not None and self._last[0] == key and _same(self._last[1], positives) \
-                and _same(self._last[2], negatives):  # fmt: skip
-            return self._last[3]
+        key = (_tensor_key(baked), _tensor_key(head))
+        last = self._last.get(extra_channels)
+        if last is not None and last[0] == key and _same(last[1], positives) and _same(last[2], negatives):
+            return last[3]
         result = self._build(baked, head, positives, negatives, extra_channels)
-        self._last = (key, positives.clone(), negatives.clone(), result)
+        self._last[extra_channels] = (key, positives.clone(), negatives.clone(), result)
         return result
 
     def _build(self, baked, head, positives, negatives, extra_channels) -> LanguageChannels:
@@ -208,3 +210,43 @@ def _tensor_key(tensor: torch.Tensor) -> tuple:
 
 def _same(cached: torch.Tensor, current: torch.Tensor) -> bool:
     return cached.shape == current.shape and cached.device == current.device and bool(torch.equal(cached, current))
+
+
+def stored_channels(
+    mode: FeatureRenderMode,
+    channels: Float[torch.Tensor, "N C"],
+    basis: Float[torch.Tensor, "D k"],
+    positives: Float[torch.Tensor, "Q D"],
+    negatives: Float[torch.Tensor, "Cn D"],
+) -> LanguageChannels:
+    """``exact``, ``subspace`` and ``pca``: the checkpoint's channels, read by ``feature_relevancy``."""
+
+    def to_relevancy(rendered: torch.Tensor) -> torch.Tensor:
+        return feature_relevancy(mode, rendered, basis, positives, negatives)
+
+    return LanguageChannels(channels, to_relevancy, mode)
+
+
+def language_layout(
+    channels_for: Callable[[int], Optional[LanguageChannels]],
+    colour_channels: int,
+    channel_chunk: int,
+    single_rasterization: bool = True,
+) -> tuple[Optional[LanguageChannels], bool]:
+    """The language channels of a frame and whether the colour renders in their call: when sharing the call
+    (``channels_for(colour_channels)``: ``query`` then sizes k for them too) takes no more passes than the
+    language alone (``channels_for(0)``); else the colour's own 4-channel call is the cheaper one."""
+    alone = channels_for(0)
+    if alone is None or not single_rasterization:
+        return alone, False
+    shared = channels_for(colour_channels)
+    if shared is not None and passes(colour_channels + shared.channels.shape[1], channel_chunk) <= passes(
+        alone.channels.shape[1], channel_chunk
+    ):
+        return shared, True
+    return alone, False
+
+
+def passes(channels: int, channel_chunk: int) -> int:
+    """Rasterization passes over the tiles for ``channels`` (gsplat splits them into ``channel_chunk``-wide ones)."""
+    return max(1, math.ceil(channels / channel_chunk))

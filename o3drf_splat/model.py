@@ -49,6 +49,8 @@ from o3drf_splat.language_features import (
     feature_basis,
     feature_relevancy,
     language_head,
+    language_layout,
+    stored_channels,
 )
 from o3drf_splat.nerf_source import NeRFSource
 from o3drf_splat.rasterizer import RasterBackend, render_colour_and_channels, resolve_backend, world_to_camera_opencv
@@ -76,8 +78,8 @@ class O3DRFSplatModelConfig(SplatfactoModelConfig):
     query_max_error: float = 0.01
     """``query`` mode: the relevancy error bound (against the exact render) that chooses k."""
     single_rasterization: bool = True
-    """With a query set, render RGB and language channels in one rasterization call (projection, tile
-    intersection and sort shared) instead of two."""
+    """With a query set, render RGB and depth in the language's rasterization call (projection, tile intersection
+    and sort shared) when that takes no more passes than the language alone; else RGB in a call of its own."""
     pca_components: int = 32
     """k of the ``pca`` mode (32: one gsplat pass; at 1280x720 no faster than 24 and more accurate)."""
     baked_dtype: Literal["float16", "float32"] = "float16"
@@ -339,14 +341,13 @@ class O3DRFSplatModel(SplatfactoModel):
             height=height,
             rasterize_mode=self.config.rasterize_mode,
         )
-        language = None
+        language, single_call = None, False
         if not self.training and self.texts.has_queries:  # no query, no language work
-            # In one call the language shares the colour render's pass budget with RGB (and depth).
-            extra = 3 + (render_mode == "RGB+ED") if self.config.single_rasterization else 0
-            language = self.language_channels(extra_channels=extra)
+            language, single_call = language_layout(self.language_channels, 3 + (render_mode == "RGB+ED"),
+                                                    self.config.feature_channel_chunk, self.config.single_rasterization)
         render, language_render, alpha, self.info = render_colour_and_channels(
             self.backend, colors=colors, channels=None if language is None else crop(language.channels),
-            single_call=self.config.single_rasterization, sh_degree=sh_degree, render_mode=render_mode,
+            single_call=single_call, sh_degree=sh_degree, render_mode=render_mode,
             channel_chunk=self.config.feature_channel_chunk, **geometry,
         )  # fmt: skip
         background = self._get_background_color()
@@ -372,19 +373,12 @@ class O3DRFSplatModel(SplatfactoModel):
         encoded = self.texts.encoded(self.device)
         if encoded is None:
             return None
-        positives, negatives = encoded
-        mode = self.config.feature_render_mode
-        if mode == "query":
-            selector = self._query_selector
-            if selector is None or selector.max_error != self.config.query_max_error:
-                selector = self._query_selector = QueryChannelSelector(self.config.query_max_error)
-            return selector.channels(self.baked_language, self.language_head, positives, negatives, extra_channels)
-        basis = self.feature_basis
-
-        def to_relevancy(rendered: torch.Tensor) -> torch.Tensor:
-            return feature_relevancy(mode, rendered, basis, positives, negatives)
-
-        return LanguageChannels(self.float_render_channels(), to_relevancy, mode)
+        if self.config.feature_render_mode != "query":
+            return stored_channels(self.config.feature_render_mode, self.float_render_channels(), self.feature_basis,
+                                   *encoded)  # fmt: skip
+        if self._query_selector is None or self._query_selector.max_error != self.config.query_max_error:
+            self._query_selector = QueryChannelSelector(self.config.query_max_error)
+        return self._query_selector.channels(self.baked_language, self.language_head, *encoded, extra_channels)
 
     def get_image_metrics_and_images(self, outputs, batch):
         metrics, images = super().get_image_metrics_and_images(outputs, batch)

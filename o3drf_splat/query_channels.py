@@ -47,6 +47,9 @@ GAUSSIAN_CHUNK_ROWS = 1 << 16
 KERNEL_CHANNEL_COUNTS = (8, 16, 32)
 """Channel counts of one gsplat 1.4.0 pass below 32 that need no padding (it pads others to the next power of
 two); beyond 32 the channels are split into ``channel_chunk`` passes of 32."""
+RESIDUAL_ENERGY_FLOOR = 1e-9
+"""Residual directions holding less than this share of the features' energy are not rendered: they cannot move
+the bound, and eigenvectors of a (numerically) zero eigenvalue may point into the texts' span."""
 NORM_FLOOR = 1e-12
 """As ``F.normalize``'s eps: a pixel no Gaussian reached (all zeros) scores 0.5, as in the exact render."""
 
@@ -82,7 +85,7 @@ def residual_directions(
     projector = torch.eye(dim, dtype=torch.float64, device=gram.device) - text_basis.double() @ text_basis.double().T
     eigenvalues, eigenvectors = torch.linalg.eigh(projector @ gram @ projector)  # ascending
     eigenvalues, eigenvectors = eigenvalues.flip(0)[:k], eigenvectors.flip(-1)[:, :k]
-    keep = eigenvalues > dim * torch.finfo(torch.float32).eps * max(float(gram.diagonal().sum()), 1e-30)
+    keep = eigenvalues > RESIDUAL_ENERGY_FLOOR * max(float(gram.diagonal().sum()), 1e-30)
     # Eigenvectors of P G P with a nonzero eigenvalue lie in range(P); projecting again removes rounding.
     directions = torch.linalg.qr(projector @ eigenvectors[:, keep]).Q
     return directions.float(), eigenvalues[keep].float()

@@ -93,14 +93,23 @@ def test_render_speed_check_subspace_is_exact(tmp_path):
     result = load(out, render_speed.main([*QUICK, "--check", "--out", str(out)]))
     rows = [row for row in result["rows"] if "error_10_queries" in row]
     modes = {row["mode"] for row in rows}
-    assert {"subspace k=257", "subspace k=32 (bottleneck width 31)", "pca k=8", "pca k=32"} <= modes
+    assert {"subspace k=257", "subspace k=32 (bottleneck width 31)", "pca k=8", "pca k=32", "query (default)",
+            "query (default) (clip-like)"} <= modes  # fmt: skip
     assert {row["channels"] for row in rows if row["mode"].startswith("subspace")} == {257, 32}
     for row in rows:
         if row["mode"].startswith(("subspace", "exact 512-d")) and "fp16" not in row["mode"]:
             # The exact-span identity: <U z, t> = <z, U^T t>, ||U z|| = ||z||.
             assert row["error_10_queries"]["max_abs_error"] < 1e-4, row["mode"]
             assert row["error_10_queries"]["iou_0.5"] == 1.0 and row["error_10_queries"]["iou_0.6"] == 1.0
-    assert result["subspace_failures"] == []
+        if row["mode"].startswith("query"):
+            for key in ("error_1_query", "error_10_queries", "frame_one_call_error_1_query"):
+                assert row[key]["max_abs_error"] <= 0.01, (row["mode"], key)
+                assert row[key]["iou_0.5"] == 1.0, (row["mode"], key)  # the sign of every margin is kept
+            # 1 query + 4 canonical phrases span 5 dimensions; 10 + 4 span 14 (the layout names them)
+            assert row["layout_1_query"].startswith(("query m=5 ", "subspace"))
+            assert row["layout_10_queries"].startswith(("query m=14 ", "subspace"))
+    assert result["check_failures"] == []
+    assert result["moonshot_best_default_frame_over_rgb"] > 0
 
 
 def test_ablation_compares_two_runs_on_one_scene(tmp_path):

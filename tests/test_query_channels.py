@@ -203,3 +203,20 @@ def test_one_rasterization_call_equals_two():
     torch.testing.assert_close(render[..., 3:], colour_alone[..., 3:] / alpha_alone.clamp(min=1e-10), atol=1e-4,
                                rtol=1e-5)  # fmt: skip
     torch.testing.assert_close(channel_render, channels_alone, atol=1e-5, rtol=0)
+
+
+def test_colour_joins_the_language_call_only_when_that_adds_no_pass():
+    from o3drf_splat.language_features import LanguageChannels, language_layout
+
+    def widths(alone: int, shared: int):
+        return lambda extra: LanguageChannels(torch.zeros(2, shared if extra else alone), lambda r: r, f"{extra}")
+
+    # 28 language channels + RGB + depth = 32: one pass either way, so one call
+    assert language_layout(widths(32, 28), 4, 32)[1] is True
+    # 32 + 4 = 36 would take a second pass that the language alone does not need: RGB gets its own call
+    layout, single = language_layout(widths(32, 32), 4, 32)
+    assert single is False and layout.description == "0"
+    # 257 + 4 = 261: nine passes, as the 257 alone
+    assert language_layout(widths(257, 257), 4, 32)[1] is True
+    assert language_layout(widths(28, 28), 4, 32, single_rasterization=False)[1] is False
+    assert language_layout(lambda extra: None, 4, 32) == (None, False)

@@ -266,3 +266,12 @@ def test_missing_features_are_rebaked_from_the_nerf_or_named(baked_exact, nerf_c
     rebaked = config.pipeline.model.setup(nerf_source=NeRFSource(nerf_config, "cpu"), **setup)
     rebaked.load_state_dict(dict(state))
     assert torch.allclose(rebaked.baked_language, pipeline.model.baked_language, atol=1e-6)
+
+
+def test_switching_a_loaded_splat_to_query_mode_needs_no_nerf(baked_exact, cameras, exact_maps):
+    model = model_with_mode(baked_exact, feature_render_mode="subspace")
+    model.set_feature_render_mode("query")  # what the viewer's switch calls
+    assert int(model.feature_mode) == MODE_CODES["query"]
+    assert model.feature_basis.shape[1] == 0 and model.feature_coefficients.shape[1] == 0  # follows the texts
+    error, iou = score(relevancy_maps(model, cameras), exact_maps)
+    assert error <= 0.01 and iou >= 0.99
