@@ -28,8 +28,9 @@ Feature sets (``render_features``): ``main`` (a 256-wide head, exact in 257 dime
 (its baked features and ``[W | b]``, first training camera, its own text encoder with ``--queries``).
 
 Errors: max abs relevancy difference to ``exact`` (all pixels, all queries), and the worst query's IoU of the masks
-at 0.5 and 0.6. ``--check`` exits 1 unless the random scene's subspace modes match ``exact`` to 1e-4 and its
-``query`` rows (maps and frames) meet the error and IoU targets.
+at 0.5 and 0.6; for ``query`` layouts also ``pixel_bound``, the largest per-pixel error bound of the render.
+``--check`` exits 1 unless the random scene's subspace modes match ``exact`` to 1e-4 and its ``query`` rows (maps
+and frames) meet the error and IoU targets.
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ from render_features import (
 
 from o3drf_splat.feature_subspace import exact_span_basis, explained_energy, pca_basis, project
 from o3drf_splat.language_features import LanguageChannels, QueryChannelSelector, language_layout, stored_channels
+from o3drf_splat.query_channels import error_bound
 from o3drf_splat.rasterizer import rasterize, rasterize_with_channels, resolve_backend
 
 FIELD_WIDTH, BOTTLENECK_WIDTH = 256, 31
@@ -200,6 +202,8 @@ def benchmark_scene(
                 row[f"channels_{tag}"] = int(alone.channels.shape[1])
                 row[f"layout_{tag}"] = alone.description
                 row[f"build_ms_{tag}"] = mode.build_ms.get((q, 0), 0.0)
+                if alone.description.startswith("query"):  # the per-pixel bound the rule aims at, for comparison
+                    row[f"pixel_bound_{tag}"] = float(error_bound(render(alone.channels, cam)[0]).max())
                 if mode.frames:
                     row[f"frame_two_calls_ms_{tag}"] = timed(lambda: render.frame_two_calls(alone, cam))
                     one = mode.prepare(q, COLOUR_CHANNELS, device)
@@ -321,6 +325,7 @@ def main(argv: Optional[List[str]] = None) -> Dict[str, Any]:
         "moonshot_best_default_frame_over_rgb": min(frames) if frames else None,
         "rows": rows,
         "check_failures": failures,
+        "subspace_failures": [failure for failure in failures if " subspace " in failure],
     }
     write_json(args.out, payload)
     if failures:

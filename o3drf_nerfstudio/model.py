@@ -47,8 +47,9 @@ class O3DRFModelConfig(NerfactoModelConfig):
     language_hidden_dim: int = 256
     language_num_layers: int = 3
     language_bottleneck_dim: int = 0
-    """Width of the input of the field's final linear layer (0: the hidden width). 31 makes every embedding lie
-    in a 32-d subspace, so o3drf-splat's ``subspace`` mode renders it exactly in one gsplat pass."""
+    """Width of the input of the field's final linear layer (0: the hidden width, the paper's head). 31 makes every
+    embedding lie in a 32-d subspace (o3drf-splat's ``subspace`` mode then renders it exactly in one gsplat pass),
+    but it lost classes in 3D in a measured run; the splat's default ``query`` mode needs no bottleneck."""
     canonical_phrases: Tuple[str, ...] = DEFAULT_CANONICAL_PHRASES
     """Negatives of the relevancy score (paper eq. 3)."""
     composite_threshold: float = 0.5

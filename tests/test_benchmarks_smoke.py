@@ -108,8 +108,8 @@ def test_render_speed_check_subspace_is_exact(tmp_path):
             # 1 query + 4 canonical phrases span 5 dimensions; 10 + 4 span 14 (the layout names them)
             assert row["layout_1_query"].startswith(("query m=5 ", "subspace"))
             assert row["layout_10_queries"].startswith(("query m=14 ", "subspace"))
-    assert result["check_failures"] == []
-    assert result["moonshot_best_default_frame_over_rgb"] > 0
+    assert result["check_failures"] == [] and result["moonshot_best_default_frame_over_rgb"] > 0
+    assert result["subspace_failures"] == []
 
 
 def test_ablation_compares_two_runs_on_one_scene(tmp_path):
