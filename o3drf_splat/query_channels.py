@@ -45,8 +45,8 @@ BOUND_QUANTILE = 0.999
 GAUSSIAN_CHUNK_ROWS = 1 << 16
 """Rows per chunk when projecting the baked features (no float32 copy of a 1M x 512 fp16 table at once)."""
 KERNEL_CHANNEL_COUNTS = (8, 16, 32)
-"""Channel counts of one gsplat 1.4.0 pass below 32 that need no padding (it pads others to the next power of
-two); beyond 32 the channels are split into ``channel_chunk`` passes of 32."""
+"""One-pass channel counts the budget fills: gsplat 1.4.0's kernels take them unpadded (also 1-5, 9, 17 and 33;
+other counts are padded up to the next power of two); beyond 32 it splits channels into passes of ``channel_chunk``."""
 RESIDUAL_ENERGY_FLOOR = 1e-9
 """Residual directions holding less than this share of the features' energy are not rendered: they cannot move
 the bound, and eigenvectors of a (numerically) zero eigenvalue may point into the texts' span."""
