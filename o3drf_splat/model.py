@@ -341,10 +341,14 @@ class O3DRFSplatModel(SplatfactoModel):
             height=height,
             rasterize_mode=self.config.rasterize_mode,
         )
+        # No query, no language work; the texts are encoded once per frame (one snapshot for every chunk of it).
+        encoded = None if self.training or not self.texts.has_queries else self.texts.encoded(self.device)
         language, single_call = None, False
-        if not self.training and self.texts.has_queries:  # no query, no language work
-            language, single_call = language_layout(self.language_channels, 3 + (render_mode == "RGB+ED"),
-                                                    self.config.feature_channel_chunk, self.config.single_rasterization)
+        if encoded is not None:
+            positives, negatives = encoded
+            language, single_call = language_layout(lambda extra: self.language_channels(positives, negatives, extra),
+                                                    3 + (render_mode == "RGB+ED"), self.config.feature_channel_chunk,
+                                                    self.config.single_rasterization)  # fmt: skip
         render, language_render, alpha, self.info = render_colour_and_channels(
             self.backend, colors=colors, channels=None if language is None else crop(language.channels),
             single_call=single_call, sh_degree=sh_degree, render_mode=render_mode,
@@ -367,18 +371,18 @@ class O3DRFSplatModel(SplatfactoModel):
             outputs.update(relevancy_outputs(scores, outputs["rgb"], self.config.composite_threshold))
         return outputs
 
-    def language_channels(self, extra_channels: int = 0) -> Optional[LanguageChannels]:
-        """The per-Gaussian channels that render the current queries' relevancy, and how to read their render;
-        None without a query. ``extra_channels`` are rendered in the same call (``query`` mode sizes k to fit)."""
-        encoded = self.texts.encoded(self.device)
-        if encoded is None:
-            return None
+    def language_channels(
+        self, positives: Float[torch.Tensor, "Q D"], negatives: Float[torch.Tensor, "C D"], extra_channels: int = 0
+    ) -> LanguageChannels:
+        """The per-Gaussian channels that render these texts' relevancy, and how to read their render.
+        ``extra_channels`` are rendered in the same call (``query`` mode sizes k to fit them too)."""
         if self.config.feature_render_mode != "query":
             return stored_channels(self.config.feature_render_mode, self.float_render_channels(), self.feature_basis,
-                                   *encoded)  # fmt: skip
+                                   positives, negatives)  # fmt: skip
         if self._query_selector is None or self._query_selector.max_error != self.config.query_max_error:
             self._query_selector = QueryChannelSelector(self.config.query_max_error)
-        return self._query_selector.channels(self.baked_language, self.language_head, *encoded, extra_channels)
+        return self._query_selector.channels(self.baked_language, self.language_head, positives, negatives,
+                                             extra_channels)  # fmt: skip
 
     def get_image_metrics_and_images(self, outputs, batch):
         metrics, images = super().get_image_metrics_and_images(outputs, batch)

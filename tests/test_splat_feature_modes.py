@@ -144,6 +144,11 @@ def test_many_queries_render_the_features_once(baked_exact, cameras, monkeypatch
     model.set_queries([])
 
 
+def current_texts(model) -> tuple[torch.Tensor, torch.Tensor]:
+    """(positives, negatives) of the model's current queries, as a frame encodes them."""
+    return model.texts.encode_now(model.texts.queries, "cpu")
+
+
 def score(maps: torch.Tensor, exact: torch.Tensor) -> tuple[float, float]:
     """Max abs error and the worst IoU of the masks at the paper thresholds 0.5 and 0.6."""
     ious = []
@@ -168,7 +173,7 @@ def test_default_query_mode_matches_exact_and_one_call_equals_two(baked_exact, c
         b = separate.get_outputs_for_camera(cameras[index : index + 1])
         for name in ("rgb", "depth", "accumulation", "relevancy_0", "relevancy_3"):
             torch.testing.assert_close(a[name], b[name], atol=1e-5, rtol=1e-5)
-    assert single.language_channels(extra_channels=4).description.startswith("query")
+    assert single.language_channels(*current_texts(single), extra_channels=4).description.startswith("query")
     single.set_queries([])
     separate.set_queries([])
 
@@ -211,7 +216,7 @@ def test_query_mode_on_realistic_features_meets_the_targets(baked_exact, cameras
     error, iou = score(relevancy_maps(fast, cameras), reference)
     assert error <= 0.01 and iou >= 0.99
     fast.set_queries(QUERIES[:1])
-    chosen = fast.language_channels(extra_channels=4)
+    chosen = fast.language_channels(*current_texts(fast), extra_channels=4)
     fast.set_queries([])
     # 1 query: 5 text channels + k + 1 in one 16-channel pass with RGB and depth (k = 6) would miss the
     # target on these features; the rule takes the next candidate that fills a pass (32 channels, k = 22).
@@ -228,7 +233,8 @@ def test_query_mode_falls_back_to_the_exact_subspace(baked_exact, cameras, exact
     model = model_with_mode(baked_exact, feature_render_mode="query", query_max_error=1e-9)
     maps = relevancy_maps(model, cameras)
     model.set_queries(QUERIES)
-    assert model.language_channels(extra_channels=4).description == f"subspace k={LANGUAGE_RANK} (query fallback)"
+    fallback = model.language_channels(*current_texts(model), extra_channels=4)
+    assert fallback.description == f"subspace k={LANGUAGE_RANK} (query fallback)"
     model.set_queries([])
     assert float((maps - exact_maps).abs().max()) <= 1e-4
 
@@ -236,12 +242,12 @@ def test_query_mode_falls_back_to_the_exact_subspace(baked_exact, cameras, exact
 def test_query_channels_are_rebuilt_only_when_the_texts_change(baked_exact):
     model = model_with_mode(baked_exact, feature_render_mode="query")
     model.set_queries(QUERIES[:2])
-    first = model.language_channels(extra_channels=4)
-    assert model.language_channels(extra_channels=4) is first  # the next frame reuses them
+    first = model.language_channels(*current_texts(model), extra_channels=4)
+    assert model.language_channels(*current_texts(model), extra_channels=4) is first  # the next frame
+    assert model.language_channels(*current_texts(model)) is not first  # the other layout: its own cache
     model.set_queries(QUERIES[:3])
-    assert model.language_channels(extra_channels=4) is not first
+    assert model.language_channels(*current_texts(model), extra_channels=4) is not first
     model.set_queries([])
-    assert model.language_channels() is None
 
 
 def test_query_mode_3d_query_scores_the_baked_features(baked_exact):
