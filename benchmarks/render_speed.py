@@ -43,7 +43,6 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional
 
 import torch
-import torch.nn.functional as F
 from _timing import base_parser, environment, print_table, repeats_and_warmup, resolve_device, time_call, write_json
 from render_features import (
     NUM_QUERIES, Camera, FeatureSet, Gaussians, clip_like_features, head_features, object_ids, pinhole_camera,
