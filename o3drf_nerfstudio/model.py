@@ -15,6 +15,7 @@ from nerfstudio.model_components.losses import scale_gradients_by_distance_squar
 from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
 
 from o3drf_nerfstudio.encoders.base import ImageTextEncoder
+from o3drf_nerfstudio.head_space import head_space_relevancy
 from o3drf_nerfstudio.language_field import LanguageField
 from o3drf_nerfstudio.losses import (
     pointwise_dino_loss,
@@ -48,13 +49,18 @@ class O3DRFModelConfig(NerfactoModelConfig):
     language_hidden_dim: int = 256
     language_num_layers: int = 3
     language_bottleneck_dim: int = 0
-    """Width of the input of the field's final linear layer (0: the hidden width). 31 makes every embedding lie
-    in a 32-d subspace, so o3drf-splat's ``subspace`` mode renders it exactly in one gsplat pass."""
+    """Width of the input of the field's final linear layer (0: the hidden width, the paper's head). 31 makes every
+    embedding lie in a 32-d subspace (o3drf-splat's ``subspace`` mode then renders it exactly in one gsplat pass),
+    but it lost classes in 3D in a measured run; the splat's default ``query`` mode needs no bottleneck."""
     canonical_phrases: Tuple[str, ...] = DEFAULT_CANONICAL_PHRASES
     """Negatives of the relevancy score (paper eq. 3)."""
     composite_threshold: float = PAPER_NERF_THRESHOLD
     """The viewer's starting threshold: ``composited`` colours pixels whose relevancy exceeds it, the viewer's 3D
     segment keeps points above it (default: the paper's 3D threshold for the NeRF)."""
+    relevancy_render: Literal["head_space", "exact"] = "head_space"
+    """How the viewer's relevancy maps are computed. ``head_space`` (default): from the field's hidden features,
+    never forming the D-d sample embeddings (the same numbers to float rounding, fewer operations); ``exact``:
+    render the normalised embedding and score it (the reference)."""
     query_chunk_size: int = 1 << 16
     """Points per field evaluation in 3D queries."""
 
@@ -130,18 +136,26 @@ class O3DRFModel(QueryViewMixin, NerfactoModel):
         if self.training:
             outputs.update(self._language_outputs(ray_samples, weights))
         elif self.texts.has_queries:  # no query, no language work: the viewer renders at nerfacto's speed
-            outputs.update(self._language_outputs(ray_samples, weights))
-            outputs.update(self._relevancy_outputs(outputs))
+            if self.config.relevancy_render == "head_space":
+                outputs.update(self._head_space_relevancy_outputs(ray_samples, weights, outputs["rgb"]))
+            else:
+                outputs.update(self._language_outputs(ray_samples, weights))
+                outputs.update(self._relevancy_outputs(outputs))
         return outputs
 
-    def _language_outputs(self, ray_samples: RaySamples, weights: torch.Tensor) -> Dict[str, torch.Tensor]:
-        """Language field on the top-k samples of each ray; the rendered (normalised) embedding."""
+    def _top_language_samples(
+        self, ray_samples: RaySamples, weights: torch.Tensor
+    ) -> Tuple[Float[torch.Tensor, "R k 3"], Float[torch.Tensor, "R k 1"]]:
+        """Positions and weights of the top-k samples of each ray by weight, where the language field is evaluated."""
         weights = weights.detach()
         k = min(self.config.num_language_samples, weights.shape[-2])
         top = torch.topk(weights, k, dim=-2, sorted=False).indices  # [R, k, 1]
         positions = ray_samples.frustums.get_positions().detach()
-        top_positions = torch.gather(positions, -2, top.expand(-1, -1, 3))
-        top_weights = torch.gather(weights, -2, top)
+        return torch.gather(positions, -2, top.expand(-1, -1, 3)), torch.gather(weights, -2, top)
+
+    def _language_outputs(self, ray_samples: RaySamples, weights: torch.Tensor) -> Dict[str, torch.Tensor]:
+        """Language field on the top-k samples of each ray; the rendered (normalised) embedding."""
+        top_positions, top_weights = self._top_language_samples(ray_samples, weights)
         need_dino = self.training and self.language_field.dino_dim > 0
         field_out = self.language_field(top_positions, with_dino=need_dino)
         rendered = torch.nn.functional.normalize((top_weights * field_out["language"]).sum(dim=-2), dim=-1)
@@ -153,6 +167,21 @@ class O3DRFModel(QueryViewMixin, NerfactoModel):
                 outputs["dino_points"] = field_out["dino"]
                 outputs["dino"] = (top_weights * field_out["dino"]).sum(dim=-2)
         return outputs
+
+    def _head_space_relevancy_outputs(
+        self, ray_samples: RaySamples, weights: torch.Tensor, rgb: torch.Tensor
+    ) -> Dict[str, torch.Tensor]:
+        """What ``_language_outputs`` + ``_relevancy_outputs`` give, from the field's hidden features
+        (``head_space``): no D-d embedding is formed, per sample or per ray."""
+        encoded = self.texts.encoded(rgb.device)
+        if encoded is None:
+            return {}
+        top_positions, top_weights = self._top_language_samples(ray_samples, weights)
+        hidden = self.language_field.hidden_features(top_positions)
+        linear = self.language_field.final_linear
+        scores = head_space_relevancy(hidden, top_weights, linear.weight, linear.bias, encoded.positives,
+                                      encoded.negatives)  # fmt: skip
+        return relevancy_outputs(scores, rgb, self.texts.threshold, encoded.queries)
 
     def _relevancy_outputs(self, outputs: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
         """``relevancy: <query>`` per query and ``composited``; the raw embedding is dropped (too wide to show)."""
