@@ -95,7 +95,12 @@ def _progress_bar(enabled: bool, *fields: str) -> Progress:
 
 
 class TargetPlan(Generic[EntryT]):
-    """One kind of target for a list of images: what the cache holds, and how to compute the rest."""
+    """One kind of target for a list of images: what the cache holds, and how to compute the rest.
+
+    ``label`` prefixes the progress bars and the log line (a rank's ``rank 1/4: ``). With ``keep_entries`` False
+    the plan only verifies: every entry is read and validated, missing ones are computed and stored, and none is
+    held in memory (``complete()`` then returns an empty list).
+    """
 
     def __init__(
         self,
@@ -108,6 +113,8 @@ class TargetPlan(Generic[EntryT]):
         compute: Callable[[UInt8[np.ndarray, "H W 3"], Path], EntryT],
         save: Callable[[Path, str, EntryT, Tuple[int, int]], None],
         progress: bool = True,
+        label: str = "",
+        keep_entries: bool = True,
     ) -> None:
         """Read every cached entry; ``settings`` None (a backend's key needs its absent weights): read nothing."""
         self.kind = kind
@@ -117,21 +124,25 @@ class TargetPlan(Generic[EntryT]):
         self.settings = settings
         self._compute, self._save = compute, save
         self.progress = progress
+        self.label = label
+        self.keep_entries = keep_entries
         self.entries: List[Optional[EntryT]] = [None] * len(self.image_paths)
+        cached = [False] * len(self.image_paths)
         remove_stale_temp_files(self.folder)
         if settings is not None:
-            found = 0
             with _progress_bar(progress, "found") as bar:
-                task = bar.add_task(f"reading cached {kind} targets", total=len(self.image_paths), found=0)
+                task = bar.add_task(f"{label}reading cached {kind} targets", total=len(self.image_paths), found=0)
                 for index, path in enumerate(self.image_paths):
                     data = read_image_bytes(path)
                     key, size = entry_key(kind, sha256_hex(data), settings), image_size(data, path)
-                    self.entries[index] = load_entry(
+                    entry = load_entry(
                         entry_path(self.folder, key), lambda entry, key=key, size=size: read(entry, key, size)
                     )
-                    found += self.entries[index] is not None
-                    bar.update(task, advance=1, found=found)
-        self.pending = [index for index, entry in enumerate(self.entries) if entry is None]
+                    cached[index] = entry is not None
+                    if keep_entries:
+                        self.entries[index] = entry
+                    bar.update(task, advance=1, found=sum(cached))
+        self.pending = [index for index, is_cached in enumerate(cached) if not is_cached]
         self.num_cached = len(self.image_paths) - len(self.pending)
 
     def check_weights(self) -> None:
@@ -141,21 +152,24 @@ class TargetPlan(Generic[EntryT]):
                 backend.check_weights()
 
     def complete(self) -> List[EntryT]:
-        """Compute, store and return every entry the cache lacked; then release the backends."""
+        """Compute and store every entry the cache lacked, release the backends, return all (kept) entries."""
         if self.pending:
             if self.settings is None:
                 raise RuntimeError(f"{self.kind} targets cannot be keyed: check_weights() first")
             for backend in self.backends:
                 backend.get(self.progress)
             with _progress_bar(self.progress) as bar:
-                task = bar.add_task(f"computing {self.kind} targets", total=len(self.pending))
+                task = bar.add_task(f"{self.label}computing {self.kind} targets", total=len(self.pending))
                 for index in self.pending:
-                    self.entries[index] = self._compute_one(self.image_paths[index], self.settings)
+                    entry = self._compute_one(self.image_paths[index], self.settings)
+                    if self.keep_entries:
+                        self.entries[index] = entry
                     bar.update(task, advance=1)
             for backend in self.backends:
                 backend.release()
         LOGGER.info(
-            "%s targets: %d read from %s, %d computed", self.kind, self.num_cached, self.folder, len(self.pending)
+            "%s%s targets: %d read from %s, %d computed",
+            self.label, self.kind, self.num_cached, self.folder, len(self.pending),
         )
         return [entry for entry in self.entries if entry is not None]
 
@@ -223,6 +237,8 @@ def plan_image_targets(
     cache_dir: Path,
     overlap_policy: str = "smallest",
     progress: bool = True,
+    label: str = "",
+    keep_entries: bool = True,
 ) -> TargetPlan[ImageTargets]:
     """The language targets' plan: entries read from ``cache_dir/language/``, the rest to compute."""
     if overlap_policy not in OVERLAP_POLICIES:
@@ -242,11 +258,17 @@ def plan_image_targets(
         compute=lambda image, path: compute_image_targets(image, path, segmenter.get(), encoder.get(), overlap_policy),
         save=lambda path, key, entry, size: save_image_targets(path, key, entry),
         progress=progress,
+        label=label,
+        keep_entries=keep_entries,
     )
 
 
-def warn_images_without_masks(image_paths: Sequence[Path], targets: Sequence[ImageTargets]) -> None:
-    without_masks = [str(path) for path, entry in zip(image_paths, targets) if entry.num_masks == 0]
+def images_without_masks(image_paths: Sequence[Path], targets: Sequence[ImageTargets]) -> List[str]:
+    return [str(path) for path, entry in zip(image_paths, targets) if entry.num_masks == 0]
+
+
+def warn_images_without_masks(without_masks: Sequence[str]) -> None:
+    """One warning naming the images the segmenter found nothing in."""
     if without_masks:
         listed = ", ".join(without_masks[:MAX_LISTED_IMAGES])
         more = f" and {len(without_masks) - MAX_LISTED_IMAGES} more" if len(without_masks) > MAX_LISTED_IMAGES else ""
@@ -270,7 +292,7 @@ def build_image_targets(
     plan = plan_image_targets(image_paths, segmenter, encoder, cache_dir, overlap_policy, progress)
     plan.check_weights()
     targets = plan.complete()
-    warn_images_without_masks(plan.image_paths, targets)
+    warn_images_without_masks(images_without_masks(plan.image_paths, targets))
     return targets
 
 
@@ -291,6 +313,8 @@ def plan_dense_targets(
     extractor: MaybeLazy[DenseFeatureExtractor],
     cache_dir: Path,
     progress: bool = True,
+    label: str = "",
+    keep_entries: bool = True,
 ) -> TargetPlan[DenseTargets]:
     """The DINO targets' plan: entries read from ``cache_dir/dense/``, the rest to compute."""
     extractor = as_lazy(extractor)
@@ -305,6 +329,8 @@ def plan_dense_targets(
         compute=lambda image, path: compute_dense_targets(image, path, extractor.get()),
         save=save_dense_targets,
         progress=progress,
+        label=label,
+        keep_entries=keep_entries,
     )
 
 
@@ -339,7 +365,7 @@ def build_training_targets(
         if plan is not None:
             plan.check_weights()
     image_targets = language.complete()
-    warn_images_without_masks(language.image_paths, image_targets)
+    warn_images_without_masks(images_without_masks(language.image_paths, image_targets))
     return image_targets, None if dense is None else dense.complete()
 
 

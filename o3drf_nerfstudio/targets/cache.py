@@ -21,6 +21,7 @@ import re
 import socket
 import tempfile
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Dict, Iterator, Mapping, Optional, Tuple, TypeVar
@@ -41,6 +42,8 @@ STALE_TEMP_AGE_S = 3600.0
 HOST = re.sub(r"[^A-Za-z0-9_]", "_", socket.gethostname()) or "host"
 TEMP_NAME = re.compile(r"^\.(?P<target>.+)\.(?P<host>[A-Za-z0-9_]+)-(?P<pid>\d+)\.[^.]+\.tmp$")
 """``.<target name>.<host>-<pid>.<random>.tmp``, as ``atomic_file`` names its temp files."""
+ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
+"""The timestamp of every member of an entry's zip (the earliest a zip can hold)."""
 
 
 class CacheEntryError(ValueError):
@@ -105,9 +108,19 @@ def atomic_file(path: Path) -> Iterator[Any]:
 
 
 def write_entry(path: Path, key: str, arrays: Mapping[str, np.ndarray]) -> None:
-    """Write ``arrays`` (plus the key and format version) to ``path`` atomically."""
+    """Write ``arrays`` (plus the key and format version) to ``path`` atomically, as a compressed ``.npz``.
+
+    The bytes depend on the arrays only: ``np.savez_compressed`` stamps each member with the current time, so the
+    same targets written by two ranks (or two runs) would differ; here every member carries ``ZIP_EPOCH``.
+    """
+    members = {"key": np.array(key), "format_version": np.array(FORMAT_VERSION, dtype=np.int64), **arrays}
     with atomic_file(path) as file:
-        np.savez_compressed(file, key=np.array(key), format_version=np.array(FORMAT_VERSION, dtype=np.int64), **arrays)
+        with zipfile.ZipFile(file, mode="w", compression=zipfile.ZIP_DEFLATED) as archive:
+            for name, array in members.items():
+                info = zipfile.ZipInfo(f"{name}.npy", date_time=ZIP_EPOCH)
+                info.compress_type = zipfile.ZIP_DEFLATED
+                with archive.open(info, mode="w", force_zip64=True) as member:  # force_zip64 as numpy does
+                    np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
 
 
 def _process_is_running(pid: int) -> bool:
