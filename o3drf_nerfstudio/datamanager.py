@@ -3,8 +3,10 @@
 Targets are built (or read from the cache) only when training (``test_mode == "val"``): the viewer and the
 evaluation tools load a trained model with ``test_mode`` "test"/"inference" and never touch SAM, CLIP or DINO.
 The backends are loaded only if some image's targets are not cached, after every needed backend's weights are
-checked. The dataset folder is checked as soon as it is set on the config: ``ns-train`` sets ``--data`` on it
-before it writes the run's ``config.yml``, so a wrong folder leaves no run folder behind.
+checked. Under ``ns-train --machine.num-devices N`` each rank builds its shard of the images and then reads the
+others' entries (``targets.sharded``). The dataset folder is checked as soon as it is set on the config:
+``ns-train`` sets ``--data`` on it before it writes the run's ``config.yml``, so a wrong folder leaves no run
+folder behind.
 """
 
 from __future__ import annotations
@@ -25,8 +27,10 @@ from nerfstudio.utils.rich_utils import CONSOLE
 
 from o3drf_nerfstudio.backends import BackendsConfig
 from o3drf_nerfstudio.pixel_targets import PixelTargets
-from o3drf_nerfstudio.targets.builder import IMAGE_DECODE_ERRORS, build_training_targets
-from o3drf_nerfstudio.targets.lazy_backends import LazyBackend, lazy_weights_backend
+from o3drf_nerfstudio.targets.builder import IMAGE_DECODE_ERRORS
+from o3drf_nerfstudio.targets.dataset_targets import build_dataset_targets
+from o3drf_nerfstudio.targets.ranks import ranks_of_process_group
+from o3drf_nerfstudio.targets.sharded import reports_table
 from o3drf_nerfstudio.training_inputs import check_training_data, dataparser_default_data, unreadable_image_error
 from o3drf_nerfstudio.widths import METADATA_KEY, widths_metadata
 
@@ -91,39 +95,21 @@ class O3DRFDataManager(VanillaDataManager[O3DRFInputDataset]):
         if self.test_mode == "val":
             self.pixel_targets = self._load_targets()
 
-    def _lazy_backends(self, cache_root: Path) -> Tuple[LazyBackend, LazyBackend, Optional[LazyBackend]]:
-        """SAM, OpenCLIP and DINO keyed by their weights' content and loaded only if needed; the label backends
-        (no weights, built in an instant) as they are."""
-        backends, device, data = self.backends, str(self.device), self.config.dataparser.data
-        if backends.segmenter == "sam":
-            segmenter = lazy_weights_backend(backends.sam, lambda: backends.make_segmenter(device, data), cache_root)
-        else:
-            segmenter = LazyBackend.loaded(backends.make_segmenter(device, data))
-        if backends.image_text_encoder == "openclip":
-            encoder = lazy_weights_backend(
-                backends.openclip, lambda: backends.make_image_text_encoder(device), cache_root, backends.embedding_dim
-            )
-        else:
-            encoder = LazyBackend.loaded(backends.make_image_text_encoder(device))
-        extractor = None
-        if backends.dense_features == "dino":
-            extractor = lazy_weights_backend(
-                backends.dino, lambda: backends.make_dense_extractor(device), cache_root, backends.dense_dim
-            )
-        return segmenter, encoder, extractor
-
     def _load_targets(self) -> PixelTargets:
         image_paths = list(self.train_dataparser_outputs.image_filenames)
-        cache_root = self.backends.cache_root(self.config.dataparser.data)
-        CONSOLE.print(f"[bold]o3drf targets[/bold] for {len(image_paths)} images, cache: {cache_root}")
-        segmenter, encoder, extractor = self._lazy_backends(cache_root)
-        image_targets, dense_targets = build_training_targets(
-            image_paths, segmenter, encoder, extractor, cache_root, overlap_policy=self.backends.overlap_policy
+        data = self.config.dataparser.data
+        CONSOLE.print(
+            f"[bold]o3drf targets[/bold] for {len(image_paths)} images, cache: {self.backends.cache_root(data)}"
         )
-        dense = None if dense_targets is None else [d.features for d in dense_targets]
+        # Under ns-train --machine.num-devices N every rank builds its shard, then reads the others' entries.
+        with ranks_of_process_group() as ranks:
+            built = build_dataset_targets(image_paths, self.backends, data, str(self.device), ranks)
+        if ranks.is_distributed and ranks.rank == 0:
+            CONSOLE.print(reports_table(built.reports))
+        dense = None if built.dense_targets is None else [d.features for d in built.dense_targets]
         cameras = self.train_dataset.cameras
         camera_sizes = torch.cat([cameras.height, cameras.width], dim=-1)
-        targets = PixelTargets(image_targets, camera_sizes, dense)
+        targets = PixelTargets(built.image_targets, camera_sizes, dense)
         if targets.embedding_dim not in (0, self.backends.embedding_dim):
             raise ValueError(
                 f"cached embeddings are {targets.embedding_dim}-d but the encoder gives {self.backends.embedding_dim}-d"

@@ -1,0 +1,210 @@
+"""Target building shared by several ranks through the one content-keyed cache.
+
+Each rank builds its own shard (``shard_indices``: images ``i % world_size == rank``) into the cache, exactly as
+one process builds all of them (``builder.build_training_targets``, the reference this path is tested against:
+the entries come out byte for byte the same). Then every rank reads and validates the others' entries. Three
+points where the ranks wait for each other (``RankGroup.exchange``), each also telling every rank whether
+another failed, so that one rank's error (weights missing, an unreadable image) stops all of them at once with
+that rank's message instead of leaving them waiting:
+
+1. every rank has read its shard's cache and checked the weights it needs: nobody computes if anybody cannot;
+2. every rank has written its shard (the barrier): from here every entry should be on disk;
+3. every rank has read the others' entries back. An entry missing or invalid there (a cache folder that is not
+   shared between machines, a damaged file) is rebuilt by the reading rank with a warning, never taken as zero.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, List, Optional, Sequence, Tuple, TypeVar, Union
+
+from rich.table import Table
+
+from o3drf_nerfstudio.encoders.base import DenseFeatureExtractor, ImageTextEncoder, Segmenter
+from o3drf_nerfstudio.targets.builder import (
+    MAX_LISTED_IMAGES,
+    MaybeLazy,
+    TargetPlan,
+    images_without_masks,
+    plan_dense_targets,
+    plan_image_targets,
+    warn_images_without_masks,
+)
+from o3drf_nerfstudio.targets.cache import DenseTargets, ImageTargets
+from o3drf_nerfstudio.targets.ranks import RankGroup, shard_indices
+
+LOGGER = logging.getLogger(__name__)
+PathLike = Union[str, Path]
+ResultT = TypeVar("ResultT")
+
+
+@dataclass
+class ShardReport:
+    """What one rank did for one kind of target (``language`` or ``dense``)."""
+
+    rank: int
+    kind: str
+    shard: int
+    """Images in the rank's shard."""
+    cached: int
+    """Of those, found valid in the cache."""
+    built: int
+    """Of those, computed by the rank."""
+    verified: int
+    """Other ranks' entries the rank read back after the barrier."""
+    rebuilt: int
+    """Of those, missing or invalid and computed by the rank."""
+
+
+@dataclass
+class RankedTargets:
+    """The targets of every image (empty lists when the build only verified) and every rank's report."""
+
+    image_targets: List[ImageTargets]
+    dense_targets: Optional[List[DenseTargets]]
+    reports: List[ShardReport]
+
+
+class RankFailedError(RuntimeError):
+    """Another rank could not do its part; this rank stops too (its own work so far is in the cache)."""
+
+
+def _agreed(
+    ranks: RankGroup, step: str, action: Callable[[], ResultT], share: Callable[[ResultT], Any]
+) -> Tuple[ResultT, List[Any]]:
+    """Run ``action`` on this rank, then wait for every rank; return the result and every rank's ``share(result)``.
+
+    A rank whose action raised tells the others and re-raises; the others raise ``RankFailedError`` with its
+    message, so no rank waits for one that is gone.
+    """
+    try:
+        result = action()
+    except Exception as error:
+        ranks.exchange((f"{type(error).__name__}: {error}", None))
+        raise
+    records = ranks.exchange((None, share(result)))
+    failures = [(rank, message) for rank, (message, _) in enumerate(records) if message is not None]
+    if failures:
+        rank, message = failures[0]
+        raise RankFailedError(
+            f"{ranks.label}rank {rank} failed while {step}: {message}. The entries built so far are kept in the "
+            "cache; fix that and run again to resume."
+        )
+    return result, [shared for _, shared in records]
+
+
+def _plans(
+    paths: Sequence[Path],
+    segmenter: MaybeLazy[Segmenter],
+    encoder: MaybeLazy[ImageTextEncoder],
+    extractor: Optional[MaybeLazy[DenseFeatureExtractor]],
+    cache_dir: Path,
+    overlap_policy: str,
+    progress: bool,
+    label: str,
+    keep_entries: bool,
+) -> List[TargetPlan]:
+    language = plan_image_targets(paths, segmenter, encoder, cache_dir, overlap_policy, progress, label, keep_entries)
+    if extractor is None:
+        return [language]
+    return [language, plan_dense_targets(paths, extractor, cache_dir, progress, label, keep_entries)]
+
+
+def _checked(plans: List[TargetPlan]) -> List[TargetPlan]:
+    for plan in plans:
+        plan.check_weights()
+    return plans
+
+
+def _warn_missing_after_barrier(ranks: RankGroup, plans: List[TargetPlan]) -> None:
+    for plan in plans:
+        if plan.pending:
+            names = [plan.image_paths[index].name for index in plan.pending]
+            listed = ", ".join(names[:MAX_LISTED_IMAGES]) + (" ..." if len(names) > MAX_LISTED_IMAGES else "")
+            LOGGER.warning(
+                "%s%d %s targets that other ranks built are missing or invalid after the barrier (%s); building "
+                "them here. If the ranks run on several machines, put --pipeline.backends.cache-dir on a "
+                "filesystem they all share.",
+                ranks.label, len(names), plan.kind, listed,
+            )
+
+
+def build_targets_across_ranks(
+    image_paths: Sequence[PathLike],
+    segmenter: MaybeLazy[Segmenter],
+    encoder: MaybeLazy[ImageTextEncoder],
+    extractor: Optional[MaybeLazy[DenseFeatureExtractor]],
+    cache_dir: Path,
+    ranks: RankGroup,
+    overlap_policy: str = "smallest",
+    progress: bool = True,
+    keep_entries: bool = True,
+) -> RankedTargets:
+    """Language and (if ``extractor``) DINO targets of every image, each rank building its own shard.
+
+    Every rank must call this with the same images and settings. With ``keep_entries`` False the other ranks'
+    entries are verified (read, validated, rebuilt when missing) but not held in memory, and the result holds no
+    targets: what ``o3drf-targets`` needs. One process (``RankGroup()``) builds everything, as
+    ``build_training_targets`` does.
+    """
+    paths = [Path(path) for path in image_paths]
+    own = shard_indices(len(paths), ranks.rank, ranks.world_size)
+    others = [index for index in range(len(paths)) if index % ranks.world_size != ranks.rank]
+    label = ranks.label
+
+    def plans(indices: List[int], keep: bool) -> List[TargetPlan]:
+        chosen = [paths[index] for index in indices]
+        shown = progress and bool(chosen)  # no empty bars (a single process has no other ranks' entries)
+        return _plans(chosen, segmenter, encoder, extractor, cache_dir, overlap_policy, shown, label, keep)
+
+    own_plans, _ = _agreed(
+        ranks, "reading its shard's cached targets and checking weights", lambda: _checked(plans(own, True)),
+        share=lambda result: None,
+    )
+    own_entries, without_masks = _agreed(
+        ranks, "building its shard", lambda: [plan.complete() for plan in own_plans],
+        share=lambda entries: images_without_masks([paths[index] for index in own], entries[0]),
+    )
+
+    def read_others() -> List[TargetPlan]:
+        other_plans = plans(others, keep_entries)
+        _warn_missing_after_barrier(ranks, other_plans)
+        for plan in _checked(other_plans):
+            plan.complete()
+        return other_plans
+
+    other_plans, reports = _agreed(
+        ranks, "reading the other ranks' targets", read_others,
+        share=lambda other_plans: [
+            ShardReport(ranks.rank, mine.kind, len(own), mine.num_cached, len(mine.pending), len(theirs.image_paths),
+                        len(theirs.pending))
+            for mine, theirs in zip(own_plans, other_plans)
+        ],
+    )
+    if ranks.rank == 0:
+        warn_images_without_masks([name for rank_names in without_masks for name in rank_names])
+    flat_reports = [report for rank_reports in reports for report in rank_reports]
+    if not keep_entries:
+        return RankedTargets([], None if extractor is None else [], flat_reports)
+    merged: List[List[Any]] = []
+    for kind_index, own_kind in enumerate(own_entries):
+        entries: List[Any] = [None] * len(paths)
+        for index, entry in zip(own, own_kind):
+            entries[index] = entry
+        for index, entry in zip(others, other_plans[kind_index].entries):
+            entries[index] = entry
+        merged.append(entries)
+    return RankedTargets(merged[0], merged[1] if extractor is not None else None, flat_reports)
+
+
+def reports_table(reports: Sequence[ShardReport]) -> Table:
+    """One row per rank and kind: the shard's images, found cached, built; others' entries read, rebuilt."""
+    table = Table(title="o3drf targets", show_lines=False)
+    for column in ("rank", "kind", "own images", "found cached", "built", "others' read back", "rebuilt"):
+        table.add_column(column, justify="right" if column not in ("kind",) else "left")
+    for report in sorted(reports, key=lambda report: (report.kind != "language", report.kind, report.rank)):
+        table.add_row(str(report.rank), report.kind, str(report.shard), str(report.cached), str(report.built),
+                      str(report.verified), str(report.rebuilt))
+    return table
