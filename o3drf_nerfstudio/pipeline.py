@@ -1,14 +1,26 @@
-"""The o3drf-nerf pipeline: hands the chosen backends to the datamanager (targets) and the model (text)."""
+"""The o3drf-nerf pipeline: hands the chosen backends to the datamanager (targets) and the model (text).
+
+Under ``ns-train --machine.num-devices N`` (nerfstudio's launcher, one process per device) the model is wrapped
+in DDP as nerfstudio does it: the language field is a submodule of the model, so its gradients are averaged
+with nerfacto's. Every rank's language loss is part of its graph on every step (a batch without any masked
+pixel gives an exact zero that still has one), which DDP needs: a parameter that got no gradient on one rank
+would leave the others waiting. The datamanager builds the targets sharded over the ranks before the model
+exists.
+"""
 
 from __future__ import annotations
 
+import typing
 from dataclasses import dataclass, field
 from functools import partial
 from typing import Literal, Optional, Type
 
+import torch.distributed as dist
 from torch.cuda.amp.grad_scaler import GradScaler
+from torch.nn.parallel import DistributedDataParallel as DDP
 
-from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
+from nerfstudio.models.base_model import Model
+from nerfstudio.pipelines.base_pipeline import Pipeline, VanillaPipeline, VanillaPipelineConfig
 
 from o3drf_nerfstudio.backends import BackendsConfig
 from o3drf_nerfstudio.datamanager import O3DRFDataManagerConfig
@@ -38,5 +50,34 @@ class O3DRFPipeline(VanillaPipeline):
                 f"o3drf-nerf needs an O3DRFDataManagerConfig, got {type(config.datamanager).__name__}"
             )
         config.datamanager.backends = config.backends
-        super().__init__(config, device, test_mode, world_size, local_rank, grad_scaler)
+        # Adapted from nerfstudio 1.1.5's VanillaPipeline.__init__ (same steps, same DDP settings), except that DDP
+        # gets device_ids only on CUDA: torch refuses them for a CPU module, which a gloo run on CPUs has.
+        Pipeline.__init__(self)
+        self.config = config
+        self.test_mode = test_mode
+        self.datamanager = config.datamanager.setup(
+            device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank
+        )
+        metadata = self.datamanager.train_dataparser_outputs.metadata
+        seed_points = (metadata["points3D_xyz"], metadata["points3D_rgb"]) if "points3D_xyz" in metadata else None
+        self.datamanager.to(device)
+        assert self.datamanager.train_dataset is not None, "Missing input dataset"
+        self._model = config.model.setup(
+            scene_box=self.datamanager.train_dataset.scene_box,
+            num_train_data=len(self.datamanager.train_dataset),
+            metadata=self.datamanager.train_dataset.metadata,
+            device=device,
+            grad_scaler=grad_scaler,
+            seed_points=seed_points,
+        )
+        self.model.to(device)
+        self.world_size = world_size
+        if world_size > 1:
+            on_cuda = str(device).startswith("cuda")
+            device_ids = [local_rank] if on_cuda else None
+            self._model = typing.cast(Model, DDP(self._model, device_ids=device_ids, find_unused_parameters=True))
+            if on_cuda:
+                dist.barrier(device_ids=device_ids)
+            else:
+                dist.barrier()
         self.model.set_text_encoder_factory(partial(config.backends.make_image_text_encoder, str(device)))
