@@ -1,5 +1,6 @@
 """The distribution: declared packages, registered methods/dataparsers, console scripts."""
 
+import importlib
 import subprocess
 import sys
 import tomllib
@@ -41,4 +42,6 @@ def test_ns_train_lists_the_method_and_its_flags():
 
 def test_console_scripts_are_declared():
     scripts = _pyproject()["project"]["scripts"]
-    assert {"o3drf-demo", "o3drf-synth", "o3drf-export", "o3drf-eval"} <= set(scripts)
+    assert {"o3drf-demo", "o3drf-synth", "o3drf-export", "o3drf-eval", "o3drf-targets"} <= set(scripts)
+    module, function = scripts["o3drf-targets"].split(":")
+    assert callable(getattr(importlib.import_module(module), function))

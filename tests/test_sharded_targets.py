@@ -28,7 +28,13 @@ from o3drf_nerfstudio.targets.lazy_backends import LazyBackend
 from o3drf_nerfstudio.targets.ranks import RankGroup, ranks_of_process_group, shard_indices
 from o3drf_nerfstudio.targets.sharded import RankFailedError, build_targets_across_ranks
 from tests.distributed import join_ranks, run_ranks, start_ranks
-from tests.test_target_cache import HalvesSegmenter, MeanColourEncoder, SubsampleExtractor, expected_targets, write_images
+from tests.test_target_cache import (
+    HalvesSegmenter,
+    MeanColourEncoder,
+    SubsampleExtractor,
+    expected_targets,
+    write_images,
+)
 
 WORLD_SIZE = 2
 SIZES = [(6, 8), (5, 7), (8, 4), (7, 7), (4, 6), (6, 5), (5, 5)]  # 7 images: shards of 4 and 3

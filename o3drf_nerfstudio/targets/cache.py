@@ -6,7 +6,8 @@ the image's BYTES, the backends' ``cache_key()``s, the overlap policy and ``FORM
 the dataset keeps its cache, and changing any setting that changes the targets gives new entries instead of
 stale ones. Entries are written atomically (temp file in the same folder, then ``os.replace``), so a killed
 build loses at most the image it was working on; the temp file a kill leaves behind names its writer (host and
-PID) and is removed the next time the folder is opened, once that writer is gone. Reading checks everything a
+PID) and is removed the next time the folder is opened, once that writer is gone. An entry's bytes depend on its
+arrays only, so ranks sharing the folder write exactly what one process would. Reading checks everything a
 later stage relies on; an entry that fails is reported once, deleted and recomputed by the caller.
 """
 
