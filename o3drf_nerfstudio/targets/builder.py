@@ -130,6 +130,7 @@ class TargetPlan(Generic[EntryT]):
         cached = [False] * len(self.image_paths)
         remove_stale_temp_files(self.folder)
         if settings is not None:
+            found = 0
             with _progress_bar(progress, "found") as bar:
                 task = bar.add_task(f"{label}reading cached {kind} targets", total=len(self.image_paths), found=0)
                 for index, path in enumerate(self.image_paths):
@@ -139,9 +140,10 @@ class TargetPlan(Generic[EntryT]):
                         entry_path(self.folder, key), lambda entry, key=key, size=size: read(entry, key, size)
                     )
                     cached[index] = entry is not None
+                    found += cached[index]
                     if keep_entries:
                         self.entries[index] = entry
-                    bar.update(task, advance=1, found=sum(cached))
+                    bar.update(task, advance=1, found=found)
         self.pending = [index for index, is_cached in enumerate(cached) if not is_cached]
         self.num_cached = len(self.image_paths) - len(self.pending)
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Literal
+from typing import List, Literal, Tuple
 
 import torch
 import torch.distributed as dist
@@ -26,7 +26,7 @@ from nerfstudio.utils.rich_utils import CONSOLE
 from o3drf_nerfstudio.backends import BackendsConfig
 from o3drf_nerfstudio.targets.dataset_targets import build_dataset_targets, training_image_paths
 from o3drf_nerfstudio.targets.ranks import RankGroup, join_torchrun_group, ranks_of_process_group, torchrun_local_rank
-from o3drf_nerfstudio.targets.sharded import RankFailedError, ShardReport, reports_table
+from o3drf_nerfstudio.targets.sharded import RankFailedError, ShardReport, agreed_step, reports_table
 from o3drf_nerfstudio.training_inputs import check_training_data
 
 
@@ -70,11 +70,17 @@ def rank_device(device_type: str, local_rank: int) -> str:
 def build(command: TargetsCommand, ranks: RankGroup) -> List[ShardReport]:
     """Every rank's report of building ``command``'s dataset's targets over ``ranks``."""
     data = Path(command.data).expanduser()
-    check_training_data(command.dataparser, data)
-    dataparser: DataParserConfig = command.dataparser
-    dataparser.data = data
-    image_paths = training_image_paths(dataparser)
-    device = rank_device(command.device_type, torchrun_local_rank())
+
+    def images_and_device() -> Tuple[List[Path], str]:
+        check_training_data(command.dataparser, data)
+        dataparser: DataParserConfig = command.dataparser
+        dataparser.data = data
+        return training_image_paths(dataparser), rank_device(command.device_type, torchrun_local_rank())
+
+    # together: a rank without the dataset or a GPU stops every rank with its message
+    (image_paths, device), _ = agreed_step(
+        ranks, "reading the dataset and choosing its device", images_and_device, share=lambda result: None
+    )
     if ranks.rank == 0:
         CONSOLE.print(
             f"[bold]o3drf-targets[/bold]: {len(image_paths)} training images of {data}, {ranks.world_size} "

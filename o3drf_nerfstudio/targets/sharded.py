@@ -3,9 +3,9 @@
 Each rank builds its own shard (``shard_indices``: images ``i % world_size == rank``) into the cache, exactly as
 one process builds all of them (``builder.build_training_targets``, the reference this path is tested against:
 the entries come out byte for byte the same). Then every rank reads and validates the others' entries. Three
-points where the ranks wait for each other (``RankGroup.exchange``), each also telling every rank whether
-another failed, so that one rank's error (weights missing, an unreadable image) stops all of them at once with
-that rank's message instead of leaving them waiting:
+points where the ranks wait for each other (``agreed_step`` over ``RankGroup.exchange``), each also telling every
+rank whether another failed, so that one rank's error (weights missing, an unreadable image) stops all of them at
+once with that rank's message instead of leaving them waiting:
 
 1. every rank has read its shard's cache and checked the weights it needs: nobody computes if anybody cannot;
 2. every rank has written its shard (the barrier): from here every entry should be on disk;
@@ -71,7 +71,7 @@ class RankFailedError(RuntimeError):
     """Another rank could not do its part; this rank stops too (its own work so far is in the cache)."""
 
 
-def _agreed(
+def agreed_step(
     ranks: RankGroup, step: str, action: Callable[[], ResultT], share: Callable[[ResultT], Any]
 ) -> Tuple[ResultT, List[Any]]:
     """Run ``action`` on this rank, then wait for every rank; return the result and every rank's ``share(result)``.
@@ -120,7 +120,7 @@ def _checked(plans: List[TargetPlan]) -> List[TargetPlan]:
 
 def _warn_missing_after_barrier(ranks: RankGroup, plans: List[TargetPlan]) -> None:
     for plan in plans:
-        if plan.pending:
+        if plan.pending and plan.settings is not None:  # None: nothing was read (weights absent, reported next)
             names = [plan.image_paths[index].name for index in plan.pending]
             listed = ", ".join(names[:MAX_LISTED_IMAGES]) + (" ..." if len(names) > MAX_LISTED_IMAGES else "")
             LOGGER.warning(
@@ -159,11 +159,11 @@ def build_targets_across_ranks(
         shown = progress and bool(chosen)  # no empty bars (a single process has no other ranks' entries)
         return _plans(chosen, segmenter, encoder, extractor, cache_dir, overlap_policy, shown, label, keep)
 
-    own_plans, _ = _agreed(
+    own_plans, _ = agreed_step(
         ranks, "reading its shard's cached targets and checking weights", lambda: _checked(plans(own, True)),
         share=lambda result: None,
     )
-    own_entries, without_masks = _agreed(
+    own_entries, without_masks = agreed_step(
         ranks, "building its shard", lambda: [plan.complete() for plan in own_plans],
         share=lambda entries: images_without_masks([paths[index] for index in own], entries[0]),
     )
@@ -175,7 +175,7 @@ def build_targets_across_ranks(
             plan.complete()
         return other_plans
 
-    other_plans, reports = _agreed(
+    other_plans, reports = agreed_step(
         ranks, "reading the other ranks' targets", read_others,
         share=lambda other_plans: [
             ShardReport(ranks.rank, mine.kind, len(own), mine.num_cached, len(mine.pending), len(theirs.image_paths),
