@@ -114,8 +114,10 @@ class O3DRFDataManager(VanillaDataManager[O3DRFInputDataset]):
             raise ValueError(
                 f"cached embeddings are {targets.embedding_dim}-d but the encoder gives {self.backends.embedding_dim}-d"
             )
-        if torch.cuda.is_available():
-            torch.cuda.empty_cache()  # SAM/CLIP/DINO were released by the build
+        if str(self.device).startswith("cuda"):
+            # SAM/CLIP/DINO were released by the build; on this rank's GPU (nerfstudio never sets the current device)
+            with torch.cuda.device(self.device):
+                torch.cuda.empty_cache()
         return targets.to(self.device)
 
     def next_train(self, step: int) -> Tuple[RayBundle, Dict]:
