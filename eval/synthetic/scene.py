@@ -5,6 +5,9 @@ is a watertight triangle mesh resting on the floor (its lowest vertex at z = 0),
 object shares, so one instance id per class. Sizes, colours, rotations about +Z and floor positions are jittered
 from the seed; objects keep a gap between their floor footprints, so no two interpenetrate.
 
+The types (``Scene``, ``SceneObject``, the textures) are shared with the indoor room of ``room.py``, whose objects
+also carry their native quads and where one class may have several instances (two chairs).
+
 Vertices are rounded to float32 when the scene is built because the meshes are written as float32 PLY: the
 rendered geometry and the stored ground truth are then the same numbers.
 """
@@ -12,11 +15,13 @@ rendered geometry and the stored ground truth are then the same numbers.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, List, Tuple
+from typing import Callable, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 import trimesh
 from jaxtyping import Float
+
+from o3drf_eval.synthetic.quads import QuadMesh
 
 FLOOR_HALF_EXTENT = 0.8
 """The floor is a 1.6 m x 1.6 m slab."""
@@ -57,41 +62,101 @@ class CheckerTexture:
         return np.where(parity == 0, 1.0, self.dark_factor)
 
 
+def class_slug(name: str) -> str:
+    """File-name form of a class name (``meshes/<slug>.ply``)."""
+    return name.replace(" ", "_")
+
+
+@dataclass(frozen=True)
+class CellNoiseTexture:
+    """Albedo times a pseudo-random brightness per cubic cell: texture without the checker's period, so a wall
+    several metres wide has no two alike patches (an integer hash of the cell, seeded per object)."""
+
+    cell: float
+    """Side of one cell (metres)."""
+    low: float
+    """Darkest multiplier; brightnesses are uniform in [low, 1]."""
+    offset: Tuple[float, float, float]
+    """Shifts the cells; the room puts its walls, floor and ceiling half a cell away from every cell boundary."""
+    seed: int
+
+    def factor(self, points: Float[np.ndarray, "N 3"]) -> Float[np.ndarray, " N"]:
+        cells = np.floor((points - np.asarray(self.offset)) / self.cell).astype(np.int64).astype(np.uint64)
+        # A multiply-xorshift integer hash (wrapping uint64 arithmetic); any well-mixed hash would do.
+        seed_mix = np.uint64((self.seed * 0x27D4EB2F165667C5) % (1 << 64))
+        mixed = (
+            cells[:, 0] * np.uint64(0x9E3779B97F4A7C15)
+            ^ cells[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F)
+            ^ cells[:, 2] * np.uint64(0x165667B19E3779F9)
+            ^ seed_mix
+        )
+        mixed ^= mixed >> np.uint64(29)
+        mixed *= np.uint64(0xBF58476D1CE4E5B9)
+        mixed ^= mixed >> np.uint64(32)
+        unit = (mixed >> np.uint64(40)).astype(np.float64) / float(1 << 24)
+        return self.low + (1.0 - self.low) * unit
+
+
+@dataclass(frozen=True)
+class ProductTexture:
+    """Several textures at once (e.g. floor tiles times a fine grain): the product of their factors."""
+
+    parts: Tuple[Union[CheckerTexture, CellNoiseTexture], ...]
+
+    def factor(self, points: Float[np.ndarray, "N 3"]) -> Float[np.ndarray, " N"]:
+        result = np.ones(len(points))
+        for part in self.parts:
+            result = result * part.factor(points)
+        return result
+
+
+Texture = Union[CheckerTexture, CellNoiseTexture, ProductTexture]
+
+
 @dataclass(frozen=True)
 class SceneObject:
-    """One labelled object (or the floor)."""
+    """One labelled object instance (or the tabletop's floor)."""
 
     name: str
-    """Class name, unique within the scene."""
+    """Class name; unique in the tabletop, shared by the instances of one class in the room (two chairs)."""
     instance_id: int
-    """Value of its pixels in the instance maps (0 is background)."""
+    """Value of its pixels in the instance maps (0 is background); unique per object."""
     mesh: trimesh.Trimesh
-    """Watertight, world frame, metres."""
+    """World frame, metres: watertight when ``closed``, else a single-sided open surface."""
     albedo: Tuple[float, float, float]
     """Linear RGB in [0, 1] before texture and shading."""
-    texture: CheckerTexture
+    texture: Texture
     evaluate: bool
     """Whether the 3D evaluation scores it (the floor is labelled, so its pixels get targets, but not scored)."""
+    quads: Optional[QuadMesh] = None
+    """The native quads ``mesh`` was triangulated from (the room, for Replica's quad mesh); None: triangles only."""
+    closed: bool = True
+    """False for the room's walls, floor and ceiling: open surfaces, as Replica's scans are."""
 
     @property
     def slug(self) -> str:
-        """File-name form of the class name."""
-        return self.name.replace(" ", "_")
+        return class_slug(self.name)
 
 
 @dataclass(frozen=True)
 class Scene:
     seed: int
     objects: Tuple[SceneObject, ...]
-    """The floor first, then the objects, instance ids 1, 2, ... in order."""
+    """Instance ids 1, 2, ... in order (the tabletop: the floor first, then the objects)."""
     centre: Tuple[float, float, float]
-    """Look-at point of the cameras."""
+    """Look-at point of the tabletop's cameras; the middle of the room."""
 
-    def object_by_name(self, name: str) -> SceneObject:
-        for obj in self.objects:
-            if obj.name == name:
-                return obj
-        raise KeyError(f"no object named '{name}' in the scene; names: {[o.name for o in self.objects]}")
+    def class_names(self) -> List[str]:
+        """Distinct class names in instance-id order."""
+        return list(dict.fromkeys(obj.name for obj in self.objects))
+
+    def class_meshes(self) -> Dict[str, trimesh.Trimesh]:
+        """One mesh per class: its instances' meshes together (the ground truth of a class query)."""
+        meshes = {}
+        for name in self.class_names():
+            instances = [obj.mesh for obj in self.objects if obj.name == name]
+            meshes[name] = instances[0] if len(instances) == 1 else trimesh.util.concatenate(instances)
+        return meshes
 
 
 @dataclass(frozen=True)

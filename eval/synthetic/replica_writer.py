@@ -1,0 +1,154 @@
+"""Writing a synthetic scene in Replica's exact formats, beside its nerfstudio dataset (the indoor room).
+
+What the two releases of Replica hold, and what ``replica-data`` and ``o3drf-eval replica`` read::
+
+    <scene>/
+    ├── cam_params.json                {"camera": {"w", "h", "fx", "fy", "cx", "cy", "scale"}} (NICE-SLAM)
+    ├── traj.txt                       one row-major 4x4 camera-to-world per line, OpenCV camera axes (NICE-SLAM)
+    ├── results/frame000000.jpg        RGB (NICE-SLAM)
+    ├── results/depth000000.png        uint16 z-depth, metres x 6553.5 (NICE-SLAM)
+    └── habitat/
+        ├── mesh_semantic.ply          quad faces (vertex_indices lists of 4) with a per-face object_id
+        └── info_semantic.json         objects[] (id, class_id, class_name), classes[] (id, name)
+
+NICE-SLAM's principal point counts pixel centres as integers (cx = 599.5 for its 1200-pixel-wide images),
+while nerfstudio and the renderer put pixel ``i``'s centre at ``i + 0.5``: the file therefore holds the
+renderer's principal point minus half a pixel. The world frame is the scene's own (z up), as Replica's is.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+from typing import Any, Dict, List
+
+import cv2
+import numpy as np
+from jaxtyping import Float
+from plyfile import PlyData, PlyElement
+
+from o3drf_eval.atomic import write_bytes_atomic
+from o3drf_eval.synthetic.render import PinholeIntrinsics, RenderedView
+from o3drf_eval.synthetic.scene import Scene
+
+DEPTH_SCALE = 6553.5
+"""Units per metre of NICE-SLAM's depth PNGs."""
+JPEG_QUALITY = 95
+TRAJECTORY_FILE = "traj.txt"
+CAM_PARAMS_FILE = "cam_params.json"
+SEMANTIC_MESH_FILE = "habitat/mesh_semantic.ply"
+INFO_SEMANTIC_FILE = "habitat/info_semantic.json"
+_OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def frame_image_file(index: int) -> str:
+    return f"results/frame{index:06d}.jpg"
+
+
+def frame_depth_file(index: int) -> str:
+    return f"results/depth{index:06d}.png"
+
+
+def replica_files(num_views: int) -> List[str]:
+    """Every file ``write_replica_frame`` and ``write_replica_scene`` write, relative to the scene folder."""
+    frames = [name for i in range(num_views) for name in (frame_image_file(i), frame_depth_file(i))]
+    return frames + [TRAJECTORY_FILE, CAM_PARAMS_FILE, SEMANTIC_MESH_FILE, INFO_SEMANTIC_FILE]
+
+
+def nice_slam_camera(intrinsics: PinholeIntrinsics) -> Dict[str, float]:
+    """``cam_params.json``'s camera: the principal point in NICE-SLAM's integer-pixel-centre convention."""
+    return {
+        "w": intrinsics.width, "h": intrinsics.height, "fx": intrinsics.fx, "fy": intrinsics.fy,
+        "cx": intrinsics.cx - 0.5, "cy": intrinsics.cy - 0.5, "scale": DEPTH_SCALE,
+    }
+
+
+def depth_png(depth: Float[np.ndarray, "H W"]) -> np.ndarray:
+    units = np.round(depth * DEPTH_SCALE)
+    if units.max(initial=0) > np.iinfo(np.uint16).max:
+        raise ValueError(f"depth {depth.max():.3f} m exceeds the {np.iinfo(np.uint16).max / DEPTH_SCALE:.1f} m a "
+                         "Replica depth PNG holds")
+    return units.astype(np.uint16)
+
+
+def _encoded(extension: str, image: np.ndarray, *options: int) -> bytes:
+    ok, encoded = cv2.imencode(extension, image, list(options))
+    if not ok:
+        raise RuntimeError(f"{extension} encoding failed for an image of shape {image.shape} and dtype {image.dtype}")
+    return encoded.tobytes()
+
+
+def write_replica_frame(out_dir: Path, index: int, view: RenderedView) -> None:
+    rgb = cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR)
+    write_bytes_atomic(out_dir / frame_image_file(index), _encoded(".jpg", rgb, cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY))
+    write_bytes_atomic(out_dir / frame_depth_file(index), _encoded(".png", depth_png(view.depth)))
+
+
+def trajectory_text(camera_to_world_opengl: Float[np.ndarray, "N 4 4"]) -> str:
+    """``traj.txt``: the poses with OpenCV camera axes (y down, z forward), 16 numbers per line, row-major."""
+    lines = []
+    for pose in camera_to_world_opengl:
+        opencv = pose @ _OPENGL_TO_OPENCV
+        lines.append(" ".join(f"{value:.17g}" for value in opencv.reshape(-1)))
+    return "\n".join(lines) + "\n"
+
+
+def semantic_mesh_bytes(scene: Scene) -> bytes:
+    """Every object's quads in one binary PLY, as the original release's ``habitat/mesh_semantic.ply``: vertices
+    with normals and colour, faces with ``vertex_indices`` (4 each) and ``object_id`` (the instance id)."""
+    missing = [obj.name for obj in scene.objects if obj.quads is None]
+    if missing:
+        raise ValueError(f"Replica's semantic mesh stores quads; objects {missing} were built from triangles only")
+    vertex_dtype = [(axis, "f4") for axis in ("x", "y", "z", "nx", "ny", "nz")] + [(c, "u1") for c in ("red", "green", "blue")]
+    vertices, faces, offset = [], [], 0
+    for obj in scene.objects:
+        part = np.zeros(len(obj.quads.vertices), dtype=vertex_dtype)
+        for axis, column in zip(("x", "y", "z"), obj.quads.vertices.T):
+            part[axis] = column
+        for axis, column in zip(("nx", "ny", "nz"), np.asarray(obj.mesh.vertex_normals).T):
+            part[axis] = column
+        for channel, value in zip(("red", "green", "blue"), obj.albedo):
+            part[channel] = int(round(value * 255))
+        quads = np.zeros(len(obj.quads.quads), dtype=[("vertex_indices", "i4", (4,)), ("object_id", "i4")])
+        quads["vertex_indices"] = obj.quads.quads + offset
+        quads["object_id"] = obj.instance_id
+        vertices.append(part)
+        faces.append(quads)
+        offset += len(part)
+    elements = [
+        PlyElement.describe(np.concatenate(vertices), "vertex"),
+        PlyElement.describe(np.concatenate(faces), "face", len_types={"vertex_indices": "u1"},
+                            val_types={"vertex_indices": "i4"}),
+    ]
+    # In memory first, so that the file itself is written atomically.
+    stream = io.BytesIO()
+    PlyData(elements, text=False, byte_order="<").write(stream)
+    return stream.getvalue()
+
+
+def info_semantic(scene: Scene) -> Dict[str, Any]:
+    """``habitat/info_semantic.json``: one class per distinct name (ids 1, 2, ... in order of first use), one
+    object per instance, and ``id_to_label`` (object id -> class id, 0 where no object has that id)."""
+    class_ids = {name: index for index, name in enumerate(scene.class_names(), start=1)}
+    objects = [
+        {"id": obj.instance_id, "class_id": class_ids[obj.name], "class_name": obj.name} for obj in scene.objects
+    ]
+    id_to_label = [0] * (max(obj.instance_id for obj in scene.objects) + 1)
+    for obj in scene.objects:
+        id_to_label[obj.instance_id] = class_ids[obj.name]
+    return {
+        "classes": [{"id": class_id, "name": name} for name, class_id in class_ids.items()],
+        "objects": objects,
+        "id_to_label": id_to_label,
+    }
+
+
+def write_replica_scene(
+    out_dir: Path, scene: Scene, intrinsics: PinholeIntrinsics, camera_to_world_opengl: Float[np.ndarray, "N 4 4"]
+) -> None:
+    """Everything but the frames: trajectory, camera parameters, the semantic quad mesh and its object table."""
+    write_bytes_atomic(out_dir / TRAJECTORY_FILE, trajectory_text(camera_to_world_opengl).encode("utf-8"))
+    write_bytes_atomic(out_dir / CAM_PARAMS_FILE, (json.dumps({"camera": nice_slam_camera(intrinsics)}, indent=2) + "\n").encode())
+    write_bytes_atomic(out_dir / SEMANTIC_MESH_FILE, semantic_mesh_bytes(scene))
+    write_bytes_atomic(out_dir / INFO_SEMANTIC_FILE, (json.dumps(info_semantic(scene), indent=2) + "\n").encode())
