@@ -245,9 +245,11 @@ def test_existing_scene_is_reused_and_conflicts_are_errors(tmp_path: Path) -> No
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("keep me")
-    with pytest.raises(SceneFolderError, match="scene.json"):
-        generate_scene(foreign, **small)
-    generate_scene(foreign, overwrite=True, **small)
+    for overwrite in (False, True):
+        with pytest.raises(SceneFolderError, match="scene.json") as error:
+            generate_scene(foreign, overwrite=overwrite, **small)
+        assert "--overwrite" not in str(error.value)
+    assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
     assert (foreign / "notes.txt").read_text() == "keep me"
 
 
@@ -258,6 +260,6 @@ def test_cli_parses_the_documented_flags(tmp_path: Path) -> None:
     )
     out = main(args)
     assert _read_json(out / "scene.json")["parameters"] == {
-        "format_version": 1, "seed": 4, "num_views": 3, "width": 24, "height": 16,
+        "format_version": 2, "layout": "tabletop", "seed": 4, "num_views": 3, "width": 24, "height": 16,
     }
     assert cv2.imread(str(out / "images" / "frame_00002.png")).shape == (16, 24, 3)

@@ -1,39 +1,45 @@
-"""``o3drf-synth``: write the synthetic scene of a seed as a nerfstudio dataset with ground truth."""
+"""``o3drf-synth``: write a synthetic scene of a seed as a nerfstudio dataset with ground truth."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
 import tyro
 
-from o3drf_eval.synthetic.dataset import SceneFolderError, generate_scene
+from o3drf_eval.synthetic.dataset import Layout, SceneFolderError, generate_scene
 
 
 @dataclass
 class SynthArgs:
-    """Render the procedural tabletop scene (images, depth, instance masks, GT meshes, labels.json)."""
+    """Render a synthetic scene (images, depth, instance masks, GT meshes, labels.json): the tabletop, or an
+    indoor room scanned from inside that is also written in Replica's formats."""
 
     out: Path
-    """Output folder (a nerfstudio dataset: train with --data OUT)."""
+    """Output folder: a new or empty folder, or one o3drf-synth wrote (train with --data OUT)."""
+    layout: Layout = "tabletop"
+    """tabletop: labelled primitives on a floor, cameras around them; room: a furnished 5 x 4 x 2.6 m room
+    scanned from inside, also in Replica's formats (replica-data, o3drf-eval replica)."""
     seed: int = 0
-    """Scene seed: object sizes, colours, rotations and positions."""
-    num_views: int = 64
-    """Number of cameras on the hemisphere around the scene."""
-    width: int = 160
-    """Image width in pixels."""
-    height: int = 120
-    """Image height in pixels."""
+    """Scene seed: sizes, colours, textures, positions (and the room's camera path)."""
+    num_views: Optional[int] = None
+    """Number of cameras; default 64 (tabletop) or 120 (room)."""
+    width: Optional[int] = None
+    """Image width in pixels; default 160 (tabletop) or 320 (room)."""
+    height: Optional[int] = None
+    """Image height in pixels; default 120 (tabletop) or 180 (room)."""
     overwrite: bool = False
-    """Replace a different or incomplete scene in OUT (only the generator's own files are removed)."""
+    """Regenerate a scene o3drf-synth wrote in OUT with other parameters, or whose generation did not finish:
+    only the files its scene.json lists are removed. A folder o3drf-synth did not write is never touched."""
 
 
 def main(args: SynthArgs) -> Path:
     out = generate_scene(
         args.out, seed=args.seed, num_views=args.num_views, width=args.width, height=args.height,
-        overwrite=args.overwrite,
+        overwrite=args.overwrite, layout=args.layout,
     )
-    print(f"Synthetic scene (seed {args.seed}) in {out}")
+    print(f"Synthetic {args.layout} (seed {args.seed}) in {out}")
     return out
 
 

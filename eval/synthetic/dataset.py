@@ -1,23 +1,28 @@
-"""Writing the synthetic scene as a nerfstudio dataset with ground truth, and reusing one already written.
+"""Writing a synthetic scene as a nerfstudio dataset with ground truth, and reusing one already written.
 
-Layout of the output folder::
+Two layouts: ``tabletop`` (objects on a floor slab, cameras on a hemisphere around them) and ``room`` (an
+indoor room scanned from inside, ``room.py``), which is ALSO written in Replica's formats (``replica_writer``)
+in the same folder. Layout of the output folder::
 
     transforms.json        nerfstudio cameras (OPENCV model, zero distortion), per frame: file_path,
                            transform_matrix (camera-to-world, OpenGL axes), depth_file_path, instance_file_path
-    images/frame_00000.png RGB uint8
-    depth/frame_00000.png  uint16 z-depth in millimetres (0 = no surface), depth_unit_scale_factor 0.001
-    instances/frame_00000.png  uint16 instance id per pixel (0 = background)
-    labels.json            {"units": "metres", "classes": [{"id", "name", "mesh", "evaluate"}, ...]}
-    meshes/<slug>.ply      one watertight ground-truth mesh per class, in the frame of transforms.json
-    scene.json             the generation parameters; written last, so its presence marks a complete scene
+    images/<stem>.png      RGB uint8
+    depth/<stem>.png       uint16 z-depth in millimetres (0 = no surface), depth_unit_scale_factor 0.001
+    instances/<stem>.png   uint16 instance id per pixel (0 = background)
+    labels.json            {"units": "metres", "classes": [{"id", "name", "mesh", "evaluate"}, ...]}, one entry
+                           per instance id (the room's two chairs: two ids, one name)
+    meshes/<slug>.ply      one ground-truth mesh per class, in the frame of transforms.json
+    scene.json             the marker (``scene_folder``): generator, parameters, complete, the files written
+    (room only) results/, traj.txt, cam_params.json, habitat/   Replica's formats, see ``replica_writer``
+
+Frame stems: ``frame_00000`` (tabletop), ``frame000000`` (room: Replica's own numbering, so that one
+``instances/frame000000.png`` serves both ``images/frame000000.png`` and ``results/frame000000.jpg``).
 """
 
 from __future__ import annotations
 
-import json
-import shutil
 from pathlib import Path
-from typing import Any, Dict, List
+from typing import Any, Dict, List, Literal, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -26,6 +31,7 @@ from rich.console import Console
 from rich.progress import track
 
 from o3drf_eval.atomic import write_bytes_atomic
+from o3drf_eval.synthetic import replica_writer, room
 from o3drf_eval.synthetic.render import (
     CAMERA_DISTANCE,
     ELEVATION_RANGE_DEG,
@@ -34,19 +40,28 @@ from o3drf_eval.synthetic.render import (
     SceneRayCaster,
     hemisphere_poses,
 )
-from o3drf_eval.synthetic.scene import Scene, build_scene
+from o3drf_eval.synthetic.scene import Scene, build_scene, class_slug
+from o3drf_eval.synthetic.scene_folder import (
+    SceneFolderError,
+    describe_mismatch,
+    is_reusable,
+    json_bytes,
+    read_marker,
+    refuse_foreign_folder,
+    remove_own_files,
+    write_marker,
+)
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 """Bump when the generator's output changes for the same parameters, so old folders are not silently reused."""
 DEPTH_UNIT_SCALE_FACTOR = 0.001
-SCENE_FILE = "scene.json"
-GENERATED_ENTRIES = ("images", "depth", "instances", "meshes", "transforms.json", "labels.json", SCENE_FILE)
+Layout = Literal["tabletop", "room"]
+LAYOUT_DEFAULTS: Dict[str, Tuple[int, int, int]] = {"tabletop": (64, 160, 120), "room": (120, 320, 180)}
+"""Views, width and height of each layout when not given."""
+
+__all__ = ["SceneFolderError", "generate_scene", "LAYOUT_DEFAULTS"]
 
 CONSOLE = Console()
-
-
-class SceneFolderError(RuntimeError):
-    """The output folder holds something other than a complete scene with the requested parameters."""
 
 
 def _png_bytes(image: np.ndarray) -> bytes:
@@ -58,54 +73,8 @@ def _png_bytes(image: np.ndarray) -> bytes:
     return encoded.tobytes()
 
 
-def _json_bytes(content: Any) -> bytes:
-    return (json.dumps(content, indent=2) + "\n").encode("utf-8")
-
-
-def _parameters(seed: int, num_views: int, width: int, height: int) -> Dict[str, Any]:
-    return {"format_version": FORMAT_VERSION, "seed": seed, "num_views": num_views, "width": width, "height": height}
-
-
-def _expected_files(out_dir: Path) -> List[Path]:
-    """Every file a complete scene has, read from its own transforms.json and labels.json."""
-    files = [out_dir / "transforms.json", out_dir / "labels.json"]
-    transforms = json.loads((out_dir / "transforms.json").read_text())
-    for frame in transforms["frames"]:
-        files += [out_dir / frame[key] for key in ("file_path", "depth_file_path", "instance_file_path")]
-    labels = json.loads((out_dir / "labels.json").read_text())
-    files += [out_dir / entry["mesh"] for entry in labels["classes"]]
-    return files
-
-
-def _check_reusable(out_dir: Path, parameters: Dict[str, Any]) -> None:
-    """Raises unless ``out_dir`` holds a complete scene generated with ``parameters``."""
-    how = "pass --overwrite (overwrite=True) to regenerate it, or choose another folder"
-    try:
-        recorded = json.loads((out_dir / SCENE_FILE).read_text())["parameters"]
-    except (OSError, ValueError, KeyError) as error:
-        raise SceneFolderError(f"'{out_dir / SCENE_FILE}' is unreadable ({error}); {how}") from error
-    if recorded != parameters:
-        raise SceneFolderError(
-            f"'{out_dir}' holds a synthetic scene generated with {recorded}, not the requested {parameters}; {how}"
-        )
-    try:
-        missing = [str(path) for path in _expected_files(out_dir) if not path.is_file()]
-    except (OSError, ValueError, KeyError) as error:
-        raise SceneFolderError(f"the synthetic scene in '{out_dir}' is incomplete ({error}); {how}") from error
-    if missing:
-        raise SceneFolderError(
-            f"the synthetic scene in '{out_dir}' is incomplete: {len(missing)} files missing, e.g. {missing[:3]}; {how}"
-        )
-
-
-def _remove_generated(out_dir: Path) -> None:
-    """Removes only what this generator writes, never anything else the folder holds."""
-    for name in GENERATED_ENTRIES:
-        path = out_dir / name
-        if path.is_dir():
-            shutil.rmtree(path)
-        elif path.exists():
-            path.unlink()
+def frame_stem(layout: Layout, index: int) -> str:
+    return f"frame{index:06d}" if layout == "room" else f"frame_{index:05d}"
 
 
 def _labels(scene: Scene) -> Dict[str, Any]:
@@ -118,10 +87,10 @@ def _labels(scene: Scene) -> Dict[str, Any]:
     }
 
 
-def _transforms(intrinsics: PinholeIntrinsics, poses: np.ndarray) -> Dict[str, Any]:
+def _transforms(intrinsics: PinholeIntrinsics, poses: np.ndarray, layout: Layout) -> Dict[str, Any]:
     frames = []
     for index, pose in enumerate(poses):
-        stem = f"frame_{index:05d}"
+        stem = frame_stem(layout, index)
         frames.append(
             {
                 "file_path": f"images/{stem}.png",
@@ -154,67 +123,109 @@ def _depth_millimetres(depth: np.ndarray) -> np.ndarray:
     return millimetres.astype(np.uint16)
 
 
+def _build(layout: Layout, seed: int, num_views: int, width: int, height: int):
+    """The scene, its cameras and what the marker records about them."""
+    if layout == "tabletop":
+        scene = build_scene(seed)
+        intrinsics = PinholeIntrinsics.from_fov(width, height, HORIZONTAL_FOV_DEG)
+        poses = hemisphere_poses(num_views, np.asarray(scene.centre))
+        record = {
+            "scene_centre": list(scene.centre),
+            "camera_distance": CAMERA_DISTANCE,
+            "elevation_range_deg": list(ELEVATION_RANGE_DEG),
+            "horizontal_fov_deg": HORIZONTAL_FOV_DEG,
+        }
+    else:
+        scene, room_layout = room.build_room(seed)
+        intrinsics = PinholeIntrinsics.from_fov(width, height, room.HORIZONTAL_FOV_DEG)
+        poses = room.room_trajectory(scene, room_layout, num_views)
+        record = {
+            "room_size": list(room_layout.size),
+            "camera_heights": list(room.CAMERA_HEIGHTS),
+            "horizontal_fov_deg": room.HORIZONTAL_FOV_DEG,
+            "replica_formats": True,
+        }
+    return scene, intrinsics, poses, {**record, "world_up": [0.0, 0.0, 1.0]}
+
+
+def _planned_files(layout: Layout, scene: Scene, num_views: int) -> List[str]:
+    files = ["transforms.json", "labels.json"]
+    files += [f"meshes/{obj.slug}.ply" for obj in scene.objects]
+    for index in range(num_views):
+        stem = frame_stem(layout, index)
+        files += [f"images/{stem}.png", f"depth/{stem}.png", f"instances/{stem}.png"]
+    if layout == "room":
+        files += replica_writer.replica_files(num_views)
+    return sorted(set(files))
+
+
 def generate_scene(
     out_dir: Path | str,
     seed: int = 0,
-    num_views: int = 64,
-    width: int = 160,
-    height: int = 120,
+    num_views: Optional[int] = None,
+    width: Optional[int] = None,
+    height: Optional[int] = None,
     overwrite: bool = False,
+    layout: Layout = "tabletop",
 ) -> Path:
-    """Render the synthetic scene of ``seed`` into ``out_dir`` (a nerfstudio dataset with ground truth).
+    """Render the synthetic scene of ``layout`` and ``seed`` into ``out_dir`` (a nerfstudio dataset with ground
+    truth; the room also in Replica's formats). ``num_views``, ``width``, ``height`` default per layout
+    (``LAYOUT_DEFAULTS``).
 
-    A folder that already holds a complete scene with the same parameters is reused as it is. A folder with a
-    different or incomplete scene, or with other files but no scene, is an error unless ``overwrite``, which
-    replaces the generator's own files only. Same arguments give byte-identical files.
+    A folder that already holds a complete scene with the same parameters is reused as it is. A folder this
+    generator wrote with other parameters, or whose generation did not finish, is an error unless ``overwrite``,
+    which removes exactly the files its ``scene.json`` lists and nothing else. Any other non-empty folder is
+    always an error: the generator never writes into someone else's data. Same arguments give byte-identical
+    files.
 
     Returns:
         ``out_dir`` as a Path.
     """
+    if layout not in LAYOUT_DEFAULTS:
+        raise ValueError(f"layout must be one of {sorted(LAYOUT_DEFAULTS)}, got {layout!r}")
+    default_views, default_width, default_height = LAYOUT_DEFAULTS[layout]
+    num_views = default_views if num_views is None else num_views
+    width = default_width if width is None else width
+    height = default_height if height is None else height
     out_dir = Path(out_dir)
     if num_views < 1 or width < 1 or height < 1:
         raise ValueError(f"num_views, width and height must be >= 1, got {num_views}, {width}, {height}")
-    parameters = _parameters(seed, num_views, width, height)
+    parameters = {"format_version": FORMAT_VERSION, "layout": layout, "seed": seed, "num_views": num_views,
+                  "width": width, "height": height}
     if out_dir.exists() and not out_dir.is_dir():
         raise SceneFolderError(f"'{out_dir}' exists and is not a folder")
-    if out_dir.is_dir() and overwrite:
-        _remove_generated(out_dir)
-    elif (out_dir / SCENE_FILE).exists():
-        _check_reusable(out_dir, parameters)
-        CONSOLE.print(f"Reusing the synthetic scene in '{out_dir}' (seed {seed}).")
+    marker = read_marker(out_dir)
+    if marker is None:
+        refuse_foreign_folder(out_dir)
+    elif is_reusable(out_dir, marker, parameters):
+        CONSOLE.print(f"Reusing the synthetic scene in '{out_dir}' ({layout}, seed {seed}).")
         return out_dir
-    elif out_dir.is_dir() and any(out_dir.iterdir()):
-        raise SceneFolderError(
-            f"'{out_dir}' is not empty and holds no {SCENE_FILE} (a scene whose generation did not finish, or "
-            "another dataset); pass --overwrite (overwrite=True) to write the synthetic scene there anyway, "
-            "or choose an empty folder"
-        )
+    elif not overwrite:
+        raise SceneFolderError(describe_mismatch(out_dir, marker, parameters))
+    else:
+        remove_own_files(out_dir, marker)
     out_dir.mkdir(parents=True, exist_ok=True)
 
-    scene = build_scene(seed)
-    for obj in scene.objects:
-        write_bytes_atomic(out_dir / "meshes" / f"{obj.slug}.ply", trimesh.exchange.ply.export_ply(obj.mesh))
+    scene, intrinsics, poses, record = _build(layout, seed, num_views, width, height)
+    record = {"parameters": parameters, **record}
+    planned = _planned_files(layout, scene, num_views)
+    write_marker(out_dir, record, planned, complete=False)
+    for name, mesh in scene.class_meshes().items():
+        write_bytes_atomic(out_dir / "meshes" / f"{class_slug(name)}.ply", trimesh.exchange.ply.export_ply(mesh))
 
-    intrinsics = PinholeIntrinsics.from_fov(width, height)
-    poses = hemisphere_poses(num_views, np.asarray(scene.centre))
     caster = SceneRayCaster(scene)
-    for index in track(range(num_views), description="Rendering the synthetic scene", console=CONSOLE):
+    for index in track(range(num_views), description=f"Rendering the synthetic {layout}", console=CONSOLE):
         view = caster.render(poses[index], intrinsics)
-        stem = f"frame_{index:05d}"
+        stem = frame_stem(layout, index)
         write_bytes_atomic(out_dir / "images" / f"{stem}.png", _png_bytes(view.rgb))
         write_bytes_atomic(out_dir / "depth" / f"{stem}.png", _png_bytes(_depth_millimetres(view.depth)))
         write_bytes_atomic(out_dir / "instances" / f"{stem}.png", _png_bytes(view.instance))
+        if layout == "room":
+            replica_writer.write_replica_frame(out_dir, index, view)
 
-    write_bytes_atomic(out_dir / "transforms.json", _json_bytes(_transforms(intrinsics, poses)))
-    write_bytes_atomic(out_dir / "labels.json", _json_bytes(_labels(scene)))
-    scene_record = {
-        "generator": "o3drf-synth",
-        "parameters": parameters,
-        "scene_centre": list(scene.centre),
-        "camera_distance": CAMERA_DISTANCE,
-        "elevation_range_deg": list(ELEVATION_RANGE_DEG),
-        "horizontal_fov_deg": HORIZONTAL_FOV_DEG,
-        "world_up": [0.0, 0.0, 1.0],
-    }
-    write_bytes_atomic(out_dir / SCENE_FILE, _json_bytes(scene_record))
+    if layout == "room":
+        replica_writer.write_replica_scene(out_dir, scene, intrinsics, poses)
+    write_bytes_atomic(out_dir / "transforms.json", json_bytes(_transforms(intrinsics, poses, layout)))
+    write_bytes_atomic(out_dir / "labels.json", json_bytes(_labels(scene)))
+    write_marker(out_dir, record, planned, complete=True)
     return out_dir
