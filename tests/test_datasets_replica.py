@@ -152,7 +152,7 @@ def test_dataparser_cameras_match_traj_after_undoing_transform(tmp_path):
     from o3drf_nerfstudio.data.replica_dataparser import ReplicaDataParserConfig
 
     scene = make_scene(tmp_path)
-    parser = ReplicaDataParserConfig(data=scene, num_frames=0, eval_interval=3).setup()
+    parser = ReplicaDataParserConfig(data=scene, num_frames=0, eval_interval=3, scene_bounds="cameras").setup()
     train = parser.get_dataparser_outputs("train")
     evaluation = parser.get_dataparser_outputs("val")
 

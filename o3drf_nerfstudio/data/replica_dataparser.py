@@ -4,6 +4,11 @@
 does) with every 8th of them held out for evaluation. The poses are only centred and scaled by default: the
 release's world frame is already gravity-aligned (z up), so keeping its axes makes the trained scene and the
 ground-truth mesh differ by a translation and a scale alone.
+
+Replica is scanned from inside its rooms: fitting the camera centres into [-1, 1] (nerfstudio's default) leaves
+the walls and most furniture far outside that cube, in nerfacto's contracted space. By default the scene is
+therefore fitted by its depth maps instead (``scene_bounds depth``): the bounding box of the back-projected
+depth becomes the scene box, centred and scaled into [-1, 1] (docs/DESIGN.md, "Replica's scene bounds").
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Optional, Type
 
+import numpy as np
 import torch
 from PIL import Image
 
@@ -22,7 +28,10 @@ from nerfstudio.plugins.registry_dataparser import DataParserSpecification
 from nerfstudio.utils.rich_utils import CONSOLE
 from o3drf_nerfstudio.data.pose_normalisation import (
     CenterMethod,
+    FitBox,
     OrientationMethod,
+    depth_points,
+    fit_box,
     normalise_poses,
     select_split,
     split_indices,
@@ -55,15 +64,25 @@ class ReplicaDataParserConfig(DataParserConfig):
     """interval: every eval_interval-th of the chosen frames is held out; all: every frame in both splits."""
     eval_interval: int = 8
     """With eval_mode interval: frames 0, n, 2n, ... of the chosen ones are held out."""
+    scene_bounds: Literal["depth", "cameras"] = "depth"
+    """depth: the bounding box of the back-projected depth maps (of the chosen frames) is centred and scaled
+    into [-1, 1] and is the scene box: the whole scan inside nerfacto's uncontracted region. cameras:
+    nerfstudio's fit of the camera centres (orientation_method, center_method, auto_scale_poses, scene_scale).
+    Without depth maps, cameras is used."""
+    depth_stride: int = 8
+    """scene_bounds depth: back-project every n-th pixel of each depth map in x and y."""
+    bounds_margin: float = 0.05
+    """scene_bounds depth: the box's half extents are enlarged by this share of the largest one."""
     orientation_method: OrientationMethod = "none"
-    """nerfstudio's orientation methods; the release is already z-up, hence none."""
+    """scene_bounds cameras: nerfstudio's orientation methods; the release is already z-up, hence none."""
     center_method: CenterMethod = "poses"
+    """scene_bounds cameras: how the poses are centred."""
     auto_scale_poses: bool = True
-    """Scale the camera centres into [-1, 1]."""
+    """scene_bounds cameras: scale the camera centres into [-1, 1]."""
     scale_factor: float = 1.0
     """Extra scale on top of the automatic one."""
     scene_scale: float = 1.0
-    """Half side of the scene box in the dataparser frame."""
+    """scene_bounds cameras: half side of the scene box in the dataparser frame."""
     load_depth: bool = True
     """Pass results/depth*.png on (read by depth-supervised models; ignored by the others)."""
 
@@ -81,6 +100,20 @@ class ReplicaDataParser(DataParser):
             )
             return DEFAULT_REPLICA_CAMERA
         return read_cam_params(path)
+
+    def _depth_box(self, camera_to_world: np.ndarray, depth_files: Optional[list], camera: ReplicaCamera) -> Optional[FitBox]:
+        """The box ``scene_bounds depth`` fits (the same for every split: all chosen frames), or None."""
+        if self.config.scene_bounds == "cameras":
+            return None
+        if not depth_files:
+            CONSOLE.log(
+                f"[yellow]scene_bounds depth: no results/depth*.png in {self.config.data}; fitting the camera "
+                "centres instead (scene_bounds cameras)"
+            )
+            return None
+        points = depth_points(camera_to_world, depth_files, camera.fx, camera.fy, camera.cx, camera.cy,
+                              camera.depth_scale, self.config.depth_stride)
+        return fit_box(points, self.config.bounds_margin)
 
     def _generate_dataparser_outputs(self, split: str = "train", **kwargs) -> DataparserOutputs:
         scene = Path(self.config.data)
@@ -104,12 +137,15 @@ class ReplicaDataParser(DataParser):
         chosen = evenly_spaced_indices(len(frames.images), self.config.num_frames)
         image_filenames = [frames.images[i] for i in chosen]
         depth_filenames = [frames.depths[i] for i in chosen] if frames.depths and self.config.load_depth else None
+        camera_to_world = opencv_to_opengl(trajectory[frames.indices[chosen]])
+        fit = self._depth_box(camera_to_world, [frames.depths[i] for i in chosen] if frames.depths else None, camera)
         poses = normalise_poses(
-            opencv_to_opengl(trajectory[frames.indices[chosen]]),
-            orientation_method=self.config.orientation_method,
+            camera_to_world,
+            orientation_method="none" if fit is not None else self.config.orientation_method,
             center_method=self.config.center_method,
             auto_scale_poses=self.config.auto_scale_poses,
             scale_factor=self.config.scale_factor,
+            fit=fit,
         )
 
         train, evaluation = split_indices(len(chosen), self.config.eval_mode, self.config.eval_interval)
@@ -126,7 +162,10 @@ class ReplicaDataParser(DataParser):
             height=camera.height,
             camera_type=CameraType.PERSPECTIVE,
         )
-        half = self.config.scene_scale
+        if fit is not None:
+            half = torch.from_numpy(fit.half_extent * poses.scale).float()
+        else:
+            half = torch.full((3,), float(self.config.scene_scale))
         metadata = {}
         if depth_filenames is not None:
             metadata = {
@@ -136,7 +175,7 @@ class ReplicaDataParser(DataParser):
         return DataparserOutputs(
             image_filenames=[image_filenames[i] for i in indices],
             cameras=cameras,
-            scene_box=SceneBox(aabb=torch.tensor([[-half] * 3, [half] * 3], dtype=torch.float32)),
+            scene_box=SceneBox(aabb=torch.stack([-half, half])),
             dataparser_transform=poses.transform,
             dataparser_scale=poses.scale,
             metadata=metadata,
