@@ -1,6 +1,9 @@
-"""The registered ``o3drf-nerf`` method (entry point group ``nerfstudio.method_configs``)."""
+"""The registered methods (entry point group ``nerfstudio.method_configs``): ``o3drf-nerf`` and its CPU-sized
+variant ``o3drf-nerf-small`` (as nerfacto-big is a variant of nerfacto)."""
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
 from nerfstudio.configs.base_config import ViewerConfig
@@ -14,6 +17,38 @@ from o3drf_nerfstudio.datamanager import O3DRFDataManagerConfig
 from o3drf_nerfstudio.model import O3DRFModelConfig
 from o3drf_nerfstudio.pipeline import O3DRFPipelineConfig
 
+NERF_METHOD = "o3drf-nerf"
+SMALL_NERF_METHOD = "o3drf-nerf-small"
+NERF_METHODS = (NERF_METHOD, SMALL_NERF_METHOD)
+"""Method names of o3drf-nerf runs (nerfstudio keys a plugin's methods by their method_name)."""
+
+SMALL_MODEL = dict(
+    # DESIGN.md "Measured facts": ~0.33 s per 1024-ray iteration on the 2-core CPU, against 22 s for the full config.
+    implementation="torch",
+    num_proposal_samples_per_ray=(64, 32),
+    num_nerf_samples_per_ray=32,
+    num_levels=8,
+    log2_hashmap_size=15,
+    hidden_dim=32,
+    hidden_dim_color=32,
+    max_res=256,
+    proposal_net_args_list=[
+        {"hidden_dim": 16, "log2_hashmap_size": 15, "num_levels": 5, "max_res": 128, "use_linear": False},
+        {"hidden_dim": 16, "log2_hashmap_size": 15, "num_levels": 5, "max_res": 256, "use_linear": False},
+    ],
+    language_num_levels=8,
+    language_max_res=256,
+    language_log2_hashmap_size=15,
+    language_features_per_level=2,
+    language_hidden_dim=64,
+    language_num_layers=2,
+    num_language_samples=12,
+    eval_num_rays_per_chunk=1 << 13,
+)
+"""The model fields o3drf-nerf-small changes (the proposal schedule besides: see ``small_schedule``)."""
+SMALL_NUM_ITERATIONS = 2000
+SMALL_NUM_RAYS_PER_BATCH = 1024
+
 
 def _adam(lr: float, lr_final: float, max_steps: int) -> dict:
     return {
@@ -25,7 +60,7 @@ def _adam(lr: float, lr_final: float, max_steps: int) -> dict:
 def o3drf_nerf_config() -> TrainerConfig:
     """nerfacto's recipe (30k steps, 4096 rays) plus the language field's optimiser."""
     return TrainerConfig(
-        method_name="o3drf-nerf",
+        method_name=NERF_METHOD,
         steps_per_eval_batch=500,
         steps_per_save=2000,
         max_num_iterations=30000,
@@ -53,7 +88,38 @@ def o3drf_nerf_config() -> TrainerConfig:
     )
 
 
+def small_schedule(config: TrainerConfig, steps: int) -> TrainerConfig:
+    """``config`` trained for ``steps``: every learning rate decays over the run and the proposal sampler warms up
+    and anneals over its first quarter (nerfacto's 5000 / 1000 steps are most of a short run)."""
+    model = replace(config.pipeline.model, proposal_warmup=max(1, steps // 4),
+                    proposal_weights_anneal_max_num_iters=max(1, steps // 4))
+    optimizers = {
+        name: {**group, "scheduler": replace(group["scheduler"], max_steps=steps)}
+        for name, group in config.optimizers.items()
+    }
+    return replace(config, max_num_iterations=steps, pipeline=replace(config.pipeline, model=model),
+                   optimizers=optimizers)
+
+
+def o3drf_nerf_small_config() -> TrainerConfig:
+    """o3drf-nerf at CPU size: ``SMALL_MODEL``, 1024 rays per batch, ``SMALL_NUM_ITERATIONS`` with
+    ``small_schedule``; everything else as o3drf-nerf. Built with ``dataclasses.replace``, so a misspelt field
+    is an error, not a silently ignored setting."""
+    default = o3drf_nerf_config()
+    datamanager = replace(default.pipeline.datamanager, train_num_rays_per_batch=SMALL_NUM_RAYS_PER_BATCH,
+                          eval_num_rays_per_batch=SMALL_NUM_RAYS_PER_BATCH)
+    model = replace(default.pipeline.model, **SMALL_MODEL)
+    small = replace(default, method_name=SMALL_NERF_METHOD,
+                    pipeline=replace(default.pipeline, datamanager=datamanager, model=model))
+    return small_schedule(small, SMALL_NUM_ITERATIONS)
+
+
 o3drf_nerf_method = MethodSpecification(
     config=o3drf_nerf_config(),
     description="o3drf-nerf: nerfacto + a scale-free CLIP field supervised point-wise in 3D (AAAI 2025)",
+)
+
+o3drf_nerf_small_method = MethodSpecification(
+    config=o3drf_nerf_small_config(),
+    description=f"o3drf-nerf at CPU size: small hash grids and MLPs, 1024 rays per batch, {SMALL_NUM_ITERATIONS} iterations",
 )

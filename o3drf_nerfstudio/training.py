@@ -2,32 +2,15 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
 from nerfstudio.engine.trainer import TrainerConfig
 
-from o3drf_nerfstudio.o3drf_config import o3drf_nerf_config
+from o3drf_nerfstudio.o3drf_config import NERF_METHOD, o3drf_nerf_config, o3drf_nerf_small_config, small_schedule
 
-SMALL_MODEL = dict(
-    # DESIGN.md "Measured facts": ~0.33 s per 1024-ray iteration on the 2-core CPU, against 22 s for the full config.
-    implementation="torch",
-    num_proposal_samples_per_ray=(64, 32),
-    num_nerf_samples_per_ray=32,
-    num_levels=8,
-    log2_hashmap_size=15,
-    hidden_dim=32,
-    hidden_dim_color=32,
-    max_res=256,
-    language_num_levels=8,
-    language_max_res=256,
-    language_log2_hashmap_size=15,
-    language_features_per_level=2,
-    language_hidden_dim=64,
-    language_num_layers=2,
-    num_language_samples=12,
-    eval_num_rays_per_chunk=1 << 13,
-)
+DataFormat = Literal["nerfstudio", "replica"]
 
 
 def synthetic_config(
@@ -40,12 +23,24 @@ def synthetic_config(
     language_loss: str = "pointwise",
     rays_per_batch: Optional[int] = None,
     seed: int = 42,
+    data_format: DataFormat = "nerfstudio",
 ) -> TrainerConfig:
-    """o3drf-nerf on the synthetic scene with the label backends (no weights), small or full size."""
-    config = o3drf_nerf_config()
+    """o3drf-nerf (``small``: o3drf-nerf-small's recipe) on a synthetic scene with the label backends (no weights).
+
+    ``data_format`` picks the dataparser: ``nerfstudio`` reads ``transforms.json``, ``replica`` is
+    ``replica-data`` on the room's Replica files (what ``ns-train ... replica-data --data <scene>`` runs).
+    Every path in the config is absolute, so the saved ``config.yml`` works from any working directory.
+    """
+    data, output_dir = Path(data).resolve(), Path(output_dir).resolve()
+    if small:
+        # The run is saved as an o3drf-nerf run (as nerfacto-big's runs are nerfacto runs): loading a run looks
+        # its method up by name, and o3drf-nerf is registered in every install, old ones included.
+        config = replace(small_schedule(o3drf_nerf_small_config(), steps), method_name=NERF_METHOD)
+    else:
+        config = o3drf_nerf_config()
     config.data = None
-    config.output_dir = Path(output_dir)
-    config.experiment_name = Path(data).name
+    config.output_dir = output_dir
+    config.experiment_name = data.name
     config.max_num_iterations = steps
     config.steps_per_save = steps
     config.steps_per_eval_batch = steps + 1
@@ -56,8 +51,12 @@ def synthetic_config(
     config.machine.seed = seed
     config.load_scheduler = False
     pipeline = config.pipeline
-    pipeline.datamanager.data = Path(data)
-    pipeline.datamanager.dataparser.data = Path(data)
+    if data_format == "replica":
+        from o3drf_nerfstudio.data.replica_dataparser import ReplicaDataParserConfig
+
+        pipeline.datamanager.dataparser = ReplicaDataParserConfig()
+    pipeline.datamanager.data = data
+    pipeline.datamanager.dataparser.data = data
     backends = pipeline.backends
     backends.segmenter = "labels"
     backends.image_text_encoder = "labels"
@@ -66,22 +65,13 @@ def synthetic_config(
     model = pipeline.model
     model.language_loss = language_loss  # type: ignore[assignment]
     model.camera_optimizer.mode = "off"  # poses are exact
-    if small:
-        for name, value in SMALL_MODEL.items():
-            setattr(model, name, value)
-        model.proposal_net_args_list = [
-            {"hidden_dim": 16, "log2_hashmap_size": 15, "num_levels": 5, "max_res": 128, "use_linear": False},
-            {"hidden_dim": 16, "log2_hashmap_size": 15, "num_levels": 5, "max_res": 256, "use_linear": False},
-        ]
-        model.proposal_warmup = max(1, steps // 4)
-        model.proposal_weights_anneal_max_num_iters = max(1, steps // 4)
-    else:
+    if not small:
         model.implementation = "tcnn"
-    num_rays = rays_per_batch or (1024 if small else 4096)
-    pipeline.datamanager.train_num_rays_per_batch = num_rays
-    pipeline.datamanager.eval_num_rays_per_batch = num_rays
-    for group in config.optimizers.values():
-        group["scheduler"].max_steps = steps
+        for group in config.optimizers.values():
+            group["scheduler"].max_steps = steps
+    if rays_per_batch is not None:
+        pipeline.datamanager.train_num_rays_per_batch = rays_per_batch
+        pipeline.datamanager.eval_num_rays_per_batch = rays_per_batch
     return config
 
 

@@ -19,7 +19,7 @@ import yaml
 
 from nerfstudio.engine.trainer import TrainerConfig
 
-NERF_METHOD = "o3drf-nerf"
+from o3drf_nerfstudio.o3drf_config import NERF_METHODS
 
 
 def nerf_checkpoint_dir(config_path: Path) -> Path:
@@ -41,9 +41,10 @@ def read_nerf_config(config_path: Path) -> TrainerConfig:
         raise ValueError(f"--load-nerf {config_path}: not a nerfstudio config.yml ({error.__class__.__name__})") from error
     if not isinstance(config, TrainerConfig):
         raise ValueError(f"--load-nerf {config_path}: not a nerfstudio config.yml (it holds a {type(config).__name__})")
-    if config.method_name != NERF_METHOD:
+    if config.method_name not in NERF_METHODS:
         raise ValueError(
-            f"--load-nerf {config_path}: is a {config.method_name!r} run, o3drf-splat starts from an {NERF_METHOD!r} run"
+            f"--load-nerf {config_path}: is a {config.method_name!r} run, o3drf-splat starts from an o3drf-nerf run "
+            f"({' or '.join(NERF_METHODS)})"
         )
     checkpoints = sorted(nerf_checkpoint_dir(config_path).glob("step-*.ckpt"))
     if not checkpoints:

@@ -1,0 +1,97 @@
+"""o3drf-nerf-small: registered as a nerfstudio method, different from o3drf-nerf only where documented."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import os
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+from nerfstudio.plugins.types import MethodSpecification
+
+from o3drf_nerfstudio.o3drf_config import o3drf_nerf_config, o3drf_nerf_small_config
+from o3drf_nerfstudio.training import synthetic_config
+
+ROOT = Path(__file__).resolve().parents[1]
+ENTRY_POINT = "o3drf_nerfstudio.o3drf_config:o3drf_nerf_small_method"
+
+# Written out by hand from the README's table: what o3drf-nerf-small changes, and nothing else.
+DOCUMENTED_DIFFERENCES = {
+    "method_name",
+    "max_num_iterations",
+    "pipeline.datamanager.train_num_rays_per_batch",
+    "pipeline.datamanager.eval_num_rays_per_batch",
+    *(f"pipeline.model.{name}" for name in (
+        "implementation", "num_proposal_samples_per_ray", "num_nerf_samples_per_ray", "num_levels",
+        "log2_hashmap_size", "hidden_dim", "hidden_dim_color", "max_res", "proposal_net_args_list",
+        "language_num_levels", "language_max_res", "language_log2_hashmap_size", "language_features_per_level",
+        "language_hidden_dim", "language_num_layers", "num_language_samples", "eval_num_rays_per_chunk",
+        "proposal_warmup", "proposal_weights_anneal_max_num_iters",
+    )),
+    *(f"optimizers.{group}.scheduler.max_steps" for group in ("proposal_networks", "fields", "language_field", "camera_opt")),
+}
+
+
+def _differences(a, b, prefix: str = "") -> set:
+    if dataclasses.is_dataclass(a) and not isinstance(a, type) and type(a) is type(b):
+        found = set()
+        for field in dataclasses.fields(a):
+            found |= _differences(getattr(a, field.name), getattr(b, field.name), f"{prefix}{field.name}.")
+        return found
+    if isinstance(a, dict) and isinstance(b, dict) and a.keys() == b.keys():
+        found = set()
+        for key in a:
+            found |= _differences(a[key], b[key], f"{prefix}{key}.")
+        return found
+    return set() if a == b else {prefix.rstrip(".")}
+
+
+def test_the_variant_differs_from_o3drf_nerf_only_in_the_documented_fields() -> None:
+    small, default = o3drf_nerf_small_config(), o3drf_nerf_config()
+    assert _differences(default, small) == DOCUMENTED_DIFFERENCES
+    model = small.pipeline.model
+    assert (model.num_levels, model.max_res, model.log2_hashmap_size, model.hidden_dim) == (8, 256, 15, 32)
+    assert small.pipeline.datamanager.train_num_rays_per_batch == 1024
+    assert small.max_num_iterations == 2000 and model.proposal_warmup == 500
+    assert all(group["scheduler"].max_steps == 2000 for group in small.optimizers.values())
+    # Built anew each time: changing one config never changes another.
+    small.pipeline.model.num_levels = 99
+    assert o3drf_nerf_small_config().pipeline.model.num_levels == 8
+
+
+def test_pyproject_registers_the_variant_under_its_method_name() -> None:
+    entry_points = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["entry-points"]
+    assert entry_points["nerfstudio.method_configs"]["o3drf-nerf-small"] == ENTRY_POINT
+    module, name = ENTRY_POINT.split(":")
+    spec = getattr(importlib.import_module(module), name)
+    # nerfstudio keys a plugin's method by its config's method_name, not by the entry point's name.
+    assert isinstance(spec, MethodSpecification) and spec.config.method_name == "o3drf-nerf-small"
+
+
+def test_ns_train_help_of_the_variant() -> None:
+    # The entry point as a fresh install registers it; NERFSTUDIO_METHOD_CONFIGS registers the same object in a
+    # development environment installed before the variant existed.
+    env = {"COLUMNS": "250", "PATH": "/usr/bin:/bin", "HOME": str(Path.home()), "PYTHONPATH": str(ROOT),
+           "NERFSTUDIO_METHOD_CONFIGS": f"o3drf-nerf-small={ENTRY_POINT}"}
+    result = subprocess.run([sys.executable, "-m", "nerfstudio.scripts.train", "o3drf-nerf-small", "--help"],
+                            capture_output=True, text=True, timeout=300, env=env)
+    assert result.returncode == 0, result.stderr[-2000:]
+    for flag in ("--pipeline.model.num-levels", "--pipeline.backends.segmenter", "--max-num-iterations"):
+        assert flag in result.stdout
+    assert "replica-data" in result.stdout  # the dataparsers are subcommands of the variant too
+
+
+def test_synthetic_config_trains_the_small_recipe_with_absolute_paths(tmp_path, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    config = synthetic_config(Path("scene"), Path("outputs"), steps=80, small=True)
+    small = o3drf_nerf_small_config()
+    for name in ("num_levels", "max_res", "log2_hashmap_size", "hidden_dim", "language_hidden_dim"):
+        assert getattr(config.pipeline.model, name) == getattr(small.pipeline.model, name)
+    assert config.pipeline.model.proposal_warmup == 20 and config.max_num_iterations == 80
+    assert config.method_name == "o3drf-nerf"
+    for path in (config.output_dir, config.pipeline.datamanager.data, config.pipeline.datamanager.dataparser.data):
+        assert path.is_absolute() and path.parent == tmp_path
+    assert os.path.isabs(config.get_base_dir())
