@@ -1,8 +1,9 @@
-"""``o3drf-demo``: the whole product on the embedded synthetic scene, offline, end to end.
+"""``o3drf-demo``: the whole product on an embedded synthetic scene, offline, end to end.
 
 Generates (or reuses) the synthetic scene, trains o3drf-nerf with the label backends, queries every evaluated
 class in 3D, meshes and scores each against its ground-truth mesh by volume F1, and writes ``report.json``,
-``report.md`` and relevancy maps of one view for three classes under ``--out``.
+``report.md`` and relevancy maps of one view for three classes under ``--out``. ``--scene room`` does the same
+on the indoor room through the Replica commands' code (``demo_room``), with the room's geometry in the report.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, Iterator, List, Literal, Optional
+from typing import Callable, Dict, Iterator, List, Literal, Optional
 
 import numpy as np
 import tyro
@@ -30,20 +31,26 @@ LOGGER = logging.getLogger(__name__)
 
 @dataclass
 class DemoArgs:
-    """Run o3drf end to end on the synthetic scene and score it in 3D."""
+    """Run o3drf end to end on a synthetic scene and score it in 3D."""
 
     out: Path = Path("demo_out")
     """Where the scene, the run, the meshes and the report go."""
+    scene: Literal["tabletop", "room"] = "tabletop"
+    """tabletop: objects on a floor seen from around; room: an indoor room scanned from inside, trained with
+    replica-data and scored as o3drf-eval replica scores Replica."""
     seed: int = 0
     """Scene seed (and training seed)."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
-    """auto: CUDA when available. On the CPU the small config is used."""
+    """auto: CUDA when available. On the CPU the small config (o3drf-nerf-small) is used."""
     steps: Optional[int] = None
-    """Training iterations; default 1200 with the small CPU config (the demo stays within 15 minutes on 2
-    cores), 5000 on a GPU."""
-    num_views: int = 64
-    width: int = 160
-    height: int = 120
+    """Training iterations; default on the CPU (small config) 1200 for the tabletop (the demo stays within 15
+    minutes on 2 cores) and 2000 for the room, on a GPU 5000."""
+    num_views: Optional[int] = None
+    """Views of the scene; default 64 (tabletop), 120 (room)."""
+    width: Optional[int] = None
+    """Image width; default 160 (tabletop), 320 (room)."""
+    height: Optional[int] = None
+    """Image height; default 120 (tabletop), 180 (room)."""
     embedding_dim: int = 64
     """Width of the label encoder's embeddings (CLIP's is 512; the CPU demo needs less)."""
     language_loss: Literal["pointwise", "rendered"] = "pointwise"
@@ -141,8 +148,27 @@ def write_relevancy_pngs(scene, classes: List[str], out: Path) -> List[str]:
 METHODS = ("nerf", "splat")
 
 
+def _number(value: Optional[float], scale: float = 1.0, digits: int = 3) -> str:
+    return "n/a" if value is None else f"{scale * value:.{digits}f}"
+
+
+def _geometry_lines(surface: dict) -> List[str]:
+    pool = surface["pool_distance"]
+    lines = [
+        f"Surface pool: {pool['num_points']} points, median distance to the true surfaces "
+        f"{_number(pool['median'], 100, 1)} cm (share within 2 cm {_number(pool['within_2cm'])}, within 5 cm "
+        f"{_number(pool['within_5cm'])}).", "",
+        "| class | surface covered within 5 cm | seen by the views | seen surface covered | points within 5 cm |",
+        "|---|---|---|---|---|",
+    ]
+    for name, c in surface["per_class"].items():
+        lines.append(f"| {name} | {_number(c['coverage'])} | {_number(c['seen_share'])} | "
+                     f"{_number(c['seen_coverage'])} | {_number(c['accuracy'])} |")
+    return lines + [""]
+
+
 def write_report(report: dict, out: Path) -> None:
-    lines = [f"# o3drf demo: synthetic scene (seed {report['seed']})", "",
+    lines = [f"# o3drf demo: synthetic {report['scene']} (seed {report['seed']})", "",
              f"Volume F1 at pitch {report['pitch']} m, radius {report['radius']} m.", ""]
     for method in (m for m in METHODS if m in report):
         section = report[method]
@@ -151,6 +177,8 @@ def write_report(report: dict, out: Path) -> None:
         for name, s in section["per_class"].items():
             lines.append(f"| {name} | {s['precision']:.3f} | {s['recall']:.3f} | {s['f1']:.3f} | {s['num_points']} |")
         lines += [f"| **mean** | | | **{section['mean_f1']:.3f}** | |", ""]
+        if "surface" in section:
+            lines += _geometry_lines(section["surface"])
     lines += ["Timings (s): " + ", ".join(f"{k} {v}" for k, v in report["timings"].items())]
     write_text_atomic(out / "report.md", "\n".join(lines) + "\n")
     write_text_atomic(out / "report.json", json.dumps(report, indent=2))
@@ -165,12 +193,38 @@ def print_table(section: dict, method: str) -> None:
     CONSOLE.print(table)
 
 
-def _section(per_class: Dict[str, dict], threshold: float, **extra) -> dict:
-    mean_f1 = float(np.mean([s["f1"] for s in per_class.values()]))
-    return {"per_class": per_class, "mean_f1": mean_f1, "threshold": threshold, **extra}
+def _section(scored: Dict[str, dict], threshold: float, **extra) -> dict:
+    mean_f1 = float(np.mean([s["f1"] for s in scored["per_class"].values()]))
+    return {**scored, "mean_f1": mean_f1, "threshold": threshold, **extra}
 
 
-def run_splat(nerf_config: Path, classes: Dict[str, Path], args: DemoArgs, out: Path, device: str, small: bool,
+Scorer = Callable[..., Dict[str, dict]]
+"""``scorer(scene, mesh_dir, num_rays, threshold)`` -> ``{"per_class": ...}`` (the room adds ``"surface"``)."""
+
+
+def _scorer(args: DemoArgs, scene_dir: Path) -> Scorer:
+    if args.scene == "room":
+        from o3drf_eval.demo_room import score_room
+
+        return lambda scene, mesh_dir, num_rays, threshold: score_room(
+            scene, scene_dir, threshold, args.num_points, num_rays, args.pitch, args.radius, args.seed, mesh_dir
+        )
+    classes = evaluated_classes(scene_dir)
+    return lambda scene, mesh_dir, num_rays, threshold: {
+        "per_class": score_classes(scene, classes, args, mesh_dir, num_rays, threshold)
+    }
+
+
+def _relevancy_queries(args: DemoArgs, scene_dir: Path) -> List[str]:
+    if args.scene == "room":
+        from o3drf_eval.demo_room import RELEVANCY_CLASSES
+        from o3drf_eval.replica_eval import class_query
+
+        return [class_query(name) for name in RELEVANCY_CLASSES]
+    return list(evaluated_classes(scene_dir))[:3]
+
+
+def run_splat(nerf_config: Path, score: Scorer, args: DemoArgs, out: Path, device: str, small: bool,
               timer: Timer) -> dict:
     """o3drf-splat from the trained NeRF, scored the same way."""
     from o3drf_eval.export import LoadedScene
@@ -183,9 +237,8 @@ def run_splat(nerf_config: Path, classes: Dict[str, Path], args: DemoArgs, out: 
     with timer("splat_train"):
         splat_config = train_splat(config)
     with timer("splat_query_mesh_score"):
-        scene = LoadedScene.load(splat_config)
-        per_class = score_classes(scene, classes, args, out / "meshes_splat", 0, args.splat_threshold)
-    return _section(per_class, args.splat_threshold, steps=steps, num_gaussians=num_gaussians, config=str(splat_config))
+        scored = score(LoadedScene.load(splat_config), out / "meshes_splat", 0, args.splat_threshold)
+    return _section(scored, args.splat_threshold, steps=steps, num_gaussians=num_gaussians, config=str(splat_config))
 
 
 def run(args: DemoArgs) -> dict:
@@ -193,21 +246,26 @@ def run(args: DemoArgs) -> dict:
 
     device = _device(args.device)
     small = device == "cpu"
-    steps = args.steps if args.steps is not None else (1200 if small else 5000)
+    room = args.scene == "room"
+    steps = args.steps if args.steps is not None else ((2000 if room else 1200) if small else 5000)
     num_rays = args.num_rays if args.num_rays is not None else (1 << 17 if small else 1 << 20)
-    out = Path(args.out)
+    # Absolute: the saved configs then work from any working directory (o3drf-export --load-config ...).
+    out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     timer = Timer()
     with timer("scene"):
-        scene_dir = generate_scene(out / "scene", seed=args.seed, num_views=args.num_views, width=args.width,
-                                   height=args.height)
-    classes = evaluated_classes(scene_dir)
+        # The demo's own scene folder: overwriting replaces only the generator's files, and is refused in a
+        # folder it did not write.
+        scene_dir = generate_scene(out / ("room" if room else "scene"), seed=args.seed, num_views=args.num_views,
+                                   width=args.width, height=args.height, overwrite=True, layout=args.scene)
+    score = _scorer(args, scene_dir)
     config_path = args.load_config
     if config_path is None:
         from o3drf_nerfstudio.training import synthetic_config, train
 
         config = synthetic_config(scene_dir, out / "outputs", steps=steps, device=device, small=small,
-                                  embedding_dim=args.embedding_dim, language_loss=args.language_loss, seed=args.seed)
+                                  embedding_dim=args.embedding_dim, language_loss=args.language_loss, seed=args.seed,
+                                  data_format="replica" if room else "nerfstudio")
         with timer("train"):
             config_path = train(config)
     from o3drf_eval.export import LoadedScene
@@ -215,22 +273,23 @@ def run(args: DemoArgs) -> dict:
     with timer("load"):
         scene = LoadedScene.load(config_path)
     with timer("query_mesh_score"):
-        per_class = score_classes(scene, classes, args, out / "meshes", num_rays, args.threshold)
+        scored = score(scene, out / "meshes", num_rays, args.threshold)
     with timer("relevancy_maps"):
-        pngs = write_relevancy_pngs(scene, list(classes)[:3], out)
+        pngs = write_relevancy_pngs(scene, _relevancy_queries(args, scene_dir), out)
     report = {
+        "scene": args.scene,
         "seed": args.seed,
         "device": device,
         "steps": steps,
         "config": str(config_path),
         "pitch": args.pitch,
         "radius": args.radius,
-        "nerf": _section(per_class, args.threshold, language_loss=args.language_loss),
+        "nerf": _section(scored, args.threshold, language_loss=args.language_loss),
         "relevancy_maps": pngs,
         "timings": timer.seconds,
     }
     if args.splat:
-        report["splat"] = run_splat(config_path, classes, args, out, device, small, timer)
+        report["splat"] = run_splat(config_path, score, args, out, device, small, timer)
     write_report(report, out)
     for method in (m for m in METHODS if m in report):
         print_table(report[method], method)

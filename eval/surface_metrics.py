@@ -13,7 +13,7 @@ Two questions, both in metres in the dataset's frame:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict
+from typing import Dict, Optional
 
 import numpy as np
 import trimesh
@@ -103,10 +103,10 @@ class ClassCoverage:
     """Share of the class's surface within ``radius`` of one of its segmented points."""
     seen_share: float
     """Share of the class's surface that some view sees (1.0 when no views were given)."""
-    seen_coverage: float
-    """Share of the seen surface within ``radius`` of a segmented point (nan when nothing is seen)."""
-    accuracy: float
-    """Share of the segmented points within ``radius`` of the class's surface (nan without points)."""
+    seen_coverage: Optional[float]
+    """Share of the seen surface within ``radius`` of a segmented point (None when nothing is seen)."""
+    accuracy: Optional[float]
+    """Share of the segmented points within ``radius`` of the class's surface (None without points)."""
 
 
 def class_coverage(
@@ -121,20 +121,20 @@ def class_coverage(
     hit = covered(samples, points, radius)
     seen = np.ones(len(samples), dtype=bool) if views is None else seen_by_views(samples, views)
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    accuracy = float(np.mean(distances_to_surface(points, mesh) <= radius)) if len(points) else float("nan")
+    accuracy = float(np.mean(distances_to_surface(points, mesh) <= radius)) if len(points) else None
     return ClassCoverage(
         coverage=float(hit.mean()),
         seen_share=float(seen.mean()),
-        seen_coverage=float(hit[seen].mean()) if seen.any() else float("nan"),
+        seen_coverage=float(hit[seen].mean()) if seen.any() else None,
         accuracy=accuracy,
     )
 
 
-def distance_summary(distances: Float[np.ndarray, " N"]) -> Dict[str, float]:
-    """Median and mean (metres) and the shares within 2 and 5 cm of a set of point-to-surface distances."""
+def distance_summary(distances: Float[np.ndarray, " N"]) -> Dict[str, Optional[float]]:
+    """Median and mean (metres) and the shares within 2 and 5 cm of a set of point-to-surface distances
+    (None for an empty set: a report stays valid JSON)."""
     if len(distances) == 0:
-        return {"num_points": 0, "median": float("nan"), "mean": float("nan"), "within_2cm": float("nan"),
-                "within_5cm": float("nan")}
+        return {"num_points": 0, "median": None, "mean": None, "within_2cm": None, "within_5cm": None}
     return {
         "num_points": int(len(distances)),
         "median": float(np.median(distances)),

@@ -66,7 +66,7 @@ def test_coverage_of_a_half_covered_square() -> None:
     far = class_coverage(UNIT_SQUARE, points + [0, 0, 0.03], radius=0.05, num_samples=2000)
     assert far.coverage == 0.0 and far.accuracy == 0.0
     empty = class_coverage(UNIT_SQUARE, np.zeros((0, 3)), num_samples=100)
-    assert empty.coverage == 0.0 and np.isnan(empty.accuracy)
+    assert empty.coverage == 0.0 and empty.accuracy is None
 
 
 def test_seen_by_a_camera_above_the_square() -> None:
@@ -93,4 +93,4 @@ def test_distance_summary_by_hand() -> None:
     summary = distance_summary(np.array([0.01, 0.03, 0.04, 0.10]))
     assert summary == {"num_points": 4, "median": pytest.approx(0.035), "mean": pytest.approx(0.045),
                        "within_2cm": 0.25, "within_5cm": 0.75}
-    assert np.isnan(distance_summary(np.zeros(0))["median"])
+    assert distance_summary(np.zeros(0))["median"] is None
