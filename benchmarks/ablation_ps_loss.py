@@ -97,6 +97,8 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
     train.add_argument("--model", choices=("full", "small"), default=defaults.model)
     train.add_argument("--implementation", choices=("torch", "tcnn"), default=defaults.implementation)
     train.add_argument("--embedding-dim", type=int, default=defaults.embedding_dim)
+    train.add_argument("--language-bottleneck-dim", type=int, default=defaults.language_bottleneck_dim,
+                       help="o3drf-nerf's --pipeline.model.language-bottleneck-dim (0: the paper's head)")
     train.add_argument("--rays-per-batch", type=int, default=None, help="default 4096 (full) / 1024 (small)")
     train.add_argument("--device", default=defaults.device)
     train.add_argument("--num-rays", type=int, default=defaults.num_rays, help="surface-pool rays per job")
@@ -136,7 +138,8 @@ def run_train(args: argparse.Namespace) -> Dict[str, Any]:
         return {"stage": "train", "jobs": [job.name for job in jobs]}
     settings = TrainSettings(
         work_dir=args.work_dir, steps=args.steps, model=args.model, implementation=args.implementation,
-        embedding_dim=args.embedding_dim, rays_per_batch=args.rays_per_batch, device=args.device,
+        embedding_dim=args.embedding_dim, language_bottleneck_dim=args.language_bottleneck_dim,
+        rays_per_batch=args.rays_per_batch, device=args.device,
         num_rays=args.num_rays, num_points=args.num_points, threshold=args.threshold,
         diagnostic_rays=args.diagnostic_rays, max_heldout_views=args.max_heldout_views, keep_runs=args.keep_runs,
     )  # fmt: skip

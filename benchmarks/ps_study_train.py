@@ -43,6 +43,8 @@ class TrainSettings:
     """``full``: nerfacto's sizes (4096 rays); ``small``: the CPU demo's."""
     implementation: str = "torch"
     embedding_dim: int = 512
+    language_bottleneck_dim: int = 0
+    """The language head's bottleneck (0: the paper's head); a run per width, scored as its own study."""
     rays_per_batch: Optional[int] = None
     device: str = "cuda"
     num_rays: int = 1 << 19
@@ -151,6 +153,7 @@ def run_job(job: Job, settings: TrainSettings, deadline: float) -> tuple:
                                   embedding_dim=settings.embedding_dim, language_loss=job.loss,
                                   rays_per_batch=settings.rays_per_batch, seed=job.seed)  # fmt: skip
         config.pipeline.model.implementation = settings.implementation  # type: ignore[assignment]
+        config.pipeline.model.language_bottleneck_dim = settings.language_bottleneck_dim
         backends = config.pipeline.backends
         backends.label_supervision = job.supervision  # type: ignore[assignment]
         backends.label_segmenter.seed = backends.label_encoder.seed = job.seed
