@@ -151,7 +151,8 @@ def run_job(job: Job, settings: TrainSettings, deadline: float) -> tuple:
         run_dir = Path(settings.work_dir) / "runs" / job.name
         config = synthetic_config(root, run_dir, steps=settings.steps, device=settings.device, small=small,
                                   embedding_dim=settings.embedding_dim, language_loss=job.loss,
-                                  rays_per_batch=settings.rays_per_batch, seed=job.seed)  # fmt: skip
+                                  rays_per_batch=settings.rays_per_batch, seed=job.seed,
+                                  data_format="replica" if job.layout == "room" else "nerfstudio")  # fmt: skip
         config.pipeline.model.implementation = settings.implementation  # type: ignore[assignment]
         config.pipeline.model.language_bottleneck_dim = settings.language_bottleneck_dim
         backends = config.pipeline.backends
