@@ -3,7 +3,7 @@ variant ``o3drf-nerf-small`` (as nerfacto-big is a variant of nerfacto)."""
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
 from nerfstudio.configs.base_config import ViewerConfig
@@ -16,6 +16,7 @@ from nerfstudio.plugins.types import MethodSpecification
 from o3drf_nerfstudio.datamanager import O3DRFDataManagerConfig
 from o3drf_nerfstudio.model import O3DRFModelConfig
 from o3drf_nerfstudio.pipeline import O3DRFPipelineConfig
+from o3drf_nerfstudio.training_inputs import TrainingDataError, check_training_data
 
 NERF_METHOD = "o3drf-nerf"
 SMALL_NERF_METHOD = "o3drf-nerf-small"
@@ -50,6 +51,22 @@ SMALL_NUM_ITERATIONS = 2000
 SMALL_NUM_RAYS_PER_BATCH = 1024
 
 
+@dataclass
+class O3DRFTrainerConfig(TrainerConfig):
+    """nerfstudio's TrainerConfig that checks the dataset before ``ns-train`` saves the run's config.yml."""
+
+    def save_config(self) -> None:
+        # nerfstudio 1.1.5's train.py saves config.yml before anything reads the data: without this check a run
+        # with no or a wrong --data leaves an outputs/ folder whose config.yml has no checkpoint.
+        datamanager = self.pipeline.datamanager
+        data = datamanager.data if datamanager.data is not None else datamanager.dataparser.data
+        try:
+            check_training_data(datamanager.dataparser, data)
+        except TrainingDataError as error:
+            raise SystemExit(f"ns-train {self.method_name}: {error}") from None
+        super().save_config()
+
+
 def _adam(lr: float, lr_final: float, max_steps: int) -> dict:
     return {
         "optimizer": AdamOptimizerConfig(lr=lr, eps=1e-15),
@@ -59,7 +76,7 @@ def _adam(lr: float, lr_final: float, max_steps: int) -> dict:
 
 def o3drf_nerf_config() -> TrainerConfig:
     """nerfacto's recipe (30k steps, 4096 rays) plus the language field's optimiser."""
-    return TrainerConfig(
+    return O3DRFTrainerConfig(
         method_name=NERF_METHOD,
         steps_per_eval_batch=500,
         steps_per_save=2000,

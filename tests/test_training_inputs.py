@@ -74,6 +74,19 @@ def test_ns_train_refuses_a_bad_data_folder_before_writing_a_run_folder(tmp_path
     assert not outputs.exists()  # no run folder with a config and no checkpoint
 
 
+@pytest.mark.parametrize("method", ["o3drf-nerf", "o3drf-nerf-small"])
+def test_ns_train_without_data_stops_before_writing_a_run_folder(tmp_path, monkeypatch, method):
+    # No --data: nerfstudio's dataparser reads the working directory, which holds no dataset here.
+    monkeypatch.chdir(tmp_path)
+    config = parse_ns_train(method, "--vis", "tensorboard")
+    with pytest.raises(SystemExit) as stopped:
+        ns_train_main(config)
+    message = str(stopped.value.code)
+    assert message.startswith(f"ns-train {method}: ") and "has no transforms.json" in message
+    assert f"relative to the working directory {tmp_path}" in message and "ns-process-data" in message
+    assert not (tmp_path / "outputs").exists()
+
+
 def test_the_dataparser_subcommand_data_is_checked_when_the_command_line_is_parsed(tmp_path):
     with pytest.raises(TrainingDataError, match="does not exist"):
         parse_ns_train("o3drf-nerf", "--output-dir", str(tmp_path / "outputs"), "nerfstudio-data", "--data",
