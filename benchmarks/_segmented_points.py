@@ -13,7 +13,6 @@ import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, Optional
 
 import numpy as np
 from jaxtyping import Float
@@ -33,15 +32,15 @@ class ClassPoints:
 
     points: Float[np.ndarray, "N 3"]
     """The segmented points (NeRF surface points, or Gaussian centres)."""
-    mesh_points: Optional[Float[np.ndarray, "M 3"]]
+    mesh_points: Float[np.ndarray, "M 3"] | None
     """What the export protocol meshes (None: too few points for a mesh); stored once when it is ``points``."""
-    mesh_view_points: Optional[Float[np.ndarray, "M 3"]]
+    mesh_view_points: Float[np.ndarray, "M 3"] | None
 
 
 def write_points_file(
     path: Path,
     cameras: Float[np.ndarray, "C 3"],
-    methods: Dict[str, Dict[str, ClassPoints]],
+    methods: dict[str, dict[str, ClassPoints]],
     meta: dict,
 ) -> int:
     """Write ``methods[method][class]``; return the file's size in bytes."""
@@ -58,7 +57,7 @@ def write_points_file(
     def quantise(points: np.ndarray) -> np.ndarray:
         return np.round((np.asarray(points, dtype=np.float64).reshape(-1, 3) - low) / step).astype(np.uint16)
 
-    arrays: Dict[str, np.ndarray] = {"cameras": cameras.astype(np.float32)}
+    arrays: dict[str, np.ndarray] = {"cameras": cameras.astype(np.float32)}
     index = {}
     for method, classes in methods.items():
         index[method] = list(classes)
@@ -88,7 +87,7 @@ def _same_points(a: np.ndarray, b: np.ndarray) -> bool:
     return np.shape(a) == np.shape(b) and np.allclose(a, b, rtol=0, atol=1e-6)
 
 
-def read_points_file(path: Path) -> tuple[dict, Dict[str, Dict[str, ClassPoints]]]:
+def read_points_file(path: Path) -> tuple[dict, dict[str, dict[str, ClassPoints]]]:
     """The header (with the run's ``meta``) and ``methods[method][class]`` as written (to the grid's precision)."""
     path = Path(path)
     if not path.is_file():
@@ -101,7 +100,7 @@ def read_points_file(path: Path) -> tuple[dict, Dict[str, Dict[str, ClassPoints]
         def restore(key: str) -> np.ndarray:
             return low + data[key].astype(np.float64) * step
 
-        methods: Dict[str, Dict[str, ClassPoints]] = {}
+        methods: dict[str, dict[str, ClassPoints]] = {}
         for method, names in header["classes"].items():
             methods[method] = {}
             for number, name in enumerate(names):

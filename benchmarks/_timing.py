@@ -18,9 +18,10 @@ import statistics
 import subprocess
 import tempfile
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Sequence
+from typing import Any
 
 import torch
 
@@ -35,7 +36,7 @@ class Timing:
     max_ms: float
     repeats: int
 
-    def as_dict(self) -> Dict[str, float]:
+    def as_dict(self) -> dict[str, float]:
         return asdict(self)
 
 
@@ -49,7 +50,7 @@ def time_call(
     device: torch.device | str,
     repeats: int = 20,
     warmup: int = 3,
-    budget_s: Optional[float] = None,
+    budget_s: float | None = None,
 ) -> Timing:
     """Median over ``repeats`` calls of ``fn()`` in milliseconds, after ``warmup`` untimed calls.
 
@@ -62,7 +63,7 @@ def time_call(
     for _ in range(warmup):
         fn()
     _synchronize(device)
-    samples: List[float] = []
+    samples: list[float] = []
     spent = 0.0
     for _ in range(repeats):
         if device.type == "cuda":
@@ -106,7 +107,7 @@ def repeats_and_warmup(args: argparse.Namespace, device: torch.device) -> tuple[
     return repeats, warmup
 
 
-def _git_commit() -> Optional[str]:
+def _git_commit() -> str | None:
     try:
         result = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True, text=True,
@@ -117,7 +118,7 @@ def _git_commit() -> Optional[str]:
     return result.stdout.strip() or None
 
 
-def environment(device: torch.device) -> Dict[str, Any]:
+def environment(device: torch.device) -> dict[str, Any]:
     """Where and when a result was measured (BENCHMARKS.md records date, commit and GPU)."""
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu"
     return {
@@ -141,14 +142,14 @@ def print_table(title: str, headers: Sequence[str], rows: Sequence[Sequence[Any]
     cells = [[_cell(value, digits) for value in row] for row in rows]
     widths = [max(len(str(h)), *(len(r[i]) for r in cells)) if cells else len(str(h)) for i, h in enumerate(headers)]
     print(f"\n{title}\n")
-    print("| " + " | ".join(str(h).ljust(w) for h, w in zip(headers, widths)) + " |")
+    print("| " + " | ".join(str(h).ljust(w) for h, w in zip(headers, widths, strict=True)) + " |")
     print("|" + "|".join("-" * (w + 2) for w in widths) + "|")
     for row in cells:
-        print("| " + " | ".join(c.ljust(w) for c, w in zip(row, widths)) + " |")
+        print("| " + " | ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)) + " |")
     print(flush=True)
 
 
-def write_json(path: Optional[Path], payload: Dict[str, Any]) -> None:
+def write_json(path: Path | None, payload: dict[str, Any]) -> None:
     """Atomically (temp file in the same folder, then ``os.replace``); nothing when ``path`` is None."""
     if path is None:
         return

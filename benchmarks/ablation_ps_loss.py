@@ -45,10 +45,9 @@ rendered where the paper's conditions hold.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any
 
 import torch
 from _timing import environment, write_json
@@ -70,7 +69,7 @@ def _add_job_selection(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=list(SEEDS))
 
 
-def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     stages = parser.add_subparsers(dest="stage", required=True)
 
@@ -121,14 +120,14 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
     return args
 
 
-def run_prepare(args: argparse.Namespace) -> Dict[str, Any]:
+def run_prepare(args: argparse.Namespace) -> dict[str, Any]:
     fingerprints = prepare(args.work_dir, args.layouts, args.seeds, args.num_views, args.width, args.height)
     for name in fingerprints:
         print(f"[study] scene {name} ready under {args.work_dir / 'scenes'}")
     return {"stage": "prepare", "scenes": fingerprints}
 
 
-def run_train(args: argparse.Namespace) -> Dict[str, Any]:
+def run_train(args: argparse.Namespace) -> dict[str, Any]:
     jobs = select_jobs(study_jobs(args.layouts, args.supervisions, args.losses, args.seeds), args.jobs)
     if args.dry_run:
         for k, job in enumerate(jobs):
@@ -149,7 +148,7 @@ def run_train(args: argparse.Namespace) -> Dict[str, Any]:
     return {"stage": "train", "counts": counts, "records": records}
 
 
-def run_score(args: argparse.Namespace) -> Dict[str, Any]:
+def run_score(args: argparse.Namespace) -> dict[str, Any]:
     from o3drf_eval.volume import DEFAULT_PITCH, DEFAULT_RADIUS
 
     args.pitch = DEFAULT_PITCH if args.pitch is None else args.pitch
@@ -187,7 +186,7 @@ def run_score(args: argparse.Namespace) -> Dict[str, Any]:
     return payload
 
 
-def main(argv: Optional[List[str]] = None) -> Dict[str, Any]:
+def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
     return {"prepare": run_prepare, "train": run_train, "score": run_score}[args.stage](args)
 

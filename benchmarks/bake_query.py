@@ -19,13 +19,14 @@ of the 40 text differences; a variant counts when it is within 1e-3 of the refer
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable, Dict, List, Optional
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from _timing import base_parser, environment, print_table, repeats_and_warmup, resolve_device, time_call, write_json
-
 from nerfstudio.field_components.spatial_distortions import SceneContraction
 from nerfstudio.utils.rich_utils import CONSOLE
 
@@ -109,7 +110,7 @@ def random_texts(features: torch.Tensor, count: int, seed: int) -> torch.Tensor:
     return F.normalize(features[rows.to(features.device)].float() + noise.to(features.device), dim=-1)
 
 
-def bake_variants(num_points: int, compile_enabled: bool) -> List[BakeVariant]:
+def bake_variants(num_points: int, compile_enabled: bool) -> list[BakeVariant]:
     model_chunk = O3DRFSplatModelConfig().bake_chunk_size
     quarter = num_points // 4  # equal chunks: one compiled graph
     variants = [
@@ -127,27 +128,27 @@ def bake_variants(num_points: int, compile_enabled: bool) -> List[BakeVariant]:
     return variants
 
 
-def run_bake(args, device, repeats, warmup, smoke) -> tuple[List[Dict[str, Any]], torch.Tensor, torch.Tensor]:
+def run_bake(args, device, repeats, warmup, smoke) -> tuple[list[dict[str, Any]], torch.Tensor, torch.Tensor]:
     num_points = args.num_points or (4096 if smoke else 1_000_000)
     generator = torch.Generator().manual_seed(1)
     points = (torch.rand(num_points, 3, generator=generator) * 2 - 1).to(device)
     field = build_field(smoke, device)
     backend = "eager" if smoke else "inductor"  # the CPU smoke traces with dynamo without compiling kernels
-    rows: List[Dict[str, Any]] = []
-    reference: Optional[torch.Tensor] = None
-    texts: Optional[torch.Tensor] = None
+    rows: list[dict[str, Any]] = []
+    reference: torch.Tensor | None = None
+    texts: torch.Tensor | None = None
     for variant in bake_variants(num_points, not args.no_compile):
-        row: Dict[str, Any] = {"name": variant.name, "chunk": variant.chunk, "autocast_fp16": variant.autocast,
+        row: dict[str, Any] = {"name": variant.name, "chunk": variant.chunk, "autocast_fp16": variant.autocast,
                                "compiled": variant.compiled}  # fmt: skip
         bake = bake_function(field, variant, device, backend)
         try:
-            first = time_call(lambda: bake(points), device, repeats=1, warmup=0)  # includes any compilation
+            first = time_call(functools.partial(bake, points), device, repeats=1, warmup=0)  # includes any compilation
             features = bake(points)
         except Exception as error:  # torch.compile may be unavailable offline (no triton / compiler)
             rows.append({**row, "error": f"{type(error).__name__}: {str(error)[:300]}"})
             continue
         row["first_call_ms"] = first.median_ms
-        row.update(time_call(lambda: bake(points), device, repeats, warmup).as_dict())
+        row.update(time_call(functools.partial(bake, points), device, repeats, warmup).as_dict())
         if reference is None:
             reference = features
             texts = random_texts(reference, NUM_QUERIES + NUM_CANONICAL, seed=2)
@@ -162,7 +163,7 @@ def run_bake(args, device, repeats, warmup, smoke) -> tuple[List[Dict[str, Any]]
     return rows, reference, texts
 
 
-def compare_bakes(features: torch.Tensor, reference: torch.Tensor, texts: torch.Tensor) -> Dict[str, float]:
+def compare_bakes(features: torch.Tensor, reference: torch.Tensor, texts: torch.Tensor) -> dict[str, float]:
     positives, negatives = texts[:NUM_QUERIES], texts[NUM_QUERIES:]
     scores, reference_scores = relevancy(features, positives, negatives), relevancy(reference, positives, negatives)
     flips = (scores > THRESHOLD_3D) != (reference_scores > THRESHOLD_3D)
@@ -180,7 +181,7 @@ def fused_relevancy(features: torch.Tensor, texts: torch.Tensor, num_queries: in
     return torch.sigmoid(LERF_TEMPERATURE * (similarity[:, :num_queries] - hardest_negative)).T
 
 
-def run_query(features16: torch.Tensor, texts: torch.Tensor, device, repeats, warmup) -> List[Dict[str, Any]]:
+def run_query(features16: torch.Tensor, texts: torch.Tensor, device, repeats, warmup) -> list[dict[str, Any]]:
     positives, negatives = texts[:NUM_QUERIES], texts[NUM_QUERIES:]
     features32 = features16.float()
     variants = {
@@ -201,7 +202,7 @@ def run_query(features16: torch.Tensor, texts: torch.Tensor, device, repeats, wa
     return rows
 
 
-def main(argv: Optional[List[str]] = None) -> Dict[str, Any]:
+def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = base_parser(__doc__.split("\n\n")[0])
     parser.add_argument("--num-points", type=int, help="centres to bake (default 1M on GPU, 4096 on CPU)")
     parser.add_argument("--no-compile", action="store_true", help="leave out the torch.compile variants")

@@ -20,7 +20,6 @@ import argparse
 import json
 import time
 from pathlib import Path
-from typing import Dict, List, Optional
 
 import numpy as np
 import torch
@@ -31,7 +30,7 @@ INITS = ("surface", "density")
 PAPER_THRESHOLDS = {"nerf": 0.55, "splat": 0.6}
 
 
-def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scene", type=Path, required=True, help="an o3drf-synth scene (labels.json, GT meshes)")
     parser.add_argument("--score", type=Path, help="CPU step: mesh and score this --points-out file, then stop")
@@ -57,7 +56,7 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def evaluated_classes(scene: Path) -> Dict[str, Path]:
+def evaluated_classes(scene: Path) -> dict[str, Path]:
     labels = json.loads((scene / "labels.json").read_text())
     return {c["name"]: scene / c["mesh"] for c in labels["classes"] if c.get("evaluate", True)}
 
@@ -75,7 +74,8 @@ def train_nerf(args: argparse.Namespace, device: torch.device) -> Path:
 
 
 def train_splat(args: argparse.Namespace, nerf_config: Path, init: str, device: torch.device) -> Path:
-    from o3drf_splat.training import splat_config_from_nerf, train_splat as run
+    from o3drf_splat.training import splat_config_from_nerf
+    from o3drf_splat.training import train_splat as run
 
     config = splat_config_from_nerf(nerf_config, args.work / f"splat_{init}", args.splat_steps, args.num_gaussians,
                                     init_max_rays=args.init_max_rays, device=device.type, init_method=init)  # fmt: skip
@@ -83,7 +83,7 @@ def train_splat(args: argparse.Namespace, nerf_config: Path, init: str, device: 
 
 
 # ------------------------------------------------------------------------------------------------ queries
-def query_classes(scene, classes: List[str], args: argparse.Namespace) -> tuple[dict, Dict[str, ClassPoints]]:
+def query_classes(scene, classes: list[str], args: argparse.Namespace) -> tuple[dict, dict[str, ClassPoints]]:
     """Per class: how many pool points the query selects (before cleanup and cap) and what segment_many keeps."""
     model = scene.model
     threshold = scene.default_threshold
@@ -100,7 +100,7 @@ def query_classes(scene, classes: List[str], args: argparse.Namespace) -> tuple[
     return {"threshold": threshold, "pool": len(pool), "query_3d_ms": query_ms, "per_class": counts}, points
 
 
-def splat_timings(scene, classes: List[str], repeats: int, device: torch.device) -> dict:
+def splat_timings(scene, classes: list[str], repeats: int, device: torch.device) -> dict:
     model = scene.model
     camera = scene.pipeline.datamanager.train_dataset.cameras[0:1].to(model.device)
     result = {"num_gaussians": int(model.means.shape[0])}
@@ -118,7 +118,7 @@ def splat_timings(scene, classes: List[str], repeats: int, device: torch.device)
         for count in (1, 10):
             queries = (classes * 10)[:count]
 
-            def render():
+            def render(queries=queries):
                 model.set_queries(queries)
                 with torch.no_grad():
                     model.get_outputs_for_camera(camera)
@@ -142,7 +142,7 @@ def run(args: argparse.Namespace) -> dict:
     device = resolve_device(args.device)
     classes = list(evaluated_classes(args.scene))
     result: dict = {"environment": environment(device), "args": {k: str(v) for k, v in vars(args).items()}}
-    methods: Dict[str, Dict[str, ClassPoints]] = {}
+    methods: dict[str, dict[str, ClassPoints]] = {}
     start = time.perf_counter()
     nerf_config = train_nerf(args, device)
     result["nerf_train_s"] = time.perf_counter() - start
@@ -200,7 +200,7 @@ def score(args: argparse.Namespace) -> dict:
     return result
 
 
-def main(argv: Optional[List[str]] = None) -> dict:
+def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     result = score(args) if args.score is not None else run(args)
     print(json.dumps(result, indent=2))

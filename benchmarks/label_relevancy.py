@@ -22,9 +22,8 @@ above it says how much of an object its own name finds, and how much of it anoth
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any
 
 import cv2
 import numpy as np
@@ -43,7 +42,7 @@ THRESHOLD = 0.55
 MODES = ("clean", "realistic")
 
 
-def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, help="write the results as JSON to this path")
     parser.add_argument("--scene", type=Path, default=Path("outputs/label_relevancy/scene"),
@@ -57,7 +56,7 @@ def parse_args(argv: Optional[List[str]] = None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def related(a: str, b: str, concepts: Dict[str, tuple]) -> bool:
+def related(a: str, b: str, concepts: dict[str, tuple]) -> bool:
     """Two class names share a word, or two of their words share a concept."""
     words_a, words_b = set(a.split()), set(b.split())
     if words_a & words_b:
@@ -66,7 +65,7 @@ def related(a: str, b: str, concepts: Dict[str, tuple]) -> bool:
     return bool(concepts_a & {c for w in words_b for c in concepts.get(w, ())})
 
 
-def summary(values: np.ndarray) -> Dict[str, float]:
+def summary(values: np.ndarray) -> dict[str, float]:
     if values.size == 0:
         return {"count": 0}
     return {"count": int(values.size), "mean": float(values.mean()), "std": float(values.std()),
@@ -74,7 +73,7 @@ def summary(values: np.ndarray) -> Dict[str, float]:
             "p90": float(np.percentile(values, 90)), "above_threshold": float((values > THRESHOLD).mean())}  # fmt: skip
 
 
-def measure(scene: Path, mode: str, seed: int, embedding_dim: int) -> Dict[str, Any]:
+def measure(scene: Path, mode: str, seed: int, embedding_dim: int) -> dict[str, Any]:
     backends = BackendsConfig(segmenter="labels", image_text_encoder="labels", label_supervision=mode)  # type: ignore[arg-type]
     backends.label_encoder.embedding_dim = embedding_dim
     backends.label_segmenter.seed = backends.label_encoder.seed = seed
@@ -85,10 +84,10 @@ def measure(scene: Path, mode: str, seed: int, embedding_dim: int) -> Dict[str, 
     texts = encoder.encode_text(class_names)
     canonical = encoder.encode_text(list(DEFAULT_CANONICAL_PHRASES))
     concepts = parse_word_concepts(backends.label_encoder.word_concepts)
-    own: List[np.ndarray] = []
+    own: list[np.ndarray] = []
     no_target = total = 0
     other = {"related": [], "unrelated": []}
-    per_class: Dict[str, List[np.ndarray]] = {name: [] for name in class_names}
+    per_class: dict[str, list[np.ndarray]] = {name: [] for name in class_names}
     counts = {"objects": 0, "masks": 0, "merged": 0, "parts": 0}
     for image_path in sorted((scene / "images").glob("*.png")):
         image = cv2.cvtColor(cv2.imread(str(image_path)), cv2.COLOR_BGR2RGB)
@@ -127,7 +126,7 @@ def measure(scene: Path, mode: str, seed: int, embedding_dim: int) -> Dict[str, 
     }
 
 
-def text_pairs(mode: str, names: List[str], embedding_dim: int) -> Dict[str, Any]:
+def text_pairs(mode: str, names: list[str], embedding_dim: int) -> dict[str, Any]:
     """Per name, its own text relevancy and the three other names whose relevancy on its text is highest."""
     backends = BackendsConfig(image_text_encoder="labels", label_supervision=mode)  # type: ignore[arg-type]
     backends.label_encoder.embedding_dim = embedding_dim
@@ -141,7 +140,7 @@ def text_pairs(mode: str, names: List[str], embedding_dim: int) -> Dict[str, Any
     return result
 
 
-def main(argv: Optional[List[str]] = None) -> Dict[str, Any]:
+def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
     scene = generate_scene(args.scene, seed=args.seed, num_views=args.num_views, width=args.width, height=args.height)
     results = {mode: measure(scene, mode, args.seed, args.embedding_dim) for mode in MODES}

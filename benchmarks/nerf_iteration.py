@@ -20,12 +20,12 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
-from typing import Any, Callable, Dict, List
+from collections.abc import Callable
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from _timing import base_parser, environment, print_table, repeats_and_warmup, resolve_device, time_call, write_json
-
 from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
 from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.data.scene_box import SceneBox
@@ -85,7 +85,7 @@ VARIANTS = [
 ]
 
 
-def learning_rates() -> Dict[str, float]:
+def learning_rates() -> dict[str, float]:
     return {name: group["optimizer"].lr for name, group in o3drf_nerf_config().optimizers.items()}
 
 
@@ -106,7 +106,7 @@ def build_model(variant: Variant, smoke: bool, device: torch.device):
     return model, optimizers
 
 
-def random_rays(num_rays: int, seed: int, device: torch.device) -> Dict[str, torch.Tensor]:
+def random_rays(num_rays: int, seed: int, device: torch.device) -> dict[str, torch.Tensor]:
     """Tensors of a ray bundle; a fresh ``RayBundle`` is made from them per iteration (the collider and the
     camera optimiser rewrite a bundle's fields)."""
     generator = torch.Generator().manual_seed(seed)
@@ -121,7 +121,7 @@ def random_rays(num_rays: int, seed: int, device: torch.device) -> Dict[str, tor
     return {name: tensor.to(device) for name, tensor in tensors.items()}
 
 
-def fake_batch(num_rays: int, seed: int, device: torch.device, dino_dim: int) -> Dict[str, torch.Tensor]:
+def fake_batch(num_rays: int, seed: int, device: torch.device, dino_dim: int) -> dict[str, torch.Tensor]:
     generator = torch.Generator().manual_seed(seed + 1)
     batch = {
         "image": torch.rand(num_rays, 3, generator=generator),
@@ -136,12 +136,12 @@ def fake_batch(num_rays: int, seed: int, device: torch.device, dino_dim: int) ->
 class TrainingStep:
     """One ``Trainer.train_iteration`` minus data loading; ``loss_names`` records which losses it summed."""
 
-    def __init__(self, model, optimizers: Optimizers, rays: List[Dict[str, torch.Tensor]], batch, device) -> None:
+    def __init__(self, model, optimizers: Optimizers, rays: list[dict[str, torch.Tensor]], batch, device) -> None:
         self.model, self.optimizers, self.rays, self.batch = model, optimizers, rays, batch
         self.on_gpu = device.type == "cuda"
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.on_gpu)
         self.step = 0
-        self.loss_names: List[str] = []
+        self.loss_names: list[str] = []
 
     def __call__(self) -> None:
         self.optimizers.zero_grad_all()
@@ -158,7 +158,7 @@ class TrainingStep:
         self.loss_names = sorted(losses)
 
 
-def main(argv: List[str] | None = None) -> Dict[str, Any]:
+def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = base_parser(__doc__.split("\n\n")[0])
     parser.add_argument("--num-rays", type=int, help="rays per iteration (default 4096 on GPU, 64 on CPU)")
     args = parser.parse_args(argv)
@@ -168,7 +168,7 @@ def main(argv: List[str] | None = None) -> Dict[str, Any]:
     num_rays = args.num_rays or (64 if smoke else 4096)
     rays = [random_rays(num_rays, seed, device) for seed in range(4)]
 
-    results: Dict[str, Dict[str, Any]] = {}
+    results: dict[str, dict[str, Any]] = {}
     for variant in VARIANTS:
         torch.manual_seed(0)
         model, optimizers = build_model(variant, smoke, device)

@@ -16,12 +16,11 @@ from __future__ import annotations
 
 import statistics
 import time
-from typing import Any, Dict, List, Optional
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from _timing import base_parser, environment, print_table, repeats_and_warmup, resolve_device, write_json
-
 from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
 from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.data.scene_box import SceneBox
@@ -58,7 +57,7 @@ def ray_bundle(rays: int, device: torch.device) -> RayBundle:
                      nears=torch.full((rays, 1), 0.05), fars=torch.full((rays, 1), 10.0)).to(device)  # fmt: skip
 
 
-def main(argv: Optional[List[str]] = None) -> Dict[str, Any]:
+def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = base_parser(__doc__.split("\n\n")[0])
     parser.add_argument("--rays", type=int, help="rays per forward (default 32768 on GPU, 1024 on CPU)")
     args = parser.parse_args(argv)

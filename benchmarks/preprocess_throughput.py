@@ -17,7 +17,7 @@ the crop and resize part alone is reported too. The per-image total is SAM (defa
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Dict, List, Optional
+from typing import Any
 
 import numpy as np
 from _timing import base_parser, environment, print_table, repeats_and_warmup, resolve_device, time_call, write_json
@@ -42,7 +42,7 @@ def synthetic_image(width: int, height: int, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
     image = np.stack([xs / width, ys / height, 1 - xs / width], axis=-1) * 160
-    for mask, colour in zip(ellipse_masks(width, height, 40, seed + 1), rng.uniform(0, 255, (40, 3))):
+    for mask, colour in zip(ellipse_masks(width, height, 40, seed + 1), rng.uniform(0, 255, (40, 3)), strict=True):
         image[mask] = colour
     image += rng.normal(0, 4, image.shape)
     return np.clip(image, 0, 255).astype(np.uint8)
@@ -59,9 +59,9 @@ def ellipse_masks(width: int, height: int, count: int, seed: int) -> np.ndarray:
     return dx * dx + dy * dy <= 1.0
 
 
-def time_sam(name: str, config: SAMSegmenterConfig, image: np.ndarray, device, repeats: int, warmup: int) -> Dict:
+def time_sam(name: str, config: SAMSegmenterConfig, image: np.ndarray, device, repeats: int, warmup: int) -> dict:
     segmenter = config.setup(device=str(device))
-    counts: List[int] = []
+    counts: list[int] = []
 
     def segment() -> None:
         counts.append(segmenter.segment(image, None).num_masks)
@@ -70,7 +70,7 @@ def time_sam(name: str, config: SAMSegmenterConfig, image: np.ndarray, device, r
     return {"name": name, **timing.as_dict(), "masks": counts[-1], "masks_min": min(counts), "masks_max": max(counts)}
 
 
-def time_clip(image: np.ndarray, masks: np.ndarray, device, repeats: int, warmup: int) -> List[Dict]:
+def time_clip(image: np.ndarray, masks: np.ndarray, device, repeats: int, warmup: int) -> list[dict]:
     encoder = OpenCLIPEncoderConfig(random_weights=True).setup(device=str(device))
     segmentation = Segmentation(masks=masks)
 
@@ -91,7 +91,7 @@ def time_clip(image: np.ndarray, masks: np.ndarray, device, repeats: int, warmup
     return rows
 
 
-def time_dino(image: np.ndarray, load_size: int, device, repeats: int, warmup: int) -> Dict:
+def time_dino(image: np.ndarray, load_size: int, device, repeats: int, warmup: int) -> dict:
     try:
         from o3drf_nerfstudio.encoders.dino import DINOExtractorConfig
     except ImportError as error:  # timm is DINO's only extra dependency
@@ -102,7 +102,7 @@ def time_dino(image: np.ndarray, load_size: int, device, repeats: int, warmup: i
     return {"name": f"dino_vits8, shorter side {load_size}", **timing.as_dict(), "grid": list(features.shape)}
 
 
-def main(argv: Optional[List[str]] = None) -> Dict[str, Any]:
+def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = base_parser(__doc__.split("\n\n")[0])
     parser.add_argument("--sam-model", choices=("vit_h", "vit_l", "vit_b"), help="default vit_h (GPU), vit_b (CPU)")
     parser.add_argument("--crops", type=int, help="CLIP crops per image (default 64 on GPU, 4 on CPU)")
@@ -128,7 +128,7 @@ def main(argv: Optional[List[str]] = None) -> Dict[str, Any]:
     image = synthetic_image(sizes["width"], sizes["height"])
     masks = ellipse_masks(sizes["width"], sizes["height"], sizes["crops"], seed=7)
 
-    sam_rows: List[Dict] = []
+    sam_rows: list[dict] = []
     if not args.skip_sam:
         sam = SAMSegmenterConfig(model_type=sizes["sam_model"], random_weights=True)
         if "points_per_side" in sizes:

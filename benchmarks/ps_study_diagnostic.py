@@ -19,19 +19,18 @@ Each entry gives the count, mean, median and the share above the query threshold
 
 from __future__ import annotations
 
-from typing import Dict, Sequence
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
 import torch
 from jaxtyping import Float
-
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.field_components.field_heads import FieldHeadNames
 from nerfstudio.model_components.ray_generators import RayGenerator
 
 
-def relevancy_summary(values: Float[np.ndarray, " N"], threshold: float) -> Dict[str, float]:
+def relevancy_summary(values: Float[np.ndarray, " N"], threshold: float) -> dict[str, float]:
     values = np.asarray(values, dtype=np.float64).ravel()
     if values.size == 0:
         return {"count": 0}
@@ -40,7 +39,7 @@ def relevancy_summary(values: Float[np.ndarray, " N"], threshold: float) -> Dict
 
 
 def _ground_truth_at(
-    indices: np.ndarray, stems: Sequence[str], frames: Dict[str, Dict], depth_unit_m: float
+    indices: np.ndarray, stems: Sequence[str], frames: dict[str, dict], depth_unit_m: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Instance id and z-depth (metres) at each (camera, y, x)."""
     ids = np.zeros(len(indices), dtype=np.int64)
@@ -93,10 +92,10 @@ def off_surface_relevancy(
     model,
     cameras: Cameras,
     stems: Sequence[str],
-    frames: Dict[str, Dict],
+    frames: dict[str, dict],
     depth_unit_m: float,
     dataparser_scale: float,
-    class_of_id: Dict[int, str],
+    class_of_id: dict[int, str],
     threshold: float,
     num_rays: int = 4096,
     margin_m: float = 0.02,
@@ -104,7 +103,7 @@ def off_surface_relevancy(
     weight_epsilon: float = 1e-3,
     rays_per_batch: int = 1024,
     seed: int = 0,
-) -> Dict[str, object]:
+) -> dict[str, object]:
     """The statistics of the module docstring over ``num_rays`` random rays of ``cameras`` (dataparser frame)."""
     queries = sorted(set(class_of_id.values()))
     generator = torch.Generator().manual_seed(seed)
@@ -116,7 +115,7 @@ def off_surface_relevancy(
     device = model.device
     ray_generator = RayGenerator(cameras.to(device)).to(device)
     forward = -cameras.camera_to_worlds[:, :3, 2].to(device)  # OpenGL cameras look along -z
-    values: Dict[str, list] = {key: [] for key in ("surface", "front_low_weight", "front_weighted", "median_depth",
+    values: dict[str, list] = {key: [] for key in ("surface", "front_low_weight", "front_weighted", "median_depth",
                                                    "median_depth_off_surface", *(f"behind_{d:g}m" for d in behind_m))}  # fmt: skip
     errors, front_mass = [], []
     was_training = model.training
@@ -136,7 +135,7 @@ def off_surface_relevancy(
             depth_m = torch.from_numpy(z[start : start + rays_per_batch]).to(device).float()
             surface_t = surface_distance(bundle.directions, forward[batch[:, 0]], depth_m, scale)
             positions, distances, weights, median = _field_samples(model, model.collider(bundle))
-            at = lambda t: bundle.origins[:, None, :] + bundle.directions[:, None, :] * t[:, :, None]  # noqa: E731
+            at = lambda t, bundle=bundle: bundle.origins[:, None, :] + bundle.directions[:, None, :] * t[:, :, None]  # noqa: E731
             values["surface"].append(true_relevancy(at(surface_t[:, None]), rows)[:, 0])
             for d in behind_m:
                 values[f"behind_{d:g}m"].append(true_relevancy(at(surface_t[:, None] + d * scale), rows)[:, 0])
@@ -152,7 +151,7 @@ def off_surface_relevancy(
             errors.append(error_m)
     finally:
         model.train(was_training)
-    result: Dict[str, object] = {
+    result: dict[str, object] = {
         name: relevancy_summary(torch.cat(parts).cpu().numpy() if parts else np.zeros(0), threshold)
         for name, parts in values.items()
     }

@@ -13,9 +13,9 @@ from __future__ import annotations
 import hashlib
 import inspect
 import json
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Dict, List, Sequence
 
 import numpy as np
 
@@ -40,7 +40,7 @@ class Job:
     def name(self) -> str:
         return f"{self.layout}-{self.supervision}-{self.loss}-seed{self.seed}"
 
-    def as_dict(self) -> Dict[str, object]:
+    def as_dict(self) -> dict[str, object]:
         return asdict(self)
 
 
@@ -49,7 +49,7 @@ def study_jobs(
     supervisions: Sequence[str] = SUPERVISIONS,
     losses: Sequence[str] = LOSSES,
     seeds: Sequence[int] = SEEDS,
-) -> List[Job]:
+) -> list[Job]:
     """Every combination, highest priority first (see the module docstring)."""
     for name, values, known in (("layout", layouts, LAYOUTS), ("supervision", supervisions, SUPERVISIONS),
                                 ("loss", losses, LOSSES)):  # fmt: skip
@@ -68,11 +68,11 @@ def study_jobs(
     ]
 
 
-def select_jobs(jobs: Sequence[Job], selection: str | None) -> List[Job]:
+def select_jobs(jobs: Sequence[Job], selection: str | None) -> list[Job]:
     """``"0-11"``, ``"3,5,7"`` or ``"12-"``: indices into the priority order (None: all)."""
     if not selection:
         return list(jobs)
-    chosen: List[int] = []
+    chosen: list[int] = []
     for part in selection.split(","):
         start, dash, end = part.strip().partition("-")
         try:
@@ -114,22 +114,22 @@ def sha256_of(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def evaluated_classes(scene: Path) -> Dict[str, List[Path]]:
+def evaluated_classes(scene: Path) -> dict[str, list[Path]]:
     """Class name -> its ground-truth mesh files (a class with several instances has several)."""
-    classes: Dict[str, List[Path]] = {}
+    classes: dict[str, list[Path]] = {}
     for entry in json.loads((Path(scene) / "labels.json").read_text())["classes"]:
         if entry.get("evaluate", True):
             classes.setdefault(entry["name"], []).append(Path(scene) / entry["mesh"])
     return classes
 
 
-def class_ids(scene: Path) -> Dict[int, str]:
+def class_ids(scene: Path) -> dict[int, str]:
     """Instance id -> class name of every evaluated class."""
     return {int(e["id"]): e["name"] for e in json.loads((Path(scene) / "labels.json").read_text())["classes"]
             if e.get("evaluate", True)}  # fmt: skip
 
 
-def scene_fingerprint(scene: Path) -> Dict[str, str]:
+def scene_fingerprint(scene: Path) -> dict[str, str]:
     """Hashes that say whether the scoring machine's scene is the one a job trained on (same GT meshes)."""
     files = {"labels.json": Path(scene) / "labels.json", "scene.json": Path(scene) / "scene.json"}
     for meshes in evaluated_classes(scene).values():
@@ -137,7 +137,7 @@ def scene_fingerprint(scene: Path) -> Dict[str, str]:
     return {name: sha256_of(path) for name, path in sorted(files.items()) if path.is_file()}
 
 
-def frame_files(scene: Path) -> Dict[str, Dict[str, Path]]:
+def frame_files(scene: Path) -> dict[str, dict[str, Path]]:
     """Image stem -> its instance map and depth map, from ``transforms.json``."""
     frames = json.loads((Path(scene) / "transforms.json").read_text())["frames"]
     return {
@@ -155,7 +155,7 @@ def depth_scale(scene: Path) -> float:
 
 
 def prepare(work_dir: Path, layouts: Sequence[str], seeds: Sequence[int], num_views: int, width: int,
-            height: int) -> Dict[str, Dict[str, str]]:  # fmt: skip
+            height: int) -> dict[str, dict[str, str]]:  # fmt: skip
     """Generate (or reuse) every scene of the study; returns each scene's fingerprint."""
     written = {}
     for layout in layouts:
@@ -165,7 +165,7 @@ def prepare(work_dir: Path, layouts: Sequence[str], seeds: Sequence[int], num_vi
     return written
 
 
-def check_fingerprint(scene: Path, recorded: Dict[str, str]) -> None:
+def check_fingerprint(scene: Path, recorded: dict[str, str]) -> None:
     """Refuse to score a job against a scene whose ground truth differs from the one it trained on."""
     local = scene_fingerprint(scene)
     differing = sorted(name for name in set(recorded) | set(local) if recorded.get(name) != local.get(name))

@@ -10,9 +10,9 @@ floaters), which is what drives a class's F1 to ~0 without cleanup.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 import trimesh
@@ -60,10 +60,10 @@ class StoredScene:
         self.cleanup = cleanup
         self.class_of_query = {class_query(name): name for name in points.points}
         self.class_of_query.update({name: name for name in points.points})
-        self.kept: Dict[str, int] = {}
+        self.kept: dict[str, int] = {}
 
-    def segment_many(self, queries: Sequence[str], threshold: Optional[float] = None, num_points: int = 0,
-                     num_rays: int = 0, seed: int = 0, mesh: bool = True, cleanup: bool = True) -> Dict[str, Segmented]:
+    def segment_many(self, queries: Sequence[str], threshold: float | None = None, num_points: int = 0,
+                     num_rays: int = 0, seed: int = 0, mesh: bool = True, cleanup: bool = True) -> dict[str, Segmented]:
         """The stored points of each query, cleaned when this scene was built with ``cleanup`` (the stage's mode;
         the caller's ``cleanup`` flag is the evaluator's default and is ignored), Poisson-meshed when ``mesh``.
         The threshold, point cap, rays and seed were applied on the GPU machine when the points were selected."""
@@ -84,7 +84,7 @@ class StoredScene:
         return result
 
 
-def ground_truth(scene: Path) -> Dict[str, trimesh.Trimesh]:
+def ground_truth(scene: Path) -> dict[str, trimesh.Trimesh]:
     """Each evaluated class's mesh (the instances of a class joined)."""
     meshes = {}
     for name, paths in evaluated_classes(scene).items():
@@ -101,7 +101,7 @@ def _surface_tree(meshes: Sequence[trimesh.Trimesh], seed: int = 0) -> cKDTree:
     return cKDTree(np.concatenate(samples))
 
 
-def point_locations(points: JobPoints, scene: Path, radius: float) -> Dict[str, Dict[str, float]]:
+def point_locations(points: JobPoints, scene: Path, radius: float) -> dict[str, dict[str, float]]:
     """Per class: share of its raw points within ``radius`` of its own surface / beyond ``radius`` of every one."""
     import json
 
@@ -121,7 +121,7 @@ def point_locations(points: JobPoints, scene: Path, radius: float) -> Dict[str, 
 
 
 def score_job(record: dict, points: JobPoints, work_dir: Path, cleanup_modes: Sequence[str], pitch: float,
-              radius: float) -> Dict[str, object]:  # fmt: skip
+              radius: float) -> dict[str, object]:  # fmt: skip
     """F1 per class for each cleanup mode, plus where the raw points lie."""
     from o3drf_eval.replica_eval import score_scene
 
@@ -130,7 +130,7 @@ def score_job(record: dict, points: JobPoints, work_dir: Path, cleanup_modes: Se
     check_fingerprint(scene, record["scene"])
     truth = ground_truth(scene)
     classes = [name for name in truth if name in points.points]
-    scored: Dict[str, object] = {"locations": point_locations(points, scene, radius)}
+    scored: dict[str, object] = {"locations": point_locations(points, scene, radius)}
     for mode in cleanup_modes:
         stored = StoredScene(points, cleanup=mode == "on")
         result = score_scene(stored, truth, classes, record["name"], record["settings"]["threshold"], pitch=pitch,
@@ -147,7 +147,7 @@ def score_job(record: dict, points: JobPoints, work_dir: Path, cleanup_modes: Se
 # ------------------------------------------------------------------------------------------------ aggregation
 
 
-def mean_std(values: Sequence[float]) -> Dict[str, object]:
+def mean_std(values: Sequence[float]) -> dict[str, object]:
     """Mean and sample standard deviation (ddof 1; 0 for a single value) over seeds, NaNs left out."""
     finite = [float(v) for v in values if v is not None and math.isfinite(v)]
     if not finite:
@@ -167,7 +167,7 @@ class Condition:
         return f"{self.layout} / {self.supervision} / cleanup {self.cleanup}"
 
 
-def aggregate(scored: Dict[str, dict], records: Dict[str, dict], cleanup_modes: Sequence[str]) -> List[dict]:
+def aggregate(scored: dict[str, dict], records: dict[str, dict], cleanup_modes: Sequence[str]) -> list[dict]:
     """One row per (layout, supervision, cleanup): each loss's mean F1 and 2D mIoU over seeds, per-class F1,
     the ratio of the point-wise mean to the rendered mean, and the per-seed paired ratios."""
     rows = []
@@ -176,14 +176,14 @@ def aggregate(scored: Dict[str, dict], records: Dict[str, dict], cleanup_modes: 
         for supervision in SUPERVISIONS:
             for mode in cleanup_modes:
                 condition = Condition(layout, supervision, mode)
-                by_loss: Dict[str, Dict[int, str]] = {loss: {} for loss in LOSSES}
+                by_loss: dict[str, dict[int, str]] = {loss: {} for loss in LOSSES}
                 for name, record in records.items():
                     job = record["job"]
                     if name in scored and (job["layout"], job["supervision"]) == (layout, supervision):
                         by_loss[job["loss"]][job["seed"]] = name
                 if not any(by_loss.values()):
                     continue
-                row: Dict[str, object] = {"condition": condition.__dict__, "label": condition.label, "losses": {}}
+                row: dict[str, object] = {"condition": condition.__dict__, "label": condition.label, "losses": {}}
                 for loss, names in by_loss.items():
                     sections = [scored[n][f"cleanup_{mode}"] for n in names.values()]
                     classes = sorted({c for s in sections for c in s["per_class"]})
@@ -205,10 +205,10 @@ def aggregate(scored: Dict[str, dict], records: Dict[str, dict], cleanup_modes: 
     return rows
 
 
-def diagnostic_rows(records: Dict[str, dict]) -> List[dict]:
+def diagnostic_rows(records: dict[str, dict]) -> list[dict]:
     """Per (layout, supervision, loss): the off-surface relevancy diagnostic, mean over seeds of each entry's mean
     relevancy and share above the threshold."""
-    groups: Dict[tuple, List[dict]] = {}
+    groups: dict[tuple, list[dict]] = {}
     for record in records.values():
         if record.get("status") == "done" and "diagnostic" in record:
             job = record["job"]
@@ -228,20 +228,20 @@ def diagnostic_rows(records: Dict[str, dict]) -> List[dict]:
     return rows
 
 
-def _pm(stats: Dict[str, object], digits: int = 3) -> str:
+def _pm(stats: dict[str, object], digits: int = 3) -> str:
     if not stats or stats.get("mean") is None:
         return "n/a"
     return f"{stats['mean']:.{digits}f} ± {stats['std']:.{digits}f} ({stats['n']})"
 
 
-def _relevancy_cell(entry: Dict[str, Dict[str, object]]) -> str:
+def _relevancy_cell(entry: dict[str, dict[str, object]]) -> str:
     mean, share = entry["mean"], entry["above_threshold"]
     if mean.get("mean") is None:
         return "n/a"
     return f"{mean['mean']:.2f}±{mean['std']:.2f} ({100 * share['mean']:.0f}%)"
 
 
-def markdown(rows: List[dict], diagnostics: List[dict], skipped: List[str], failed: List[str]) -> str:
+def markdown(rows: list[dict], diagnostics: list[dict], skipped: list[str], failed: list[str]) -> str:
     lines = ["| condition | point-wise F1 | rendered F1 | ratio | paired ratios | point-wise 2D mIoU | rendered 2D mIoU |",
              "|---|---|---|---|---|---|---|"]  # fmt: skip
     for row in rows:

@@ -19,9 +19,9 @@ from __future__ import annotations
 import io
 import json
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, Iterable, List, Tuple
 
 import numpy as np
 from jaxtyping import Float, Integer, UInt16
@@ -56,29 +56,29 @@ class JobPoints:
     """One job's segmented points: per class, positions and the camera each was seen from."""
 
     cameras: Float[np.ndarray, "C 3"]
-    points: Dict[str, Float[np.ndarray, "N 3"]] = field(default_factory=dict)
-    camera_index: Dict[str, Integer[np.ndarray, " N"]] = field(default_factory=dict)
+    points: dict[str, Float[np.ndarray, "N 3"]] = field(default_factory=dict)
+    camera_index: dict[str, Integer[np.ndarray, " N"]] = field(default_factory=dict)
 
     @classmethod
     def from_view_points(
-        cls, points: Dict[str, Float[np.ndarray, "N 3"]], view_points: Dict[str, Float[np.ndarray, "N 3"]]
+        cls, points: dict[str, Float[np.ndarray, "N 3"]], view_points: dict[str, Float[np.ndarray, "N 3"]]
     ) -> "JobPoints":
         """Per-point camera centres (as ``Segmented.view_points``) -> one camera table and indices into it."""
         names = list(view_points)
         every = [np.asarray(view_points[name], dtype=np.float32).reshape(-1, 3) for name in names]
         cameras, inverse = np.unique(np.concatenate(every), axis=0, return_inverse=True)
         ends = np.cumsum([len(v) for v in every])
-        index = dict(zip(names, np.split(inverse.reshape(-1).astype(np.int64), ends[:-1])))
+        index = dict(zip(names, np.split(inverse.reshape(-1).astype(np.int64), ends[:-1]), strict=True))
         return cls(cameras, {name: np.asarray(points[name]) for name in names}, index)
 
     def view_points(self, name: str) -> Float[np.ndarray, "N 3"]:
         return self.cameras[self.camera_index[name]].astype(np.float64)
 
 
-def pack(job_name: str, record: dict, result: JobPoints | None) -> Dict[str, np.ndarray]:
+def pack(job_name: str, record: dict, result: JobPoints | None) -> dict[str, np.ndarray]:
     """The arrays of one job under ``<job>__...`` keys; the record lists the classes in storage order."""
     record = dict(record)
-    arrays: Dict[str, np.ndarray] = {}
+    arrays: dict[str, np.ndarray] = {}
     if result is not None:
         names = list(result.points)
         every = [p for p in result.points.values() if len(p)]
@@ -96,7 +96,7 @@ def pack(job_name: str, record: dict, result: JobPoints | None) -> Dict[str, np.
     return arrays
 
 
-def unpack(arrays: Dict[str, np.ndarray]) -> Dict[str, Tuple[dict, JobPoints | None]]:
+def unpack(arrays: dict[str, np.ndarray]) -> dict[str, tuple[dict, JobPoints | None]]:
     """Every job of a bundle: its record and (for finished jobs) its points."""
     jobs = {}
     for key in arrays:
@@ -125,7 +125,7 @@ def bundle_path(out_dir: Path, bundle: int) -> Path:
     return Path(out_dir) / f"{BUNDLE_PREFIX}{bundle}.npz"
 
 
-def write_bundle(path: Path, arrays: Dict[str, np.ndarray]) -> int:
+def write_bundle(path: Path, arrays: dict[str, np.ndarray]) -> int:
     """Atomically write one bundle; returns its size in bytes."""
     buffer = io.BytesIO()
     np.savez_compressed(buffer, **arrays)
@@ -133,10 +133,10 @@ def write_bundle(path: Path, arrays: Dict[str, np.ndarray]) -> int:
     return buffer.tell()
 
 
-def read_bundles(folders: Iterable[Path]) -> Dict[str, Tuple[dict, JobPoints | None]]:
+def read_bundles(folders: Iterable[Path]) -> dict[str, tuple[dict, JobPoints | None]]:
     """Every job of every bundle in ``folders``; a job found twice keeps its finished copy."""
-    jobs: Dict[str, Tuple[dict, JobPoints | None]] = {}
-    paths: List[Path] = []
+    jobs: dict[str, tuple[dict, JobPoints | None]] = {}
+    paths: list[Path] = []
     for folder in folders:
         found = sorted(Path(folder).glob(f"{BUNDLE_PREFIX}*.npz"))
         if not found:

@@ -17,14 +17,22 @@ import shutil
 import sys
 import time
 import traceback
+from collections.abc import Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
 
 import numpy as np
-from ps_study_jobs import Job, as_json_ready, class_ids, depth_scale, evaluated_classes, frame_files, scene_dir
-from ps_study_jobs import scene_fingerprint
+from ps_study_jobs import (
+    Job,
+    as_json_ready,
+    class_ids,
+    depth_scale,
+    evaluated_classes,
+    frame_files,
+    scene_dir,
+    scene_fingerprint,
+)
 from ps_study_storage import JobPoints, bundle_of, bundle_path, pack, write_bundle
 
 from o3drf_eval.atomic import write_text_atomic
@@ -43,7 +51,7 @@ class TrainSettings:
     """``full``: nerfacto's sizes (4096 rays); ``small``: the CPU demo's."""
     implementation: str = "torch"
     embedding_dim: int = 512
-    rays_per_batch: Optional[int] = None
+    rays_per_batch: int | None = None
     device: str = "cuda"
     num_rays: int = 1 << 19
     """Rays of the surface pool the 3D query scores."""
@@ -55,7 +63,7 @@ class TrainSettings:
     """Keep each job's nerfstudio run folder (checkpoints) under ``work_dir/runs``."""
 
 
-def _raw_segmentation(scene, queries: Sequence[str], settings: TrainSettings, seed: int) -> Dict[str, object]:
+def _raw_segmentation(scene, queries: Sequence[str], settings: TrainSettings, seed: int) -> dict[str, object]:
     """``LoadedScene.segment_many`` without meshing and without the per-query cleanup (the score stage applies
     it, on and off), on one surface pool for every query."""
     import inspect
@@ -65,7 +73,7 @@ def _raw_segmentation(scene, queries: Sequence[str], settings: TrainSettings, se
                               num_rays=settings.num_rays, seed=seed, mesh=False, **extra)  # fmt: skip
 
 
-def _heldout_views(scene, scene_root: Path, names: Dict[int, str], limit: int) -> List[object]:
+def _heldout_views(scene, scene_root: Path, names: dict[int, str], limit: int) -> list[object]:
     """The eval split's views with a ground-truth mask per evaluated class present in them."""
     import cv2
 
@@ -76,7 +84,7 @@ def _heldout_views(scene, scene_root: Path, names: Dict[int, str], limit: int) -
     views = []
     for filename in list(dataset._dataparser_outputs.image_filenames)[:limit]:
         instance = cv2.imread(str(frames[Path(filename).stem]["instances"]), cv2.IMREAD_UNCHANGED)
-        masks: Dict[str, np.ndarray] = {}
+        masks: dict[str, np.ndarray] = {}
         for instance_id, name in names.items():
             mask = instance == instance_id
             if mask.any():
@@ -86,8 +94,8 @@ def _heldout_views(scene, scene_root: Path, names: Dict[int, str], limit: int) -
     return views
 
 
-def _two_d_scores(samples) -> Dict[str, object]:
-    by_class: Dict[str, Dict[str, List[float]]] = {}
+def _two_d_scores(samples) -> dict[str, object]:
+    by_class: dict[str, dict[str, list[float]]] = {}
     for sample in samples:
         entry = by_class.setdefault(sample.query, {"iou": [], "ap": []})
         entry["iou"].append(sample.iou)
@@ -126,21 +134,22 @@ def _close_nerfstudio_writers() -> None:
 
 def run_job(job: Job, settings: TrainSettings, deadline: float) -> tuple:
     """One job in a worker process: (record, JobPoints or None). Never raises: failures are recorded."""
-    record: Dict[str, object] = {"job": job.as_dict(), "name": job.name}
+    record: dict[str, object] = {"job": job.as_dict(), "name": job.name}
     if time.time() > deadline:
         return {**record, "status": "skipped", "reason": "not started before the deadline"}, None
     start = time.perf_counter()
-    timings: Dict[str, float] = {}
+    timings: dict[str, float] = {}
     try:
         import torch
 
         threads = int(os.environ.get("O3DRF_STUDY_THREADS", "0"))
         if threads > 0:
             torch.set_num_threads(threads)
+        from ps_study_diagnostic import off_surface_relevancy
+
         from o3drf_eval.eval2d import score_views
         from o3drf_eval.export import LoadedScene
         from o3drf_nerfstudio.training import synthetic_config, train
-        from ps_study_diagnostic import off_surface_relevancy
 
         root = scene_dir(settings.work_dir, job.layout, job.seed)
         if not (root / "scene.json").is_file():
@@ -207,13 +216,13 @@ class ResultWriter:
         self.out_dir = Path(out_dir)
         self.positions = {job.name: k for k, job in enumerate(jobs)}
         self.num_jobs, self.num_bundles = len(jobs), num_bundles
-        self.bundles: Dict[int, Dict[str, np.ndarray]] = {}
-        self.records: Dict[str, dict] = {job.name: {"name": job.name, "job": job.as_dict(), "status": "pending"}
+        self.bundles: dict[int, dict[str, np.ndarray]] = {}
+        self.records: dict[str, dict] = {job.name: {"name": job.name, "job": job.as_dict(), "status": "pending"}
                                          for job in jobs}  # fmt: skip
         self.header = header
-        self.sizes: Dict[int, int] = {}
+        self.sizes: dict[int, int] = {}
 
-    def add(self, record: dict, points: Optional[JobPoints]) -> None:
+    def add(self, record: dict, points: JobPoints | None) -> None:
         name = record["name"]
         self.records[name] = record
         bundle = bundle_of(self.positions[name], self.num_jobs, self.num_bundles)
@@ -238,7 +247,7 @@ def _report(job: Job, record: dict) -> None:
 
 
 def run_jobs(jobs: Sequence[Job], settings: TrainSettings, out_dir: Path, workers: int, deadline_s: float,
-             num_bundles: int, header: dict) -> Dict[str, dict]:  # fmt: skip
+             num_bundles: int, header: dict) -> dict[str, dict]:  # fmt: skip
     """All jobs through a pool of ``workers`` fresh processes (spawned: CUDA needs it; one job per process, so no
     nerfstudio state leaks between runs), or one after another in this process when ``workers`` is 0 (CPU smoke
     runs: no start-up per job); returns each job's record."""
@@ -254,7 +263,7 @@ def run_jobs(jobs: Sequence[Job], settings: TrainSettings, out_dir: Path, worker
     os.environ.setdefault("O3DRF_STUDY_THREADS", str(max(1, (os.cpu_count() or 1) // max(1, workers))))
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=context, max_tasks_per_child=1) as pool:
-        pending: Dict[Future, Job] = {pool.submit(run_job, job, settings, deadline): job for job in jobs}
+        pending: dict[Future, Job] = {pool.submit(run_job, job, settings, deadline): job for job in jobs}
         while pending:
             done, _ = wait(pending, timeout=max(1.0, min(30.0, deadline - time.time())), return_when=FIRST_COMPLETED)
             if time.time() > deadline:

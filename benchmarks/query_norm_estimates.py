@@ -15,7 +15,7 @@ uses). Reported: each one's max abs relevancy error against the exact 512-d rend
 from __future__ import annotations
 
 import sys
-from typing import Any, Dict, List, Optional
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -32,7 +32,7 @@ BOUND_SLACK = 1e-5
 """Float32 rounding allowed between an error and its bound."""
 
 
-def main(argv: Optional[List[str]] = None) -> Dict[str, Any]:
+def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = base_parser(__doc__.split("\n\n")[0])
     parser.add_argument("--check", action="store_true", help="exit 1 if an error exceeds its per-pixel bound")
     parser.add_argument("--num-gaussians", type=int, help="default 1M on GPU, 20K on CPU")

@@ -23,9 +23,9 @@ phrases ``normalize(mean f + noise)``.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -64,7 +64,7 @@ class FeatureSet:
     features: torch.Tensor  # [N, D] float32
     positives: torch.Tensor  # [Q, D]
     negatives: torch.Tensor  # [C, D]
-    span: Optional[tuple[torch.Tensor, torch.Tensor]] = None  # (weight [D, h], bias [D]); None: all of R^D
+    span: tuple[torch.Tensor, torch.Tensor] | None = None  # (weight [D, h], bias [D]); None: all of R^D
 
     def head(self) -> torch.Tensor:
         """``[W | b]``, what an o3drf-splat checkpoint stores as ``language_head``."""
@@ -171,7 +171,7 @@ def query_texts(features: torch.Tensor, seed: int) -> tuple[torch.Tensor, torch.
 
 
 def trained_scene(
-    config: Path, device: torch.device, queries: Optional[Sequence[str]] = None
+    config: Path, device: torch.device, queries: Sequence[str] | None = None
 ) -> tuple[Gaussians, FeatureSet, Camera]:
     """A trained o3drf-splat run: its Gaussians (and their RGB at the first camera), baked features, final-layer
     span, first training camera. ``queries``: encoded by the run's own text encoder against its canonical phrases

@@ -35,18 +35,27 @@ and frames) meet the error and IoU targets.
 
 from __future__ import annotations
 
+import functools
 import math
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any
 
 import torch
 from _timing import base_parser, environment, print_table, repeats_and_warmup, resolve_device, time_call, write_json
 from render_features import (
-    NUM_QUERIES, Camera, FeatureSet, Gaussians, clip_like_features, head_features, object_ids, pinhole_camera,
-    random_gaussians, trained_scene,
+    NUM_QUERIES,
+    Camera,
+    FeatureSet,
+    Gaussians,
+    clip_like_features,
+    head_features,
+    object_ids,
+    pinhole_camera,
+    random_gaussians,
+    trained_scene,
 )  # fmt: skip
 
 from o3drf_splat.feature_subspace import exact_span_basis, explained_energy, pca_basis, project
@@ -78,11 +87,11 @@ class Mode:
     name: str
     kind: str  # o3drf-splat's feature_render_mode
     feature_set: FeatureSet
-    colors: Optional[torch.Tensor] = None  # static modes: features or coefficients [N, c]; None for query
-    basis: Optional[torch.Tensor] = None
+    colors: torch.Tensor | None = None  # static modes: features or coefficients [N, c]; None for query
+    basis: torch.Tensor | None = None
     reference: bool = False  # the maps every mode of this feature set is scored against
     frames: bool = False  # also timed as the viewer's frame, in two calls and in one
-    build_ms: Dict[tuple, float] = field(default_factory=dict)
+    build_ms: dict[tuple, float] = field(default_factory=dict)
 
     def prepare(self, num_queries: int, extra_channels: int, device: torch.device) -> LanguageChannels:
         """What a frame renders for ``num_queries`` and how its render becomes relevancy; ``build_ms`` is how long
@@ -106,8 +115,8 @@ def _synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def build_modes(feature_sets: List[FeatureSet], pca_ranks=PCA_RANKS, frames_of=("query",)) -> List[Mode]:
-    modes: List[Mode] = []
+def build_modes(feature_sets: list[FeatureSet], pca_ranks=PCA_RANKS, frames_of=("query",)) -> list[Mode]:
+    modes: list[Mode] = []
     for feature_set in feature_sets:
         features, main = feature_set.features, feature_set is feature_sets[0]
         suffix = "" if feature_set.name == "main" else f" ({feature_set.name})"
@@ -130,7 +139,7 @@ def build_modes(feature_sets: List[FeatureSet], pca_ranks=PCA_RANKS, frames_of=(
     return modes
 
 
-def score(maps: torch.Tensor, exact: torch.Tensor) -> Dict[str, float]:
+def score(maps: torch.Tensor, exact: torch.Tensor) -> dict[str, float]:
     """Max abs difference and worst-query IoU per threshold (an empty union counts as IoU 1)."""
     result = {"max_abs_error": (maps - exact).abs().max().item()}
     for threshold in THRESHOLDS:
@@ -170,21 +179,21 @@ class Renderer:
 
 
 def benchmark_scene(
-    label: str, g: Gaussians, feature_sets: List[FeatureSet], cameras: List[Camera], device, repeats, warmup, sizes
-) -> List[Dict[str, Any]]:
+    label: str, g: Gaussians, feature_sets: list[FeatureSet], cameras: list[Camera], device, repeats, warmup, sizes
+) -> list[dict[str, Any]]:
     render = Renderer(g, device)
     modes = build_modes(feature_sets, sizes["pca_ranks"], sizes["frames_of"])
     timed = lambda fn: time_call(fn, device, repeats, warmup).median_ms  # noqa: E731
-    rows: List[Dict[str, Any]] = []
+    rows: list[dict[str, Any]] = []
     for cam in cameras:
         resolution = f"{cam.width}x{cam.height}"
         print(f"{label} {resolution}: {len(modes)} modes", flush=True)
         base = {"scene": label, "resolution": resolution}
-        floor = timed(lambda: render(g.rgb, cam))
-        stock = timed(lambda: render(modes[0].colors, cam))
+        floor = timed(functools.partial(render, g.rgb, cam))
+        stock = timed(functools.partial(render, modes[0].colors, cam))
         rows.append({**base, "mode": "rgb (floor)", "channels": 3, "ms_1_query": floor})
         rows.append({**base, "mode": "rgb+depth (viewer, no query)", "channels": 4,
-                     "ms_1_query": timed(lambda: render(g.rgb, cam, "RGB+ED"))})  # fmt: skip
+                     "ms_1_query": timed(functools.partial(render, g.rgb, cam, "RGB+ED"))})  # fmt: skip
         width = int(modes[0].colors.shape[1])
         rows.append({**base, "mode": f"stock {width}-d, render only", "channels": width, "ms_1_query": stock})
         exact_maps = {}
@@ -192,11 +201,11 @@ def benchmark_scene(
             exact_maps[mode.feature_set.name] = render.maps(mode.prepare(NUM_QUERIES, 0, device), cam)
         for mode in modes:
             reference = exact_maps[mode.feature_set.name]
-            row: Dict[str, Any] = {**base, "mode": mode.name}
+            row: dict[str, Any] = {**base, "mode": mode.name}
             for q in QUERY_COUNTS:
                 alone = mode.prepare(q, 0, device)
                 tag = "1_query" if q == 1 else f"{q}_queries"
-                row[f"ms_{tag}"] = timed(lambda: render.maps(alone, cam))
+                row[f"ms_{tag}"] = timed(functools.partial(render.maps, alone, cam))
                 row[f"error_{tag}"] = score(render.maps(alone, cam), reference[:q])
                 row[f"channels_{tag}"] = int(alone.channels.shape[1])
                 row[f"layout_{tag}"] = alone.description
@@ -204,9 +213,9 @@ def benchmark_scene(
                 if alone.description.startswith("query"):  # the per-pixel bound the rule aims at, for comparison
                     row[f"pixel_bound_{tag}"] = float(error_bound(render(alone.channels, cam)[0]).max())
                 if mode.frames:
-                    row[f"frame_two_calls_ms_{tag}"] = timed(lambda: render.frame_two_calls(alone, cam))
+                    row[f"frame_two_calls_ms_{tag}"] = timed(functools.partial(render.frame_two_calls, alone, cam))
                     one = mode.prepare(q, COLOUR_CHANNELS, device)
-                    row[f"frame_one_call_ms_{tag}"] = timed(lambda: render.frame_one_call(one, cam))
+                    row[f"frame_one_call_ms_{tag}"] = timed(functools.partial(render.frame_one_call, one, cam))
                     row[f"frame_one_call_error_{tag}"] = score(render.frame_one_call(one, cam), reference[:q])
                     row[f"frame_one_call_layout_{tag}"] = one.description
                     # The model's rule: one call when sharing it takes no more passes than the language alone.
@@ -229,7 +238,7 @@ def benchmark_scene(
     return rows
 
 
-def check_failures(rows: List[Dict[str, Any]]) -> List[str]:
+def check_failures(rows: list[dict[str, Any]]) -> list[str]:
     """Subspace rows off the exact maps by more than rounding; query rows missing the error or IoU target."""
     failures = []
     for row in rows:
@@ -251,7 +260,7 @@ def check_failures(rows: List[Dict[str, Any]]) -> List[str]:
     return failures  # a trained scene's fp16 baked features lie in its span only up to their rounding
 
 
-def print_rows(rows: List[Dict[str, Any]]) -> None:
+def print_rows(rows: list[dict[str, Any]]) -> None:
     table = []
     for r in rows:
         e1, e10 = r.get("error_1_query", {}), r.get(f"error_{NUM_QUERIES}_queries", {})
@@ -276,7 +285,7 @@ def print_rows(rows: List[Dict[str, Any]]) -> None:
                 "1 call / rgb", "1-call layout 1q", "1-call err 10q"], frames, digits=4)  # fmt: skip
 
 
-def main(argv: Optional[List[str]] = None) -> Dict[str, Any]:
+def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = base_parser(__doc__.split("\n\n")[0])
     parser.add_argument("--check", action="store_true",
                         help="exit 1 unless the subspace modes match exact to 1e-4 and query meets its targets")

@@ -17,7 +17,7 @@ import tempfile
 import time
 import zlib
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any
 
 import numpy as np
 import torch
@@ -37,7 +37,7 @@ class RectangleSegmenter(Segmenter):
     def __init__(self, num_masks: int) -> None:
         self.num_masks = num_masks
 
-    def settings(self) -> Dict[str, Any]:
+    def settings(self) -> dict[str, Any]:
         return {"num_masks": self.num_masks}
 
     def segment(self, image: np.ndarray, image_path: Path) -> Segmentation:
@@ -53,7 +53,7 @@ class RectangleSegmenter(Segmenter):
 class RandomEncoder(ImageTextEncoder):
     embedding_dim = EMBEDDING_DIM
 
-    def settings(self) -> Dict[str, Any]:
+    def settings(self) -> dict[str, Any]:
         return {}
 
     def encode_text(self, texts):
@@ -66,7 +66,7 @@ class RandomEncoder(ImageTextEncoder):
 class DINOShapedExtractor(DenseFeatureExtractor):
     feature_dim = DINO_DIM
 
-    def settings(self) -> Dict[str, Any]:
+    def settings(self) -> dict[str, Any]:
         return {}
 
     def extract(self, image: np.ndarray) -> torch.Tensor:
@@ -74,7 +74,7 @@ class DINOShapedExtractor(DenseFeatureExtractor):
         return torch.randn(height // DINO_PATCH, width // DINO_PATCH, DINO_DIM)
 
 
-def write_images(folder: Path, count: int, width: int, height: int) -> List[Path]:
+def write_images(folder: Path, count: int, width: int, height: int) -> list[Path]:
     """JPEGs of smooth noise (a camera's file size and header, not PNG-encoded white noise)."""
     rng = np.random.default_rng(0)
     paths = []
@@ -90,7 +90,7 @@ def folder_megabytes(folder: Path) -> float:
     return sum(path.stat().st_size for path in folder.glob("*.npz")) / 1e6
 
 
-def main(argv: Optional[List[str]] = None) -> Dict[str, Any]:
+def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = base_parser(__doc__.split("\n\n")[0])
     parser.add_argument("--images", type=int, default=100, help="cached images to read")
     parser.add_argument("--width", type=int, default=1000)

@@ -13,7 +13,7 @@ import sys
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Dict, Optional, Protocol
+from typing import Annotated, Protocol
 
 import tyro
 from rich.console import Console
@@ -59,7 +59,7 @@ class VolumeF1Command:
     walls have no inside); --no-shell: the winding-number volume only."""
     max_grid_points: int = DEFAULT_MAX_GRID_POINTS
     """Refuse a grid that would test more points than this (memory and time); the message says what pitch fits."""
-    json_path: Annotated[Optional[Path], tyro.conf.arg(name="json")] = None
+    json_path: Annotated[Path | None, tyro.conf.arg(name="json")] = None
     """Also write the result as JSON to this file."""
 
     def main(self) -> int:
@@ -120,7 +120,7 @@ class VolumeF1Command:
         return pred, gt
 
 
-COMMANDS: Dict[str, type] = {
+COMMANDS: dict[str, type] = {
     "f1": VolumeF1Command,
     "replica": replica_eval.ReplicaCommand,
     "replica-all": replica_eval.ReplicaAllCommand,

@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
-from typing import Dict, Optional
 
 import cv2
 import numpy as np
@@ -35,9 +34,9 @@ class RecordingScene:
         self.method = scene.method
         self.num_rays = num_rays
         self.seed = seed
-        self.segmented: Dict[str, object] = {}
+        self.segmented: dict[str, object] = {}
 
-    def segment(self, query: str, threshold: Optional[float] = None, num_points: int = replica_eval.PAPER_NUM_POINTS):
+    def segment(self, query: str, threshold: float | None = None, num_points: int = replica_eval.PAPER_NUM_POINTS):
         part = self.scene.segment(query, threshold, num_points, num_rays=self.num_rays, seed=self.seed)
         self.segmented[query] = part
         if part.mesh is None:  # too few points for Poisson: scored as an empty prediction
@@ -45,7 +44,7 @@ class RecordingScene:
         return part
 
 
-def ground_truth(scene_dir: Path) -> Dict[str, trimesh.Trimesh]:
+def ground_truth(scene_dir: Path) -> dict[str, trimesh.Trimesh]:
     """The room's per-class meshes, read from ``habitat/`` as for any Replica scene."""
     files = replica_eval.resolve_ground_truth(scene_dir.parent, scene_dir.name, "habitat")
     return replica_eval.load_ground_truth(files)
@@ -63,7 +62,7 @@ def dataset_views(scene_dir: Path) -> DepthViews:
     return DepthViews(poses, depth, transforms["fl_x"], transforms["fl_y"], transforms["cx"], transforms["cy"])
 
 
-def surface_report(recorder: RecordingScene, gt: Dict[str, trimesh.Trimesh], views: DepthViews) -> dict:
+def surface_report(recorder: RecordingScene, gt: dict[str, trimesh.Trimesh], views: DepthViews) -> dict:
     """The pool's distance to all true surfaces, and each class's coverage by its segmented points."""
     pool = recorder.scene._pool(recorder.num_rays, recorder.seed)
     points = pool.points.numpy()

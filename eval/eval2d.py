@@ -14,9 +14,10 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Literal, Optional, Protocol, Sequence
+from typing import Literal, Protocol
 
 import numpy as np
 from jaxtyping import Bool, Float
@@ -116,7 +117,7 @@ def score_views(
     views: Sequence[LabelledView],
     threshold: float,
     description: str = "views",
-    on_view_scored: Optional[Callable[[list[MaskSample]], None]] = None,
+    on_view_scored: Callable[[list[MaskSample]], None] | None = None,
 ) -> list[MaskSample]:
     """Render the relevancy of each view's queries and score every (view, query) pair; ``on_view_scored``
     receives the samples so far after each view (e.g. to rewrite a report)."""
@@ -148,7 +149,7 @@ def _score_view(model: RenderingScene, view: LabelledView, queries: list[str], t
     with warnings.catch_warnings():
         # An empty ground-truth mask makes a sample undefined (NaN); the report counts those.
         warnings.simplefilter("ignore", EmptyMaskWarning)
-        for query, plane in zip(queries, relevancy):
+        for query, plane in zip(queries, relevancy, strict=True):
             unrendered = int(np.count_nonzero(~np.isfinite(plane)))
             note = f"{unrendered} pixels rendered no finite relevancy: scored as 0" if unrendered else ""
             plane = resize_relevancy(np.nan_to_num(plane, nan=0.0, posinf=1.0, neginf=0.0)[None], height, width)[0]
@@ -195,8 +196,8 @@ def _evaluate(
     scene: str,
     load_config: Path,
     views: Sequence[LabelledView],
-    threshold: Optional[float],
-    out: Optional[Path],
+    threshold: float | None,
+    out: Path | None,
 ) -> tuple[Scene2DScore, Path]:
     check_segmentation_numbers(threshold, 1, 1)
     folder = check_output_dir(out if out is not None else load_config.parent / "eval", "report folder (--out)")
@@ -223,11 +224,11 @@ class LerfCommand:
     """config.yml of the run trained on the scene."""
     labels_root: Path
     """The scene's label folder: label/<scene>/frame_XXXXX.json (the frame names are the image stems)."""
-    scene: Optional[str] = None
+    scene: str | None = None
     """Scene name for the report (default: the label folder's name)."""
-    threshold: Optional[float] = None
+    threshold: float | None = None
     """Relevancy threshold in (0, 1); default: the paper's for LERF (0.6 for both o3drf models)."""
-    out: Optional[Path] = None
+    out: Path | None = None
     """Report folder (default: <run folder>/eval)."""
 
     def main(self) -> int:
@@ -259,11 +260,11 @@ class OVS3DCommand:
     """The scene folder: images/, poses_bounds.npy, segmentations/classes.txt and segmentations/<view>/."""
     images_folder: str = "images"
     """Image folder whose sorted list the view numbers index (the one the model was trained on)."""
-    scene: Optional[str] = None
+    scene: str | None = None
     """Scene name for the report (default: the scene folder's name)."""
-    threshold: Optional[float] = None
+    threshold: float | None = None
     """Relevancy threshold in (0, 1); default: the paper's for 3D-OVS (0.55 for both o3drf models)."""
-    out: Optional[Path] = None
+    out: Path | None = None
     """Report folder (default: <run folder>/eval)."""
 
     def main(self) -> int:

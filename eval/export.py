@@ -11,9 +11,9 @@ from __future__ import annotations
 import hashlib
 import inspect
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import trimesh
@@ -48,10 +48,10 @@ class RunConfigError(MissingInputError, ValueError):
 class CropBox:
     """An oriented box in the model's (dataparser) frame, given as ``ns-export pointcloud --obb-*`` takes it."""
 
-    center: Tuple[float, float, float]
-    rotation: Tuple[float, float, float]
+    center: tuple[float, float, float]
+    rotation: tuple[float, float, float]
     """Roll, pitch, yaw in radians."""
-    scale: Tuple[float, float, float]
+    scale: tuple[float, float, float]
     """Side lengths."""
 
     def oriented_box(self):
@@ -60,7 +60,7 @@ class CropBox:
         return OrientedBox.from_params(self.center, self.rotation, self.scale)
 
     @classmethod
-    def from_flags(cls, center, rotation, scale) -> Optional["CropBox"]:
+    def from_flags(cls, center, rotation, scale) -> "CropBox" | None:
         given = [value is not None for value in (center, rotation, scale)]
         if not any(given):
             return None
@@ -81,12 +81,12 @@ class Segmented:
     """[N, 3] float32 in [0, 1]."""
     view_points: np.ndarray
     """[N, 3] the camera centre (original frame) each point was seen from."""
-    mesh: Optional[trimesh.Trimesh]
+    mesh: trimesh.Trimesh | None
     """Poisson mesh of ``mesh_points``; None when fewer points than Poisson needs were found (or not asked for)."""
-    mesh_points: Optional[np.ndarray] = None
+    mesh_points: np.ndarray | None = None
     """[M, 3] what the export protocol meshes, original frame: the segmented points (NeRF), or samples on the
     segmented Gaussians (3DGS, ``O3DRFSplatModel.mesh_input``); None when too few points were found."""
-    mesh_view_points: Optional[np.ndarray] = None
+    mesh_view_points: np.ndarray | None = None
     """[M, 3] the camera centre each of ``mesh_points`` was seen from (orients the Poisson normals)."""
 
 
@@ -94,7 +94,6 @@ def read_run_config(load_config: Path):
     """The nerfstudio ``TrainerConfig`` of an o3drf run, checked before anything is built: a readable YAML
     file, an o3drf method, a checkpoint to load. Raises ``RunConfigError`` saying what is wrong."""
     import yaml
-
     from nerfstudio.engine.trainer import TrainerConfig
 
     load_config = Path(load_config)
@@ -130,7 +129,7 @@ def read_run_config(load_config: Path):
 class LoadedScene:
     """A trained o3drf run, loaded for querying (no targets are built, no weights besides the text encoder's)."""
 
-    def __init__(self, config_path: Path, pipeline, checkpoint_path: Optional[Path] = None) -> None:
+    def __init__(self, config_path: Path, pipeline, checkpoint_path: Path | None = None) -> None:
         self.config_path = Path(config_path)
         self.pipeline = pipeline
         self.model = pipeline.model
@@ -140,7 +139,7 @@ class LoadedScene:
         self.default_threshold = paper_threshold(self.method, "replica")
         self.dataparser_transforms = self.config_path.parent / "dataparser_transforms.json"
         self.frame = DataparserTransform.load(self.dataparser_transforms)
-        self._pools: Dict[tuple, object] = {}
+        self._pools: dict[tuple, object] = {}
 
     @classmethod
     def load(cls, load_config: Path) -> "LoadedScene":
@@ -158,14 +157,14 @@ class LoadedScene:
     def segment_many(
         self,
         queries: Sequence[str],
-        threshold: Optional[float] = None,
+        threshold: float | None = None,
         num_points: int = PAPER_NUM_POINTS,
         num_rays: int = DEFAULT_NUM_RAYS,
         seed: int = 0,
         mesh: bool = True,
         cleanup: bool = True,
-        crop: Optional[CropBox] = None,
-    ) -> Dict[str, Segmented]:
+        crop: CropBox | None = None,
+    ) -> dict[str, Segmented]:
         """Each query's segmented points and (``mesh``) Poisson mesh; the queries are scored in one batched call.
 
         ``cleanup`` removes each query's stray points before meshing (``o3drf_nerfstudio.point_cleanup``; off is
@@ -192,13 +191,13 @@ class LoadedScene:
                                       mesh_points, mesh_view_points)
         return result
 
-    def segment(self, query: str, threshold: Optional[float] = None, num_points: int = PAPER_NUM_POINTS,
+    def segment(self, query: str, threshold: float | None = None, num_points: int = PAPER_NUM_POINTS,
                 num_rays: int = DEFAULT_NUM_RAYS, seed: int = 0) -> Segmented:
         if not query.strip():
             raise ValueError("Empty query: give the text of the object to segment")
         return self.segment_many([query], threshold, num_points, num_rays, seed)[query.strip()]
 
-    def _pool(self, num_rays: int, seed: int, crop: Optional[CropBox] = None):
+    def _pool(self, num_rays: int, seed: int, crop: CropBox | None = None):
         """The query-independent surface points (NeRF) or Gaussian centres (splat) inside the optional ``crop``,
         computed once per process and, for a NeRF, cached on disk next to the run (``o3drf_eval.pool_cache``)."""
         key = (num_rays, seed, crop)
@@ -212,7 +211,7 @@ class LoadedScene:
                 self._pools[key] = self._cached_pool(cameras, num_rays, seed, crop)
         return self._pools[key]
 
-    def _cached_pool(self, cameras, num_rays: int, seed: int, crop: Optional[CropBox]):
+    def _cached_pool(self, cameras, num_rays: int, seed: int, crop: CropBox | None):
         import torch
 
         from o3drf_eval.pool_cache import CACHE_FOLDER, load_pool, pool_key, save_pool
@@ -235,7 +234,7 @@ class LoadedScene:
         return to_original_frame(points, self.frame.transform, self.frame.scale)
 
     # ------------------------------------------------------------------------------------------------ 2D
-    def image_names(self) -> List[str]:
+    def image_names(self) -> list[str]:
         names = []
         for dataset in self._datasets():
             names += [Path(f).stem for f in dataset._dataparser_outputs.image_filenames]
@@ -314,7 +313,7 @@ class ExportArgs:
     """The text to segment; several separated by ';'."""
     output_dir: Path = Path("exports")
     """Folder for <slug>_<hash>_points.ply / _mesh.ply per query and manifest.json."""
-    threshold: Optional[float] = None
+    threshold: float | None = None
     """Relevancy threshold in (0, 1); default the paper's (0.55 NeRF, 0.6 3DGS)."""
     num_points: int = PAPER_NUM_POINTS
     """At most this many segmented points per query (the paper exports 30K)."""
@@ -325,15 +324,15 @@ class ExportArgs:
     cleanup: bool = True
     """Remove each query's stray points before meshing (statistical outliers, negligible clusters);
     --no-cleanup is the paper's protocol."""
-    obb_center: Optional[Tuple[float, float, float]] = None
+    obb_center: tuple[float, float, float] | None = None
     """Optional crop box centre, in the model's frame (as ns-export pointcloud --obb-center)."""
-    obb_rotation: Optional[Tuple[float, float, float]] = None
+    obb_rotation: tuple[float, float, float] | None = None
     """Crop box rotation (roll, pitch, yaw in radians)."""
-    obb_scale: Optional[Tuple[float, float, float]] = None
+    obb_scale: tuple[float, float, float] | None = None
     """Crop box side lengths."""
 
 
-def main(args: ExportArgs) -> List[dict]:
+def main(args: ExportArgs) -> list[dict]:
     """Export every query; returns what was written per query (also in ``<output-dir>/manifest.json``)."""
     from o3drf_nerfstudio.relevancy import parse_queries
 

@@ -13,7 +13,7 @@ import hashlib
 import json
 import re
 from pathlib import Path
-from typing import Any, Dict, List
+from typing import Any
 
 from o3drf_eval.atomic import write_text_atomic
 
@@ -42,7 +42,7 @@ def mesh_path(folder: Path, query: str) -> Path:
     return Path(folder) / f"{export_stem(query)}_mesh.ply"
 
 
-def write_manifest(folder: Path, run: Dict[str, Any], queries: List[Dict[str, Any]]) -> Path:
+def write_manifest(folder: Path, run: dict[str, Any], queries: list[dict[str, Any]]) -> Path:
     """``<folder>/manifest.json`` (atomically): the run's settings and, per query, what was written (file
     names relative to the folder), replacing an earlier run's manifest."""
     record = {**run, "complete": all(entry.get("mesh") for entry in queries), "queries": queries}

@@ -15,8 +15,8 @@ R 0.85 instead of 0.85 both.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Iterator, Tuple
 
 import numpy as np
 from jaxtyping import Float, Int
@@ -36,9 +36,9 @@ class RegularGrid:
     """An axis-aligned lattice: grid point ``(i, j, k)`` is ``origin + pitch * (i, j, k)`` for
     ``0 <= (i, j, k) < shape``."""
 
-    origin: Tuple[float, float, float]
+    origin: tuple[float, float, float]
     pitch: float
-    shape: Tuple[int, int, int]
+    shape: tuple[int, int, int]
 
     @property
     def num_points(self) -> int:

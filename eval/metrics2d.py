@@ -9,7 +9,7 @@ Undefined samples (IoU with an empty prediction and an empty mask, AP with an em
 from __future__ import annotations
 
 import warnings
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 from jaxtyping import Bool, Float
@@ -48,7 +48,7 @@ def mean_iou(
 ) -> float:
     """Mean of :func:`relevancy_iou` over (query, view) samples, NaN samples left out."""
     _check_paired(relevancies, gt_masks)
-    return _mean_of_defined([relevancy_iou(r, m, threshold) for r, m in zip(relevancies, gt_masks)])
+    return _mean_of_defined([relevancy_iou(r, m, threshold) for r, m in zip(relevancies, gt_masks, strict=True)])
 
 
 def average_precision(scores: Float[np.ndarray, "H W"], gt_mask: Bool[np.ndarray, "H W"]) -> float:
@@ -87,7 +87,7 @@ def mean_average_precision(
 ) -> float:
     """Mean of :func:`average_precision` over (query, view) samples, NaN samples left out."""
     _check_paired(scores, gt_masks)
-    return _mean_of_defined([average_precision(s, m) for s, m in zip(scores, gt_masks)])
+    return _mean_of_defined([average_precision(s, m) for s, m in zip(scores, gt_masks, strict=True)])
 
 
 def _mean_of_defined(values: list[float]) -> float:

@@ -15,8 +15,9 @@ import io
 import json
 import logging
 import zipfile
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Dict, Optional, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -43,8 +44,8 @@ def pool_key(
     code_digest: str,
     num_rays: int,
     seed: int,
-    crop: Optional[Sequence[Sequence[float]]] = None,
-) -> Dict[str, Any]:
+    crop: Sequence[Sequence[float]] | None = None,
+) -> dict[str, Any]:
     """What a pool depends on, as a JSON-able dict (its digest names the cache file); ``crop`` is the optional
     box as (centre, rotation, scale)."""
     stat = Path(checkpoint).stat()
@@ -60,11 +61,11 @@ def pool_key(
     }
 
 
-def cache_path(folder: Path, key: Dict[str, Any]) -> Path:
+def cache_path(folder: Path, key: dict[str, Any]) -> Path:
     return Path(folder) / f"{digest_of(json.dumps(key, sort_keys=True).encode('utf-8'))[:24]}.npz"
 
 
-def load_pool(folder: Path, key: Dict[str, Any]) -> Optional[Dict[str, np.ndarray]]:
+def load_pool(folder: Path, key: dict[str, Any]) -> dict[str, np.ndarray] | None:
     """The cached ``{points, colors, origins}`` ([N, 3] float32 arrays) for ``key``, or None (missing, damaged
     or stale: a warning says which)."""
     path = cache_path(folder, key)
@@ -87,7 +88,7 @@ def load_pool(folder: Path, key: Dict[str, Any]) -> Optional[Dict[str, np.ndarra
     return arrays
 
 
-def save_pool(folder: Path, key: Dict[str, Any], arrays: Dict[str, np.ndarray]) -> Optional[Path]:
+def save_pool(folder: Path, key: dict[str, Any], arrays: dict[str, np.ndarray]) -> Path | None:
     """Write the pool (``{points, colors, origins}``, [N, 3] each) atomically; on a file-system error warn and
     return None (the caller goes on uncached)."""
     buffer = io.BytesIO()
@@ -102,7 +103,7 @@ def save_pool(folder: Path, key: Dict[str, Any], arrays: Dict[str, np.ndarray]) 
         return None
 
 
-def _array_problem(arrays: Dict[str, np.ndarray]) -> str:
+def _array_problem(arrays: dict[str, np.ndarray]) -> str:
     lengths = set()
     for name, array in arrays.items():
         if array.dtype != np.float32 or array.ndim != 2 or array.shape[1] != 3:

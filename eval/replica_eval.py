@@ -14,9 +14,10 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, Literal, Optional, Protocol, Sequence
+from typing import Literal, Protocol
 
 import numpy as np
 import trimesh
@@ -64,13 +65,13 @@ class SegmentingScene(Protocol):
     def segment_many(
         self,
         queries: Sequence[str],
-        threshold: Optional[float] = None,
+        threshold: float | None = None,
         num_points: int = PAPER_NUM_POINTS,
         num_rays: int = DEFAULT_NUM_RAYS,
         seed: int = 0,
         mesh: bool = True,
         cleanup: bool = True,
-    ) -> Dict[str, Segmented]: ...
+    ) -> dict[str, Segmented]: ...
 
 
 def load_scene(load_config: Path) -> SegmentingScene:
@@ -150,14 +151,14 @@ def score_scene(
     num_points: int = PAPER_NUM_POINTS,
     pitch: float = DEFAULT_PITCH,
     radius: float = DEFAULT_RADIUS,
-    mesh_folder: Optional[Path] = None,
+    mesh_folder: Path | None = None,
     *,
     num_rays: int = DEFAULT_NUM_RAYS,
     seed: int = 0,
     cleanup: bool = True,
     shell: bool = True,
     max_grid_points: int = DEFAULT_MAX_GRID_POINTS,
-    on_class_scored: Optional[Callable[[SceneScore], None]] = None,
+    on_class_scored: Callable[[SceneScore], None] | None = None,
 ) -> SceneScore:
     """Segment every class's query in one batched call, then score each class's mesh against its ground truth.
 
@@ -231,9 +232,9 @@ def _score_class(
 
 @dataclass(kw_only=True)
 class _ReplicaScoringOptions(ReplicaGroundTruthOptions):
-    classes: Optional[tuple[str, ...]] = None
+    classes: tuple[str, ...] | None = None
     """Classes to score (ground-truth class names); default: every labelled class of the scene."""
-    threshold: Optional[float] = None
+    threshold: float | None = None
     """Relevancy threshold in (0, 1); default: the paper's (0.55 for o3drf-nerf, 0.6 for o3drf-splat)."""
     num_points: int = PAPER_NUM_POINTS
     """Points segmented per query (the paper exports 30K)."""
@@ -280,7 +281,7 @@ class _ReplicaScoringOptions(ReplicaGroundTruthOptions):
                 raise MissingInputError(f"ground-truth class {name!r}: {error}") from error
 
     def evaluate(
-        self, load_config: Path, scene: str, ground_truth: dict, out: Path, run_name: Optional[str] = None
+        self, load_config: Path, scene: str, ground_truth: dict, out: Path, run_name: str | None = None
     ) -> tuple[SceneScore, Path]:
         """Score one trained run on one scene; writes ``<out>/replica_<scene>_<run>.md/.json`` (run: the
         method folder, or the model's method) after every class, and returns the score and the markdown path."""
@@ -310,7 +311,7 @@ class ReplicaCommand(_ReplicaScoringOptions):
     """config.yml of the trained run."""
     scene: str = "office0"
     """Scene name (office0 ... room2)."""
-    out: Optional[Path] = None
+    out: Path | None = None
     """Report folder (default: <run folder>/eval)."""
 
     def main(self) -> int:
@@ -364,7 +365,7 @@ class ReplicaAllCommand(_ReplicaScoringOptions):
     """Folder of nerfstudio runs, one experiment folder per scene (ns-train ... --experiment-name office0)."""
     scenes: tuple[str, ...] = REPLICA_SCENES
     """Scenes to evaluate (default: the paper's eight)."""
-    out: Optional[Path] = None
+    out: Path | None = None
     """Report folder (default: <configs-dir>/eval_replica)."""
 
     def main(self) -> int:

@@ -3,9 +3,10 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Optional, Sequence
+from typing import Literal
 
 import numpy as np
 import trimesh
@@ -31,16 +32,16 @@ class GroundTruthFiles:
     source: Literal["habitat", "vertex-labels"]
     mesh: Path
     labels: Path  # info_semantic.json or the per-vertex class-id file
-    class_names: Optional[Path] = None  # the class-id -> name table of the per-vertex source
+    class_names: Path | None = None  # the class-id -> name table of the per-vertex source
 
 
 def resolve_ground_truth(
     root: Path,
     scene: str,
     source: GroundTruthSource = "auto",
-    mesh: Optional[Path] = None,
-    vertex_labels: Optional[Path] = None,
-    class_names: Optional[Path] = None,
+    mesh: Path | None = None,
+    vertex_labels: Path | None = None,
+    class_names: Path | None = None,
 ) -> GroundTruthFiles:
     """Find the files of ``source`` (``auto``: the habitat files when present, else the per-vertex ones).
 
@@ -73,7 +74,7 @@ def resolve_ground_truth(
     )
 
 
-def load_ground_truth(files: GroundTruthFiles, transform: Optional[np.ndarray] = None) -> dict[str, trimesh.Trimesh]:
+def load_ground_truth(files: GroundTruthFiles, transform: np.ndarray | None = None) -> dict[str, trimesh.Trimesh]:
     try:
         with Console(stderr=True).status(f"reading ground truth {files.mesh}"):
             if files.source == "habitat":
@@ -90,7 +91,7 @@ def load_ground_truth(files: GroundTruthFiles, transform: Optional[np.ndarray] =
     return meshes
 
 
-def select_classes(ground_truth: dict[str, trimesh.Trimesh], requested: Optional[Sequence[str]]) -> list[str]:
+def select_classes(ground_truth: dict[str, trimesh.Trimesh], requested: Sequence[str] | None) -> list[str]:
     if not requested:
         return sorted(ground_truth)
     unknown = [name for name in requested if name not in ground_truth]
@@ -109,13 +110,13 @@ class ReplicaGroundTruthOptions:
     gt_source: GroundTruthSource = "auto"
     """habitat: per-face object ids of the original release; vertex-labels: mesh + per-vertex class ids;
     auto: habitat when present."""
-    gt_mesh: Optional[Path] = None
+    gt_mesh: Path | None = None
     """vertex-labels: the mesh (default <replica-root>/<scene>_mesh.ply)."""
-    gt_vertex_labels: Optional[Path] = None
+    gt_vertex_labels: Path | None = None
     """vertex-labels: one class id per vertex (default <replica-root>/semantic_labels_<scene>.txt)."""
-    gt_class_names: Optional[Path] = None
+    gt_class_names: Path | None = None
     """vertex-labels: '<id> <name>' lines (default <replica-root>/replica_class_id_to_names.txt)."""
-    gt_transform: Optional[Path] = None
+    gt_transform: Path | None = None
     """4x4 matrix (text) taking the ground-truth mesh into the frame of the training poses (traj.txt).
     None: the identity (the release's meshes and the NICE-SLAM trajectories share the Replica frame)."""
 

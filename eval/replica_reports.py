@@ -3,8 +3,9 @@ scenes with the paper's own rows beside ours."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -49,7 +50,7 @@ def summary_tables(results: dict[str, dict[str, SceneScore]], scenes: Sequence[s
         mean = float(np.mean(per))
         table1.append([BACKBONE_NAMES.get(method, method), run, format_number(mean)])
         per_scene.append([run, *map(format_number, per), format_number(mean)])
-        record["runs"][run] = {"method": method, "per_scene_f1": dict(zip(scenes, per)), "mean_f1": mean}
+        record["runs"][run] = {"method": method, "per_scene_f1": dict(zip(scenes, per, strict=True)), "mean_f1": mean}
         if method in REPLICA_F1 and method not in paper_rows_done and all(s in REPLICA_F1[method] for s in scenes):
             paper_rows_done.add(method)
             paper = [REPLICA_F1[method][scene] for scene in scenes]

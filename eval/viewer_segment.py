@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -42,16 +42,16 @@ def add_segment_controls(panel) -> "SegmentControls":
     return SegmentControls(panel)
 
 
-SegmentKey = Tuple[Tuple[str, ...], float, int]
+SegmentKey = tuple[tuple[str, ...], float, int]
 """What a segmentation depends on in the viewer: the queries, the threshold, the NeRF's pool rays."""
 
 
 class SegmentControls:
     def __init__(self, panel) -> None:
         self.panel = panel
-        self._scene: Optional[LoadedScene] = None
-        self._last: Optional[Tuple[SegmentKey, Dict[str, Segmented]]] = None
-        self._nodes: List = []
+        self._scene: LoadedScene | None = None
+        self._last: tuple[SegmentKey, dict[str, Segmented]] | None = None
+        self._nodes: list = []
         self._busy = threading.Lock()
         gui = panel.viewer.viser_server.gui
         with panel.folder:
@@ -78,7 +78,7 @@ class SegmentControls:
         return self.panel.config_path.parent / "exports"
 
     # ------------------------------------------------------------------------------------------- actions
-    def show(self) -> Dict[str, Segmented]:
+    def show(self) -> dict[str, Segmented]:
         """Draw the current queries' points at once, then their meshes (Poisson takes seconds per query)."""
         segments = self.segment(mesh=False)
         self._draw(segments)
@@ -90,7 +90,7 @@ class SegmentControls:
         self._draw(segments)
         return segments
 
-    def export(self) -> List[dict]:
+    def export(self) -> list[dict]:
         """Write the current queries' points and meshes with ``write_segmented`` (what o3drf-export writes)."""
         try:
             segments = self.segment(mesh=True)
@@ -108,7 +108,7 @@ class SegmentControls:
         self._nodes = []
 
     # ---------------------------------------------------------------------------------------------- work
-    def segment(self, mesh: bool) -> Dict[str, Segmented]:
+    def segment(self, mesh: bool) -> dict[str, Segmented]:
         """``segment_many`` of the panel's queries at its threshold; reused while those (and the rays) are the
         same and the meshes asked for are there."""
         queries = list(self.panel.texts.queries)
@@ -138,7 +138,7 @@ class SegmentControls:
                 "progress in the terminal)")
 
     @staticmethod
-    def _has_meshes(segments: Dict[str, Segmented]) -> bool:
+    def _has_meshes(segments: dict[str, Segmented]) -> bool:
         return all(part.mesh is not None or len(part.points) < MIN_MESH_POINTS for part in segments.values())
 
     def _loaded_scene(self) -> LoadedScene:
@@ -146,7 +146,7 @@ class SegmentControls:
             self._scene = LoadedScene(self.panel.config_path, self.panel.viewer.pipeline)
         return self._scene
 
-    def _draw(self, segments: Dict[str, Segmented]) -> None:
+    def _draw(self, segments: dict[str, Segmented]) -> None:
         """Points (and meshes) in viser's scene, in the model's frame as the viewer shows it, one colour per query."""
         self.clear()
         frame = self._loaded_scene().frame

@@ -23,8 +23,9 @@ from __future__ import annotations
 import math
 import os
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
-from typing import NamedTuple, Sequence, Tuple, Union
+from typing import NamedTuple
 
 import igl
 import numpy as np
@@ -52,7 +53,7 @@ MIN_STEPS_ACROSS = 4
 # Show a progress bar only when a mesh needs this many chunks (about a second each on one core).
 _PROGRESS_MIN_CHUNKS = 4
 
-MeshLike = Union[trimesh.Trimesh, Tuple[np.ndarray, np.ndarray], str, os.PathLike]
+MeshLike = trimesh.Trimesh | tuple[np.ndarray, np.ndarray] | str | os.PathLike
 
 
 class MeshInputError(ValueError):
@@ -177,7 +178,7 @@ def inside_mesh(
     points: Float[np.ndarray, "P 3"],
     chunk_size: int = DEFAULT_CHUNK_SIZE,
     exact: bool = False,
-) -> Bool[np.ndarray, "P"]:
+) -> Bool[np.ndarray, " P"]:
     """Whether each point's generalized winding number w.r.t. the triangle mesh exceeds 0.5.
 
     Uses libigl's fast (Barnes-Hut) winding number, ``chunk_size`` points at a time; ``exact=True`` uses the

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Literal
 
 from o3drf_nerfstudio.encoders.base import DenseFeatureExtractor, ImageTextEncoder, Segmenter
 from o3drf_nerfstudio.encoders.dino import DINOExtractorConfig
@@ -33,7 +33,7 @@ class BackendsConfig:
     """The DINO regulariser's targets; ``none`` trains without it."""
     overlap_policy: OverlapPolicy = "smallest"
     """Where masks overlap a pixel takes the embedding of the smallest (default) or the largest mask."""
-    cache_dir: Optional[Path] = None
+    cache_dir: Path | None = None
     """Where targets are cached; default ``<dataset>/.o3drf_cache``. Entries are keyed by image bytes and
     backend settings, so one folder serves several configurations."""
     sam: SAMSegmenterConfig = field(default_factory=SAMSegmenterConfig)
@@ -60,7 +60,7 @@ class BackendsConfig:
         labels = self.label_encoder
         return replace(labels, supervision=labels.supervision or self.label_supervision).setup(device=device)
 
-    def make_dense_extractor(self, device: str) -> Optional[DenseFeatureExtractor]:
+    def make_dense_extractor(self, device: str) -> DenseFeatureExtractor | None:
         return self.dino.setup(device=device) if self.dense_features == "dino" else None
 
     @property

@@ -13,13 +13,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Literal, Optional, Tuple, Type, Union
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 import torch
 import tyro
-
 from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManager, VanillaDataManagerConfig
 from nerfstudio.data.datasets.base_dataset import InputDataset
@@ -37,8 +36,8 @@ from o3drf_nerfstudio.widths import METADATA_KEY, widths_metadata
 
 @dataclass
 class O3DRFDataManagerConfig(VanillaDataManagerConfig):
-    _target: Type = field(default_factory=lambda: O3DRFDataManager)
-    backends: tyro.conf.Suppress[Optional[BackendsConfig]] = None
+    _target: type = field(default_factory=lambda: O3DRFDataManager)
+    backends: tyro.conf.Suppress[BackendsConfig | None] = None
     """Set by the pipeline from ``--pipeline.backends``; not a flag of its own."""
 
     def __post_init__(self) -> None:
@@ -75,7 +74,7 @@ class O3DRFDataManager(VanillaDataManager[O3DRFInputDataset]):
     def __init__(
         self,
         config: O3DRFDataManagerConfig,
-        device: Union[torch.device, str] = "cpu",
+        device: torch.device | str = "cpu",
         test_mode: Literal["test", "val", "inference"] = "val",
         world_size: int = 1,
         local_rank: int = 0,
@@ -84,7 +83,7 @@ class O3DRFDataManager(VanillaDataManager[O3DRFInputDataset]):
         if config.backends is None:
             raise ValueError("O3DRFDataManager needs backends; build it through O3DRFPipelineConfig")
         self.backends = config.backends
-        self.pixel_targets: Optional[PixelTargets] = None
+        self.pixel_targets: PixelTargets | None = None
         check_training_data(config.dataparser, config.data if config.data is not None else config.dataparser.data)
         super().__init__(config, device, test_mode, world_size, local_rank, **kwargs)
         # The model is built from the dataset's metadata: it needs the widths, never the backends' weights.
@@ -120,7 +119,7 @@ class O3DRFDataManager(VanillaDataManager[O3DRFInputDataset]):
                 torch.cuda.empty_cache()
         return targets.to(self.device)
 
-    def next_train(self, step: int) -> Tuple[RayBundle, Dict]:
+    def next_train(self, step: int) -> tuple[RayBundle, dict]:
         ray_bundle, batch = super().next_train(step)
         if self.pixel_targets is not None:
             language, valid, dense = self.pixel_targets.lookup(batch["indices"])

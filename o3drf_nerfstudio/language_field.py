@@ -6,16 +6,15 @@ language and DINO losses cannot move geometry (the same reason LERF detaches the
 
 from __future__ import annotations
 
-from typing import Dict, Literal, Optional
+from typing import Literal
 
 import torch
 from jaxtyping import Float
-from torch import nn
-
 from nerfstudio.data.scene_box import SceneBox
 from nerfstudio.field_components.encodings import HashEncoding
 from nerfstudio.field_components.mlp import MLP
 from nerfstudio.field_components.spatial_distortions import SpatialDistortion
+from torch import nn
 
 
 class LanguageField(nn.Module):
@@ -33,7 +32,7 @@ class LanguageField(nn.Module):
         aabb: Float[torch.Tensor, "2 3"],
         embedding_dim: int,
         dino_dim: int = 0,
-        spatial_distortion: Optional[SpatialDistortion] = None,
+        spatial_distortion: SpatialDistortion | None = None,
         num_levels: int = 16,
         base_res: int = 16,
         max_res: int = 512,
@@ -71,7 +70,7 @@ class LanguageField(nn.Module):
             implementation=implementation,
         )
         self.final_linear = nn.Linear(head_width, embedding_dim)
-        self.dino_head: Optional[MLP] = None
+        self.dino_head: MLP | None = None
         if dino_dim > 0:
             self.dino_head = MLP(
                 in_dim=self.encoding.get_out_dim(),
@@ -92,7 +91,7 @@ class LanguageField(nn.Module):
 
     def forward(
         self, positions: Float[torch.Tensor, "*batch 3"], with_dino: bool = True
-    ) -> Dict[str, torch.Tensor]:
+    ) -> dict[str, torch.Tensor]:
         """``{"language": [*batch, D] unit-norm, "dino": [*batch, C]}`` (dino only when the head exists)."""
         batch_shape = positions.shape[:-1]
         grid = self.encoding(self.normalized_positions(positions).reshape(-1, 3))

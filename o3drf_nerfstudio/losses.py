@@ -16,7 +16,7 @@ from jaxtyping import Bool, Float
 LERF_HUBER_DELTA = 1.25
 
 
-def _mean_over_valid(per_ray: Float[torch.Tensor, "R"], valid: Bool[torch.Tensor, "R"]) -> torch.Tensor:
+def _mean_over_valid(per_ray: Float[torch.Tensor, " R"], valid: Bool[torch.Tensor, " R"]) -> torch.Tensor:
     if not bool(valid.any()):
         return per_ray.sum() * 0.0
     return per_ray[valid].mean()
@@ -26,7 +26,7 @@ def pointwise_semantic_loss(
     weights: Float[torch.Tensor, "R K 1"],
     point_embeddings: Float[torch.Tensor, "R K D"],
     targets: Float[torch.Tensor, "R D"],
-    valid: Bool[torch.Tensor, "R"],
+    valid: Bool[torch.Tensor, " R"],
 ) -> torch.Tensor:
     """``-mean_{valid rays} sum_i w_i <F(x_i), phi_gt>`` (weights are detached here)."""
     similarity = (point_embeddings * targets[:, None, :].to(point_embeddings.dtype)).sum(dim=-1)  # [R, K]
@@ -38,7 +38,7 @@ def pointwise_dino_loss(
     weights: Float[torch.Tensor, "R K 1"],
     point_features: Float[torch.Tensor, "R K C"],
     targets: Float[torch.Tensor, "R C"],
-    valid: Bool[torch.Tensor, "R"],
+    valid: Bool[torch.Tensor, " R"],
 ) -> torch.Tensor:
     """``mean_{valid rays} sum_i w_i ||D(x_i) - d_gt||^2``."""
     squared = ((point_features - targets[:, None, :].to(point_features.dtype)) ** 2).sum(dim=-1)  # [R, K]
@@ -47,7 +47,7 @@ def pointwise_dino_loss(
 
 
 def rendered_language_loss(
-    rendered: Float[torch.Tensor, "R D"], targets: Float[torch.Tensor, "R D"], valid: Bool[torch.Tensor, "R"]
+    rendered: Float[torch.Tensor, " R D"], targets: Float[torch.Tensor, " R D"], valid: Bool[torch.Tensor, " R"]
 ) -> torch.Tensor:
     """LERF's loss: huber (delta 1.25) between the rendered, normalised embedding and the target, summed over D."""
     per_ray = torch.nn.functional.huber_loss(
@@ -57,7 +57,7 @@ def rendered_language_loss(
 
 
 def rendered_dino_loss(
-    rendered: Float[torch.Tensor, "R C"], targets: Float[torch.Tensor, "R C"], valid: Bool[torch.Tensor, "R"]
+    rendered: Float[torch.Tensor, " R C"], targets: Float[torch.Tensor, " R C"], valid: Bool[torch.Tensor, " R"]
 ) -> torch.Tensor:
     """LERF's DINO loss: squared error of the rendered feature, summed over C."""
     per_ray = ((rendered - targets.to(rendered.dtype)) ** 2).sum(dim=-1)

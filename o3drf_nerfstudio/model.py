@@ -2,17 +2,17 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Dict, List, Literal, Sequence, Tuple, Type
+from typing import Literal
 
 import torch
 from jaxtyping import Float
-from torch.nn import Parameter
-
 from nerfstudio.cameras.rays import RayBundle, RaySamples
 from nerfstudio.field_components.field_heads import FieldHeadNames
 from nerfstudio.model_components.losses import scale_gradients_by_distance_squared
 from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
+from torch.nn import Parameter
 
 from o3drf_nerfstudio.encoders.base import ImageTextEncoder
 from o3drf_nerfstudio.head_space import head_space_relevancy
@@ -33,7 +33,7 @@ from o3drf_nerfstudio.widths import read_widths
 
 @dataclass
 class O3DRFModelConfig(NerfactoModelConfig):
-    _target: Type = field(default_factory=lambda: O3DRFModel)
+    _target: type = field(default_factory=lambda: O3DRFModel)
     language_loss: Literal["pointwise", "rendered"] = "pointwise"
     """``pointwise``: the paper's L_PS on 3D samples. ``rendered``: LERF's loss on the rendered embedding (the
     paper's "w/o L_PS" ablation); the DINO regulariser follows the same switch."""
@@ -52,7 +52,7 @@ class O3DRFModelConfig(NerfactoModelConfig):
     """Width of the input of the field's final linear layer (0: the hidden width, the paper's head). 31 makes every
     embedding lie in a 32-d subspace (o3drf-splat's ``subspace`` mode then renders it exactly in one gsplat pass),
     but it lost classes in 3D in a measured run; the splat's default ``query`` mode needs no bottleneck."""
-    canonical_phrases: Tuple[str, ...] = DEFAULT_CANONICAL_PHRASES
+    canonical_phrases: tuple[str, ...] = DEFAULT_CANONICAL_PHRASES
     """Negatives of the relevancy score (paper eq. 3)."""
     composite_threshold: float = PAPER_NERF_THRESHOLD
     """The viewer's starting threshold: ``composited`` colours pixels whose relevancy exceeds it, the viewer's 3D
@@ -102,7 +102,7 @@ class O3DRFModel(QueryViewMixin, NerfactoModel):
         self.texts.set_queries(queries)
 
     # ---------------------------------------------------------------------------------------------- params
-    def get_param_groups(self) -> Dict[str, List[Parameter]]:
+    def get_param_groups(self) -> dict[str, list[Parameter]]:
         groups = super().get_param_groups()
         groups["language_field"] = list(self.language_field.parameters())
         return groups
@@ -145,7 +145,7 @@ class O3DRFModel(QueryViewMixin, NerfactoModel):
 
     def _top_language_samples(
         self, ray_samples: RaySamples, weights: torch.Tensor
-    ) -> Tuple[Float[torch.Tensor, "R k 3"], Float[torch.Tensor, "R k 1"]]:
+    ) -> tuple[Float[torch.Tensor, "R k 3"], Float[torch.Tensor, "R k 1"]]:
         """Positions and weights of the top-k samples of each ray by weight, where the language field is evaluated."""
         weights = weights.detach()
         k = min(self.config.num_language_samples, weights.shape[-2])
@@ -153,7 +153,7 @@ class O3DRFModel(QueryViewMixin, NerfactoModel):
         positions = ray_samples.frustums.get_positions().detach()
         return torch.gather(positions, -2, top.expand(-1, -1, 3)), torch.gather(weights, -2, top)
 
-    def _language_outputs(self, ray_samples: RaySamples, weights: torch.Tensor) -> Dict[str, torch.Tensor]:
+    def _language_outputs(self, ray_samples: RaySamples, weights: torch.Tensor) -> dict[str, torch.Tensor]:
         """Language field on the top-k samples of each ray; the rendered (normalised) embedding."""
         top_positions, top_weights = self._top_language_samples(ray_samples, weights)
         need_dino = self.training and self.language_field.dino_dim > 0
@@ -170,7 +170,7 @@ class O3DRFModel(QueryViewMixin, NerfactoModel):
 
     def _head_space_relevancy_outputs(
         self, ray_samples: RaySamples, weights: torch.Tensor, rgb: torch.Tensor
-    ) -> Dict[str, torch.Tensor]:
+    ) -> dict[str, torch.Tensor]:
         """What ``_language_outputs`` + ``_relevancy_outputs`` give, from the field's hidden features
         (``head_space``): no D-d embedding is formed, per sample or per ray."""
         encoded = self.texts.encoded(rgb.device)
@@ -183,7 +183,7 @@ class O3DRFModel(QueryViewMixin, NerfactoModel):
                                       encoded.negatives)  # fmt: skip
         return relevancy_outputs(scores, rgb, self.texts.threshold, encoded.queries)
 
-    def _relevancy_outputs(self, outputs: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+    def _relevancy_outputs(self, outputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """``relevancy: <query>`` per query and ``composited``; the raw embedding is dropped (too wide to show)."""
         embedding = outputs.pop("language")
         encoded = self.texts.encoded(embedding.device)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
-from typing import Iterator, Optional
+from collections.abc import Iterator
 
 import torch
 
@@ -22,7 +22,7 @@ class LazyLPIPS:
 
     def __init__(self, **kwargs) -> None:
         self._kwargs = kwargs
-        self._metric: Optional[torch.nn.Module] = None
+        self._metric: torch.nn.Module | None = None
         self._unavailable = False
 
     def __call__(self, preds: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

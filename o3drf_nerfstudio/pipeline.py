@@ -13,14 +13,13 @@ from __future__ import annotations
 import typing
 from dataclasses import dataclass, field
 from functools import partial
-from typing import Literal, Optional, Type
+from typing import Literal
 
 import torch.distributed as dist
-from torch.cuda.amp.grad_scaler import GradScaler
-from torch.nn.parallel import DistributedDataParallel as DDP
-
 from nerfstudio.models.base_model import Model
 from nerfstudio.pipelines.base_pipeline import Pipeline, VanillaPipeline, VanillaPipelineConfig
+from torch.cuda.amp.grad_scaler import GradScaler
+from torch.nn.parallel import DistributedDataParallel as DDP
 
 from o3drf_nerfstudio.backends import BackendsConfig
 from o3drf_nerfstudio.datamanager import O3DRFDataManagerConfig
@@ -28,7 +27,7 @@ from o3drf_nerfstudio.datamanager import O3DRFDataManagerConfig
 
 @dataclass
 class O3DRFPipelineConfig(VanillaPipelineConfig):
-    _target: Type = field(default_factory=lambda: O3DRFPipeline)
+    _target: type = field(default_factory=lambda: O3DRFPipeline)
     backends: BackendsConfig = field(default_factory=BackendsConfig)
     """Segmenter, image-text encoder, DINO and the target cache."""
 
@@ -43,7 +42,7 @@ class O3DRFPipeline(VanillaPipeline):
         test_mode: Literal["test", "val", "inference"] = "val",
         world_size: int = 1,
         local_rank: int = 0,
-        grad_scaler: Optional[GradScaler] = None,
+        grad_scaler: GradScaler | None = None,
     ):
         if not isinstance(config.datamanager, O3DRFDataManagerConfig):
             raise TypeError(

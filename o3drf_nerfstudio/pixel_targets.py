@@ -8,7 +8,7 @@ downscaled cameras too.
 
 from __future__ import annotations
 
-from typing import Optional, Sequence, Tuple
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -18,7 +18,7 @@ from o3drf_nerfstudio.targets.builder import concat_tables
 from o3drf_nerfstudio.targets.cache import ImageTargets
 
 
-def _flatten_maps(maps: Sequence[np.ndarray]) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _flatten_maps(maps: Sequence[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Concatenate 2D(+channels) maps row-major; return (flat, offsets [N], sizes [N, 2])."""
     sizes = torch.tensor([m.shape[:2] for m in maps], dtype=torch.long).reshape(-1, 2)
     counts = sizes[:, 0] * sizes[:, 1]
@@ -30,9 +30,9 @@ def _flatten_maps(maps: Sequence[np.ndarray]) -> Tuple[torch.Tensor, torch.Tenso
 def _flat_index(
     indices: Int[torch.Tensor, "R 3"],
     camera_sizes: Int[torch.Tensor, "N 2"],
-    offsets: Int[torch.Tensor, "N"],
+    offsets: Int[torch.Tensor, " N"],
     sizes: Int[torch.Tensor, "N 2"],
-) -> Int[torch.Tensor, "R"]:
+) -> Int[torch.Tensor, " R"]:
     cam, y, x = indices[:, 0], indices[:, 1], indices[:, 2]
     height, width = sizes[cam, 0], sizes[cam, 1]
     ty = torch.clamp((y * height) // camera_sizes[cam, 0], max=height - 1)
@@ -47,7 +47,7 @@ class PixelTargets:
         self,
         image_targets: Sequence[ImageTargets],
         camera_sizes: Int[torch.Tensor, "N 2"],
-        dense: Optional[Sequence[np.ndarray]] = None,
+        dense: Sequence[np.ndarray] | None = None,
     ) -> None:
         if len(image_targets) != len(camera_sizes):
             raise ValueError(f"targets of {len(image_targets)} images for {len(camera_sizes)} cameras")
@@ -59,7 +59,7 @@ class PixelTargets:
         self.table = torch.from_numpy(table)
         self.ids, self.id_offsets, self.id_sizes = _flatten_maps(global_maps)
         self.camera_sizes = camera_sizes.reshape(-1, 2).long().cpu()
-        self.dense: Optional[torch.Tensor] = None
+        self.dense: torch.Tensor | None = None
         if dense is not None:
             self.dense, self.dense_offsets, self.dense_sizes = _flatten_maps([d.astype(np.float16) for d in dense])
 
@@ -76,7 +76,7 @@ class PixelTargets:
 
     def lookup(
         self, indices: Int[torch.Tensor, "R 3"]
-    ) -> Tuple[Float[torch.Tensor, "R D"], torch.Tensor, Optional[Float[torch.Tensor, "R C"]]]:
+    ) -> tuple[Float[torch.Tensor, "R D"], torch.Tensor, Float[torch.Tensor, "R C"] | None]:
         """(language target float32, valid bool, dense target float32 or None) on the table's device."""
         indices = indices.long().cpu()
         device = self.table.device

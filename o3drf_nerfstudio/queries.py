@@ -8,7 +8,8 @@ from __future__ import annotations
 import contextlib
 import logging
 import threading
-from typing import Callable, Dict, Iterator, NamedTuple, Optional, Sequence, Tuple
+from collections.abc import Callable, Iterator, Sequence
+from typing import NamedTuple
 
 import torch
 from jaxtyping import Float
@@ -69,8 +70,8 @@ class QueryTexts:
         self.queries: list[str] = []
         self.canonical: list[str] = _as_list(canonical)
         self.threshold = float(threshold)
-        self.encoder_factory: Optional[Callable[[], ImageTextEncoder]] = None
-        self._encoder: Optional[ImageTextEncoder] = None
+        self.encoder_factory: Callable[[], ImageTextEncoder] | None = None
+        self._encoder: ImageTextEncoder | None = None
         self._cache: dict[str, torch.Tensor] = {}
         self._lock = threading.Lock()  # the viewer's callbacks run on another thread than rendering
 
@@ -113,18 +114,18 @@ class QueryTexts:
                     if self.encoder_factory is None:
                         raise RuntimeError("No text encoder: the model was not built by its pipeline")
                     self._encoder = self.encoder_factory()
-                for text, embedding in zip(missing, self._encoder.encode_text(missing)):
+                for text, embedding in zip(missing, self._encoder.encode_text(missing), strict=True):
                     self._cache[text] = embedding.detach().float().cpu()
             return torch.stack([self._cache[t] for t in texts]).to(device)
 
-    def encode_now(self, queries: Sequence[str], device: torch.device | str) -> Tuple[torch.Tensor, torch.Tensor]:
+    def encode_now(self, queries: Sequence[str], device: torch.device | str) -> tuple[torch.Tensor, torch.Tensor]:
         """(positives [Q, D], negatives [C, D]) for the given queries and the current canonical phrases."""
         queries = _as_list(queries)
         if not queries:
             raise ValueError("Empty query: give at least one non-empty text")
         return self._embed(queries, device), self._embed(list(self.canonical), device)
 
-    def encoded(self, device: torch.device | str) -> Optional[EncodedTexts]:
+    def encoded(self, device: torch.device | str) -> EncodedTexts | None:
         """The current queries with their embeddings, or None when there is no query."""
         queries = list(self.queries)
         if not queries:
@@ -133,11 +134,11 @@ class QueryTexts:
 
 
 def relevancy_outputs(
-    scores: Float[torch.Tensor, "Q *pixels"],
+    scores: Float[torch.Tensor, " Q *pixels"],
     rgb: Float[torch.Tensor, "*pixels 3"],
     threshold: float,
     queries: Sequence[str],
-) -> Dict[str, torch.Tensor]:
+) -> dict[str, torch.Tensor]:
     """The camera outputs both methods show for a set of queries: ``relevancy: <query>`` per query (the raw
     score, 1 channel) and ``composited``: the image dimmed to 30 %, and where the best query's relevancy exceeds
     ``threshold``, half image, half that query's colour (``QUERY_COLOURS``)."""
@@ -151,7 +152,7 @@ def relevancy_outputs(
     return result
 
 
-def relevancy_maps(outputs: Dict[str, torch.Tensor], queries: Sequence[str]) -> Float[torch.Tensor, "Q *pixels"]:
+def relevancy_maps(outputs: dict[str, torch.Tensor], queries: Sequence[str]) -> Float[torch.Tensor, " Q *pixels"]:
     """The raw relevancy of each query from a model's camera outputs (the inverse of ``relevancy_outputs``)."""
     missing = [q for q in queries if relevancy_output_name(q) not in outputs]
     if missing:
@@ -159,7 +160,7 @@ def relevancy_maps(outputs: Dict[str, torch.Tensor], queries: Sequence[str]) -> 
     return torch.stack([outputs[relevancy_output_name(q)][..., 0] for q in queries])
 
 
-def relevancy_images(outputs: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+def relevancy_images(outputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """Turbo-coloured relevancy outputs, on the fixed 0-1 scale, for the evaluation images nerfstudio logs."""
     from nerfstudio.utils import colormaps
 

@@ -20,7 +20,7 @@ def relevancy(
     positives: Float[torch.Tensor, "Q D"],
     negatives: Float[torch.Tensor, "C D"],
     temperature: float = LERF_TEMPERATURE,
-) -> Float[torch.Tensor, "Q *batch"]:
+) -> Float[torch.Tensor, " Q *batch"]:
     """Relevancy of each embedding to each positive (query) text against all negatives (canonical phrases).
 
     Embeddings and texts are expected unit-norm (the caller normalises rendered embeddings); the score is
@@ -46,7 +46,7 @@ def relevancy_by_margins(
     positives: Float[torch.Tensor, "Q D"],
     negatives: Float[torch.Tensor, "C D"],
     temperature: float = LERF_TEMPERATURE,
-) -> Float[torch.Tensor, "Q *batch"]:
+) -> Float[torch.Tensor, " Q *batch"]:
     """The same score as ``sigmoid(T min_j <e, q - c_j>)``: one matmul with the Q x C text differences, in the
     embeddings' own dtype (no float32 copy of them).
 

@@ -14,16 +14,15 @@ batched call.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Dict, Optional, Sequence
 
 import torch
 from jaxtyping import Float, Int
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.data.scene_box import OrientedBox
 from nerfstudio.model_components.ray_generators import RayGenerator
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from o3drf_nerfstudio.point_cleanup import CleanupConfig, clean_points
 
@@ -37,7 +36,7 @@ class SurfacePoints:
     colors: Float[torch.Tensor, "N 3"]
     origins: Float[torch.Tensor, "N 3"]
     """The camera centre each point was seen from (orients normals for meshing)."""
-    indices: Optional[Int[torch.Tensor, " N"]] = None
+    indices: Int[torch.Tensor, " N"] | None = None
     """o3drf-splat: the Gaussian each point is the centre of (None for NeRF surface points)."""
 
     def __len__(self) -> int:
@@ -66,7 +65,7 @@ def surface_points(
     rays_per_batch: int = 1 << 14,
     min_accumulation: float = 0.5,
     seed: int = 0,
-    crop: Optional[OrientedBox] = None,
+    crop: OrientedBox | None = None,
     progress: bool = True,
 ) -> SurfacePoints:
     """Median-depth surface points of ``num_rays`` random training rays that hit something opaque.
@@ -107,11 +106,11 @@ def surface_points(
 
 def select_relevant(
     pool: SurfacePoints,
-    scores: Float[torch.Tensor, "N"],
+    scores: Float[torch.Tensor, " N"],
     threshold: float,
     num_points: int,
     seed: int = 0,
-    cleanup: Optional[CleanupConfig] = None,
+    cleanup: CleanupConfig | None = None,
 ) -> SurfacePoints:
     """Points above ``threshold``, cleaned of stray points (``cleanup``; None keeps them all, the paper's
     protocol), then at most ``num_points`` of them (a seeded random subset when there are more).
@@ -136,8 +135,8 @@ def segment_queries(
     threshold: float = PAPER_NERF_THRESHOLD,
     num_points: int = 30000,
     seed: int = 0,
-    cleanup: Optional[CleanupConfig] = None,
-) -> Dict[str, SurfacePoints]:
+    cleanup: CleanupConfig | None = None,
+) -> dict[str, SurfacePoints]:
     """Each query's segmented points of ``pool``; ``score(queries)`` gives all queries' relevancy at the pool's
     points in one batched call (the field at surface points for a NeRF, the baked features for a splat)."""
     queries = [q.strip() for q in queries]

@@ -10,12 +10,10 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Optional
-
-from PIL import UnidentifiedImageError
 
 from nerfstudio.data.dataparsers.base_dataparser import DataParserConfig
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
+from PIL import UnidentifiedImageError
 
 MAKE_A_DATASET = (
     "ns-process-data turns images or a video into one (it writes transforms.json), o3drf-synth writes the "
@@ -35,7 +33,7 @@ def _where(path: Path) -> str:
     return "" if path.is_absolute() else f" (relative to the working directory {Path.cwd()})"
 
 
-def dataparser_default_data(dataparser: DataParserConfig) -> Optional[Path]:
+def dataparser_default_data(dataparser: DataParserConfig) -> Path | None:
     """The ``data`` a dataparser config has when nobody set it (nerfstudio's: ``Path()``, the working directory)."""
     for config_field in dataclasses.fields(dataparser):
         if config_field.name == "data":

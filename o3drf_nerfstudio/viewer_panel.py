@@ -17,8 +17,8 @@ import contextlib
 import logging
 import threading
 import time
+from collections.abc import Iterator
 from importlib.metadata import entry_points
-from typing import Dict, Iterator, List, Optional
 
 import torch
 from nerfstudio.viewer.viewer_elements import ViewerControl
@@ -46,14 +46,14 @@ QUERY_PROMPT = "Type what to find, e.g. **mug; spoon** (`;` separates queries)."
 """Shown above the empty query box: viser 0.2.7's text input has no placeholder of its own."""
 
 
-def view_for(queries: List[str]) -> Optional[str]:
+def view_for(queries: list[str]) -> str | None:
     """The output to show once ``queries`` are rendered: the query's relevancy, or ``composited`` for several."""
     if not queries:
         return None
     return relevancy_output_name(queries[0]) if len(queries) == 1 else COMPOSITED
 
 
-def legend_markdown(queries: List[str], threshold: float, max_in_view: Dict[str, float]) -> str:
+def legend_markdown(queries: list[str], threshold: float, max_in_view: dict[str, float]) -> str:
     """One line per query: its colour in ``composited`` and, once a frame is rendered, its largest relevancy."""
     lines = [f"**composited** colours relevancy > {threshold:.2f}:"]
     for index, query in enumerate(queries):
@@ -74,10 +74,10 @@ class QueryPanel(ViewerControl):
         """``o3drf-nerf`` or ``o3drf-splat`` (messages, and what extensions offer)."""
         self.viewer = None
         self.folder = None
-        self._pending_view: Optional[str] = None
-        self._shown_output: Optional[str] = None
-        self._user_range: Optional[bridge.ColormapRange] = None
-        self._max_in_view: Dict[str, float] = {}
+        self._pending_view: str | None = None
+        self._shown_output: str | None = None
+        self._user_range: bridge.ColormapRange | None = None
+        self._max_in_view: dict[str, float] = {}
         self._extension_order = EXTENSION_ORDERS[0]
         self._frame_lock = threading.Lock()
         self._frame_id = 0
@@ -133,7 +133,7 @@ class QueryPanel(ViewerControl):
         """The run's config.yml, where nerfstudio's own render and export tabs take it from."""
         return self.viewer.log_filename.parent / "config.yml"
 
-    def notify(self, title: str, body: str, loading: bool = False, colour: Optional[str] = None) -> list:
+    def notify(self, title: str, body: str, loading: bool = False, colour: str | None = None) -> list:
         return bridge.notify(self.viewer, title, body, loading=loading, colour=colour) if self.viewer else []
 
     @contextlib.contextmanager
@@ -232,7 +232,7 @@ class QueryPanel(ViewerControl):
         for notice in notices:
             notice.remove()
 
-    def after_render(self, outputs: Dict[str, torch.Tensor]) -> None:
+    def after_render(self, outputs: dict[str, torch.Tensor]) -> None:
         """Before the viewer shows ``outputs``: the legend's maxima, the view switch, the colormap range."""
         if self.viewer is None:
             return

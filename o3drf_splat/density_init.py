@@ -14,16 +14,14 @@ however many rays are cast.
 from __future__ import annotations
 
 import logging
-from typing import Optional, Tuple
 
 import torch
 from jaxtyping import Float, Int
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.field_components.field_heads import FieldHeadNames
 from nerfstudio.model_components.ray_generators import RayGenerator
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from o3drf_splat.init_points import InitialGaussians
 
@@ -41,8 +39,8 @@ class RunningTopK:
         if k <= 0:
             raise ValueError(f"k must be positive, got {k}")
         self.k = k
-        self.scores: Optional[torch.Tensor] = None
-        self.payload: Optional[torch.Tensor] = None
+        self.scores: torch.Tensor | None = None
+        self.payload: torch.Tensor | None = None
 
     def update(self, scores: Float[torch.Tensor, " B"], payload: Float[torch.Tensor, "B P"]) -> None:
         if scores.shape[0] != payload.shape[0]:
@@ -53,7 +51,7 @@ class RunningTopK:
         keep = torch.topk(scores, min(self.k, scores.shape[0]), sorted=False).indices
         self.scores, self.payload = scores[keep], payload[keep]
 
-    def result(self) -> Tuple[Float[torch.Tensor, " K"], Float[torch.Tensor, "K P"]]:
+    def result(self) -> tuple[Float[torch.Tensor, " K"], Float[torch.Tensor, "K P"]]:
         """Scores in descending order and their payload rows."""
         if self.scores is None or self.payload is None:
             raise ValueError("RunningTopK saw no candidates")
@@ -82,7 +80,7 @@ def distinct_pixel_indices(cameras: Cameras, count: int, generator: torch.Genera
             extra = torch.multinomial(room.double(), count - int(per_camera.sum()), replacement=True, generator=generator)
             per_camera = torch.minimum(per_camera + torch.bincount(extra, minlength=len(sizes)), sizes)
     rows = []
-    for camera, (num, width, size) in enumerate(zip(per_camera.tolist(), widths.tolist(), sizes.tolist())):
+    for camera, (num, width, size) in enumerate(zip(per_camera.tolist(), widths.tolist(), sizes.tolist(), strict=True)):
         if num == 0:
             continue
         flat = torch.randperm(size, generator=generator)[:num]
@@ -93,7 +91,7 @@ def distinct_pixel_indices(cameras: Cameras, count: int, generator: torch.Genera
 @torch.no_grad()
 def nerf_ray_samples(
     model, ray_bundle: RayBundle
-) -> Tuple[Float[torch.Tensor, "R S 3"], Float[torch.Tensor, "R S"], Float[torch.Tensor, "R S 3"]]:
+) -> tuple[Float[torch.Tensor, "R S 3"], Float[torch.Tensor, "R S"], Float[torch.Tensor, "R S 3"]]:
     """Positions, densities and colours of the NeRF's final samples along each ray (as it renders them).
 
     ``model`` is an o3drf-nerf (nerfacto) model in eval mode, so sampling is deterministic.
@@ -114,7 +112,7 @@ def densest_points(
     rays_per_batch: int = 1 << 14,
     seed: int = 0,
     progress: bool = True,
-) -> Tuple[InitialGaussians, Float[torch.Tensor, " N"]]:
+) -> tuple[InitialGaussians, Float[torch.Tensor, " N"]]:
     """The ``num_points`` samples of highest density among the samples of ``num_rays`` distinct training rays,
     and their densities (descending)."""
     device = model.device

@@ -90,7 +90,7 @@ def relevancy_from_coefficients(
     positives: Float[torch.Tensor, "Q D"],
     negatives: Float[torch.Tensor, "C D"],
     temperature: float = LERF_TEMPERATURE,
-) -> Float[torch.Tensor, "Q *batch"]:
+) -> Float[torch.Tensor, " Q *batch"]:
     """LERF relevancy of the features ``U z`` computed from ``z`` alone.
 
     ``z`` is normalised first (``||U z|| = ||z||`` since U is orthonormal), exactly as a rendered embedding is

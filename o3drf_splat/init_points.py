@@ -18,7 +18,6 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from jaxtyping import Float
-
 from nerfstudio.cameras.cameras import Cameras
 
 from o3drf_nerfstudio.point_cleanup import statistical_inliers

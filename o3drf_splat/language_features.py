@@ -21,15 +21,15 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Literal, Optional
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
 from jaxtyping import Float
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
-
 from nerfstudio.utils.rich_utils import CONSOLE
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
 from o3drf_nerfstudio.relevancy import relevancy
 from o3drf_splat.feature_subspace import exact_span_basis, pca_basis, project, relevancy_from_coefficients
@@ -110,7 +110,7 @@ def feature_relevancy(
     basis: Float[torch.Tensor, "D k"],
     positives: Float[torch.Tensor, "Q D"],
     negatives: Float[torch.Tensor, "Cn D"],
-) -> Float[torch.Tensor, "Q *batch"]:
+) -> Float[torch.Tensor, " Q *batch"]:
     """Relevancy of rendered (or per-centre) channels of ``mode``: features for ``exact``, coefficients otherwise.
 
     Both normalise first, so a pixel no Gaussian reached (all zeros) scores the same in every mode.
@@ -144,8 +144,8 @@ class QueryChannelSelector:
         if not 0.0 < max_error < 0.5:
             raise ValueError(f"query_max_error must be in (0, 0.5) (a relevancy difference), got {max_error}")
         self.max_error = max_error
-        self._gram: Optional[tuple[tuple, torch.Tensor]] = None
-        self._subspace: Optional[tuple[tuple, torch.Tensor]] = None
+        self._gram: tuple[tuple, torch.Tensor] | None = None
+        self._subspace: tuple[tuple, torch.Tensor] | None = None
         self._last: dict[int, tuple[tuple, torch.Tensor, torch.Tensor, LanguageChannels]] = {}
         """Per number of extra channels (the model asks for both layouts), the last texts' channels."""
 
@@ -228,11 +228,11 @@ def stored_channels(
 
 
 def language_layout(
-    channels_for: Callable[[int], Optional[LanguageChannels]],
+    channels_for: Callable[[int], LanguageChannels | None],
     colour_channels: int,
     channel_chunk: int,
     single_rasterization: bool = True,
-) -> tuple[Optional[LanguageChannels], bool]:
+) -> tuple[LanguageChannels | None, bool]:
     """The language channels of a frame and whether the colour renders in their call: when sharing the call
     (``channels_for(colour_channels)``: ``query`` then sizes k for them too) takes no more passes than the
     language alone (``channels_for(0)``); else the colour's own 4-channel call is the cheaper one."""

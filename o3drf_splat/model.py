@@ -14,14 +14,12 @@ have no effect here.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Dict, List, Literal, Optional, Sequence, Tuple, Type, Union
+from typing import Literal
 
 import torch
 from jaxtyping import Float, Int
-from pytorch_msssim import SSIM
-from torch.nn import Parameter
-
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
 from nerfstudio.model_components.lib_bilagrid import BilateralGrid
@@ -33,6 +31,8 @@ from nerfstudio.models.splatfacto import (
     random_quat_tensor,
 )
 from nerfstudio.utils.colors import get_color
+from pytorch_msssim import SSIM
+from torch.nn import Parameter
 
 from o3drf_nerfstudio.offline import deferred_lpips
 from o3drf_nerfstudio.point_cleanup import CleanupConfig
@@ -67,7 +67,7 @@ INITIAL_OPACITY = 0.1
 
 @dataclass
 class O3DRFSplatModelConfig(SplatfactoModelConfig):
-    _target: Type = field(default_factory=lambda: O3DRFSplatModel)
+    _target: type = field(default_factory=lambda: O3DRFSplatModel)
     rasterizer: RasterBackend = "auto"
     """``auto``: gsplat on CUDA, the pure-torch reference rasterizer elsewhere; or force one."""
     feature_render_mode: FeatureRenderMode = "query"
@@ -91,7 +91,7 @@ class O3DRFSplatModelConfig(SplatfactoModelConfig):
     """Centres per language-field evaluation when baking."""
     feature_channel_chunk: int = 32
     """gsplat's ``channel_chunk`` when rendering features (its default; larger chunks are slower on an H100)."""
-    canonical_phrases: Tuple[str, ...] = DEFAULT_CANONICAL_PHRASES
+    canonical_phrases: tuple[str, ...] = DEFAULT_CANONICAL_PHRASES
     """Negatives of the relevancy score (paper eq. 3)."""
     composite_threshold: float = PAPER_SPLAT_THRESHOLD
     """The viewer's starting threshold: ``composited`` colours pixels whose relevancy exceeds it, the viewer's 3D
@@ -111,15 +111,15 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
     def __init__(
         self,
         *args,
-        initial_gaussians: Optional[InitialGaussians] = None,
-        nerf_source: Optional[NeRFSource] = None,
+        initial_gaussians: InitialGaussians | None = None,
+        nerf_source: NeRFSource | None = None,
         **kwargs,
     ):
         # Plain attributes, not submodules: the NeRF must stay out of the state dict, optimisers and viewer.
         self._initial_gaussians = initial_gaussians
         self._nerf_source = nerf_source
-        self._float_channels: Optional[Tuple[tuple, torch.Tensor]] = None
-        self._query_selector: Optional[QueryChannelSelector] = None
+        self._float_channels: tuple[tuple, torch.Tensor] | None = None
+        self._query_selector: QueryChannelSelector | None = None
         super().__init__(*args, seed_points=None, **kwargs)
 
     # ------------------------------------------------------------------------------------------------ setup
@@ -189,7 +189,7 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
         return torch.float16 if self.config.baked_dtype == "float16" else torch.float32
 
     # ------------------------------------------------------------------------------------------------ baking
-    def _bake(self, means: Float[torch.Tensor, "N 3"]) -> Dict[str, torch.Tensor]:
+    def _bake(self, means: Float[torch.Tensor, "N 3"]) -> dict[str, torch.Tensor]:
         """All language buffers for ``means``, from the NeRF's field (loads the NeRF)."""
         if self._nerf_source is None or self._nerf_source.config_path is None:
             raise ValueError(
@@ -206,7 +206,7 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
         baked = features.to(self._baked_dtype).cpu()
         return self._derived_buffers(baked, language_head(field).cpu())
 
-    def _derived_buffers(self, baked: torch.Tensor, head: torch.Tensor) -> Dict[str, torch.Tensor]:
+    def _derived_buffers(self, baked: torch.Tensor, head: torch.Tensor) -> dict[str, torch.Tensor]:
         """The buffers of the configured mode from the stored features and ``[W | b]`` (no NeRF needed)."""
         basis = feature_basis(self.config.feature_render_mode, baked, head, self.config.pca_components)
         return {
@@ -217,12 +217,12 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
             "feature_mode": torch.tensor(MODE_CODES[self.config.feature_render_mode]),
         }
 
-    def _set_language_buffers(self, buffers: Dict[str, torch.Tensor]) -> None:
+    def _set_language_buffers(self, buffers: dict[str, torch.Tensor]) -> None:
         for name, value in buffers.items():
             setattr(self, name, value.to(self.gauss_params["means"].device))
         self._float_channels = None
 
-    def _basis_is_stale(self, state: Dict[str, torch.Tensor]) -> bool:
+    def _basis_is_stale(self, state: dict[str, torch.Tensor]) -> bool:
         if int(state["feature_mode"]) != MODE_CODES[self.config.feature_render_mode]:
             return True
         if state["baked_language"].dtype != self._baked_dtype:
@@ -247,7 +247,7 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
         self._float_channels = None  # the buffers are refilled in place: a cached copy would be stale
         return torch.nn.Module.load_state_dict(self, state, strict=strict, **kwargs)
 
-    def set_feature_render_mode(self, mode: FeatureRenderMode, pca_components: Optional[int] = None) -> None:
+    def set_feature_render_mode(self, mode: FeatureRenderMode, pca_components: int | None = None) -> None:
         """Switch how language is rendered, re-deriving the basis from the stored features (no NeRF needed)."""
         if mode not in MODE_CODES:
             raise ValueError(f"unknown feature_render_mode '{mode}'; choose one of {sorted(MODE_CODES)}")
@@ -268,12 +268,12 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
         self.texts.set_queries(queries)
 
     # ---------------------------------------------------------------------------------------------- training
-    def get_gaussian_param_groups(self) -> Dict[str, List[Parameter]]:
+    def get_gaussian_param_groups(self) -> dict[str, list[Parameter]]:
         return {name: [self.gauss_params[name]] for name in TRAINED_GAUSSIAN_PARAMS}
 
     def get_training_callbacks(
         self, training_callback_attributes: TrainingCallbackAttributes
-    ) -> List[TrainingCallback]:
+    ) -> list[TrainingCallback]:
         # splatfacto's second callback runs the densification strategy: left out on purpose.
         return [
             TrainingCallback(
@@ -304,7 +304,7 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
             self._float_channels = (key, source.float())
         return self._float_channels[1]
 
-    def get_outputs(self, camera: Cameras) -> Dict[str, Union[torch.Tensor, List]]:
+    def get_outputs(self, camera: Cameras) -> dict[str, torch.Tensor | list]:
         if not isinstance(camera, Cameras):
             raise TypeError(f"o3drf-splat renders Cameras, got {type(camera).__name__}")
         if self.training:
@@ -459,8 +459,8 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
         threshold: float = PAPER_SPLAT_THRESHOLD,
         num_points: int = 30000,
         seed: int = 0,
-        cleanup: Optional[CleanupConfig] = None,
-    ) -> Dict[str, SurfacePoints]:
+        cleanup: CleanupConfig | None = None,
+    ) -> dict[str, SurfacePoints]:
         """Each query's segmented centres from a ``query_pool``, all queries scored in one batched call (see
         ``surface_query.segment_queries``)."""
         if pool.indices is None:

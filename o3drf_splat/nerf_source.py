@@ -11,12 +11,10 @@ from __future__ import annotations
 import copy
 import json
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 import torch
 import yaml
-
 from nerfstudio.engine.trainer import TrainerConfig
 
 from o3drf_nerfstudio.o3drf_config import NERF_METHODS
@@ -107,7 +105,7 @@ def check_same_frame(config_path: Path, transform: torch.Tensor, scale: float) -
 class NeRFSource:
     """Loads the trained o3drf-nerf pipeline when first asked, on the splat's device; ``release`` frees it."""
 
-    def __init__(self, config_path: Optional[Path], device: torch.device | str) -> None:
+    def __init__(self, config_path: Path | None, device: torch.device | str) -> None:
         self.config_path = None if config_path is None else Path(config_path)
         self.device = torch.device(device)
         self._pipeline = None

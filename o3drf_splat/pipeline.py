@@ -12,29 +12,27 @@ import typing
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Literal, Optional, Type
+from typing import Literal
 
 import torch.distributed as dist
-from torch.cuda.amp.grad_scaler import GradScaler
-from torch.nn.parallel import DistributedDataParallel as DDP
-
 from nerfstudio.models.base_model import Model
 from nerfstudio.pipelines.base_pipeline import Pipeline, VanillaPipeline, VanillaPipelineConfig
 from nerfstudio.utils.rich_utils import CONSOLE
+from torch.cuda.amp.grad_scaler import GradScaler
+from torch.nn.parallel import DistributedDataParallel as DDP
 
 from o3drf_nerfstudio.backends import BackendsConfig
 from o3drf_splat.density_init import densest_points
 from o3drf_splat.init_points import InitialGaussians, exported_point_cloud
 from o3drf_splat.nerf_source import NeRFSource, check_same_frame
 
-
 InitMethod = Literal["surface", "density"]
 
 
 @dataclass
 class O3DRFSplatPipelineConfig(VanillaPipelineConfig):
-    _target: Type = field(default_factory=lambda: O3DRFSplatPipeline)
-    load_nerf: Optional[Path] = None
+    _target: type = field(default_factory=lambda: O3DRFSplatPipeline)
+    load_nerf: Path | None = None
     """config.yml of the trained o3drf-nerf (set by ``ns-train o3drf-splat --load-nerf``)."""
     backends: BackendsConfig = field(default_factory=BackendsConfig)
     """The NeRF's backends (copied by ``--load-nerf``): the query text encoder must be the one it was trained with."""
@@ -65,7 +63,7 @@ class O3DRFSplatPipeline(VanillaPipeline):
         test_mode: Literal["test", "val", "inference"] = "val",
         world_size: int = 1,
         local_rank: int = 0,
-        grad_scaler: Optional[GradScaler] = None,
+        grad_scaler: GradScaler | None = None,
     ):
         Pipeline.__init__(self)  # VanillaPipeline's own __init__ would pass SfM seed points instead of ours
         if test_mode == "val" and config.load_nerf is None:

@@ -29,8 +29,8 @@ numbers); when no candidate does, ``None`` tells the caller to render the exact 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Optional, Sequence
 
 import torch
 from jaxtyping import Float
@@ -150,7 +150,7 @@ def build_query_channels(
     negatives: Float[torch.Tensor, "C D"],
     candidates: Sequence[int],
     max_error: float = math.inf,
-) -> Optional[QueryChannels]:
+) -> QueryChannels | None:
     """Channels of ``features`` for these texts with the smallest candidate k whose per-Gaussian error bound at
     ``BOUND_QUANTILE`` is within ``max_error``; ``None`` when no candidate is.
 
@@ -202,7 +202,7 @@ def relevancy_from_query_channels(
     rendered: Float[torch.Tensor, "*batch c"],
     query_channels: QueryChannels,
     temperature: float = LERF_TEMPERATURE,
-) -> Float[torch.Tensor, "Q *batch"]:
+) -> Float[torch.Tensor, " Q *batch"]:
     """LERF relevancy of the rendered embedding from its rendered query channels (norm: ``sqrt(L H)``)."""
     if rendered.shape[-1] != query_channels.num_channels:
         raise ValueError(

@@ -15,7 +15,7 @@ the SH are evaluated to RGB first, exactly as ``rasterization`` does it (directi
 
 from __future__ import annotations
 
-from typing import Literal, Optional, Tuple
+from typing import Literal
 
 import torch
 from jaxtyping import Float
@@ -81,12 +81,12 @@ def rasterize(
     K: Float[torch.Tensor, "1 3 3"],
     width: int,
     height: int,
-    sh_degree: Optional[int] = None,
+    sh_degree: int | None = None,
     render_mode: RenderMode = "RGB",
     rasterize_mode: Literal["classic", "antialiased"] = "classic",
     absgrad: bool = False,
     channel_chunk: int = 32,
-) -> Tuple[Float[torch.Tensor, "1 H W D"], Float[torch.Tensor, "1 H W 1"], dict]:
+) -> tuple[Float[torch.Tensor, "1 H W D"], Float[torch.Tensor, "1 H W 1"], dict]:
     """One camera. ``colors``: ``[N, D]`` post-activation features, or ``[N, K, 3]`` SH with ``sh_degree`` set.
 
     No background is composited (the caller adds ``(1 - alpha) * background``, as splatfacto does).
@@ -141,11 +141,11 @@ def rasterize_with_channels(
     K: Float[torch.Tensor, "1 3 3"],
     width: int,
     height: int,
-    sh_degree: Optional[int] = None,
+    sh_degree: int | None = None,
     render_mode: RenderMode = "RGB",
     rasterize_mode: Literal["classic", "antialiased"] = "classic",
     channel_chunk: int = 32,
-) -> Tuple[Float[torch.Tensor, "1 H W D"], Float[torch.Tensor, "1 H W c"], Float[torch.Tensor, "1 H W 1"], dict]:
+) -> tuple[Float[torch.Tensor, "1 H W D"], Float[torch.Tensor, "1 H W c"], Float[torch.Tensor, "1 H W 1"], dict]:
     """``rasterize(colors)`` and ``rasterize(channels)`` in one call: ``(render, channel render, alpha, meta)``.
 
     ``render`` is what ``rasterize`` returns for ``colors`` (RGB, then depth for ``RGB+ED``); ``colors`` are
@@ -169,13 +169,13 @@ def rasterize_with_channels(
 def render_colour_and_channels(
     backend: Literal["gsplat", "reference"],
     colors: torch.Tensor,
-    channels: Optional[Float[torch.Tensor, "N c"]],
+    channels: Float[torch.Tensor, "N c"] | None,
     single_call: bool,
-    sh_degree: Optional[int] = None,
+    sh_degree: int | None = None,
     render_mode: RenderMode = "RGB",
     channel_chunk: int = 32,
     **geometry,
-) -> Tuple[torch.Tensor, Optional[torch.Tensor], torch.Tensor, dict]:
+) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor, dict]:
     """``(render, channel render or None, alpha, meta)``: the colour render and, when ``channels`` are given, theirs,
     in one rasterization call (``single_call``) or two (the colour's own, then the channels' at ``channel_chunk``).
     ``geometry``: ``rasterize``'s means, quats, scales, opacities, viewmat, K, width, height, rasterize_mode."""

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional, Type
 
 from nerfstudio.configs.base_config import ViewerConfig
 from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanagerConfig
@@ -30,8 +29,8 @@ PAPER_ROTATION_LR = 1e-4
 
 @dataclass
 class O3DRFSplatTrainerConfig(TrainerConfig):
-    _target: Type = field(default_factory=lambda: Trainer)
-    load_nerf: Optional[Path] = None
+    _target: type = field(default_factory=lambda: Trainer)
+    load_nerf: Path | None = None
     """config.yml of the trained o3drf-nerf run to start from (required). --data defaults to its dataset."""
 
     def __post_init__(self) -> None:

@@ -8,8 +8,6 @@ the volume a Gaussian stands for, sampled where it is dense enough to show (docs
 
 from __future__ import annotations
 
-from typing import Dict
-
 import numpy as np
 import torch
 from jaxtyping import Float, Int
@@ -67,7 +65,7 @@ def ellipsoid_samples(
 
 
 def gaussian_surface_samples(
-    segmented: SurfacePoints, gauss_params: Dict[str, torch.Tensor], num_points: int, radius: float, seed: int = 0
+    segmented: SurfacePoints, gauss_params: dict[str, torch.Tensor], num_points: int, radius: float, seed: int = 0
 ) -> SurfacePoints:
     """``num_points`` points on the ellipsoids (Mahalanobis ``radius``) of the Gaussians ``segmented.indices``,
     shared by opacity; each point carries its Gaussian's colour, camera centre (it orients the Poisson normals) and

@@ -16,8 +16,9 @@ import sys
 import tempfile
 import time
 import urllib.request
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Callable, Iterator, Optional, TypeVar
+from typing import TypeVar
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMEDRIVER = Path("/usr/bin/chromedriver")
@@ -33,7 +34,7 @@ CHROMIUM_FLAGS = (
 T = TypeVar("T")
 
 
-def missing_browser() -> Optional[str]:
+def missing_browser() -> str | None:
     """Why the browser test cannot run here, or None."""
     for path, package in ((CHROMIUM, "chromium"), (CHROMEDRIVER, "chromium-driver")):
         if not path.is_file():
@@ -54,7 +55,7 @@ def free_port() -> int:
 def wait_for(condition: Callable[[], T], timeout: float, what: str, every: float = 0.25) -> T:
     """Poll ``condition`` until it returns something truthy; fail naming ``what`` after ``timeout`` seconds."""
     deadline = time.monotonic() + timeout
-    last_error: Optional[Exception] = None
+    last_error: Exception | None = None
     while time.monotonic() < deadline:
         try:
             value = condition()

@@ -12,8 +12,9 @@ import multiprocessing
 import socket
 import time
 import traceback
+from collections.abc import Callable
 from datetime import timedelta
-from typing import Any, Callable, List
+from typing import Any
 
 import torch.distributed as dist
 
@@ -32,13 +33,13 @@ def _rank_main(rank: int, world_size: int, port: int, function: Callable, args: 
     )
     try:
         function(rank, world_size, *args)
-    except BaseException:
+    except BaseException as error:
         traceback.print_exc()
-        raise SystemExit(1)
+        raise SystemExit(1) from error
     dist.destroy_process_group()
 
 
-def start_ranks(function: Callable, world_size: int, *args: Any) -> List[multiprocessing.process.BaseProcess]:
+def start_ranks(function: Callable, world_size: int, *args: Any) -> list[multiprocessing.process.BaseProcess]:
     """Start ``world_size`` spawned processes running ``function`` as ranks 0..world_size-1."""
     context = multiprocessing.get_context("spawn")
     port = free_port()
@@ -51,7 +52,7 @@ def start_ranks(function: Callable, world_size: int, *args: Any) -> List[multipr
     return processes
 
 
-def join_ranks(processes: List[multiprocessing.process.BaseProcess], timeout_s: float) -> List[int]:
+def join_ranks(processes: list[multiprocessing.process.BaseProcess], timeout_s: float) -> list[int]:
     """Every rank's exit code; kills them all and fails if any is still running after ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
     for process in processes:

@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 import pytest
@@ -28,7 +27,7 @@ def run_cli(*args: str) -> int:
     return tyro.extras.subcommand_cli_from_dict(COMMANDS, args=list(args)).main()
 
 
-def segmented(query: str, mesh: Optional[trimesh.Trimesh], threshold: float, num_points: int = 0) -> Segmented:
+def segmented(query: str, mesh: trimesh.Trimesh | None, threshold: float, num_points: int = 0) -> Segmented:
     """A real export.Segmented: the mesh's vertices as points, or ``num_points`` points and no mesh."""
     points = np.asarray(mesh.vertices, np.float32) if mesh is not None else np.zeros((num_points, 3), np.float32)
     return Segmented(query, threshold, points, np.zeros_like(points), np.zeros_like(points), mesh)
@@ -39,7 +38,7 @@ class FakeScene:
     """Stands in for o3drf_eval.export.LoadedScene: known meshes per query (None: too few points for a mesh),
     known relevancy per image. Its methods take the real ones' arguments and return the real result types."""
 
-    meshes: dict[str, Optional[trimesh.Trimesh]] = field(default_factory=dict)
+    meshes: dict[str, trimesh.Trimesh | None] = field(default_factory=dict)
     relevancy: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
     method: str = "nerf"
     default_threshold: float = 0.55

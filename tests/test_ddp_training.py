@@ -10,7 +10,6 @@ gloo: it builds the same one-machine process group and calls the same ``train_lo
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Dict, List
 
 import pytest
 import torch
@@ -95,7 +94,7 @@ def train_rank(rank: int, world_size: int, config, out: Path) -> None:
     from torch.nn.parallel import DistributedDataParallel
 
     comms.LOCAL_PROCESS_GROUP = dist.new_group(list(range(world_size)))  # one machine, as _distributed_worker does
-    record: Dict = {"language_loss": [], "checkpoints": []}
+    record: dict = {"language_loss": [], "checkpoints": []}
     save = torch.save
 
     def recording_save(obj, path, *args, **kwargs):
@@ -115,7 +114,7 @@ def train_rank(rank: int, world_size: int, config, out: Path) -> None:
         language_field = self.pipeline.model.language_field
         record["wrapped_in_ddp"] = isinstance(self.pipeline._model, DistributedDataParallel)
         groups = self.pipeline.get_param_groups()
-        grouped: List[int] = [id(p) for params in groups.values() for p in params]
+        grouped: list[int] = [id(p) for params in groups.values() for p in params]
         record["grouped_twice"] = len(grouped) - len(set(grouped))
         # nerfstudio's empty device_indicator_param is in no group, and holds nothing to train
         record["ungrouped"] = [name for name, p in self.pipeline._model.named_parameters()

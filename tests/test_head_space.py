@@ -8,7 +8,7 @@ import torch.nn.functional as F
 
 from o3drf_nerfstudio.head_space import head_space_relevancy, rendered_relevancy_reference
 from o3drf_nerfstudio.relevancy import relevancy
-from tests.test_model_losses import _FixedTextEncoder, _batch_and_rays, _model
+from tests.test_model_losses import _batch_and_rays, _FixedTextEncoder, _model
 
 
 def random_head(hidden_width: int, dim: int, seed: int):

@@ -12,11 +12,10 @@ import numpy as np
 import pytest
 import torch
 
-from o3drf_nerfstudio.relevancy import relevancy
-
 from o3drf_eval.synthetic import generate_scene
 from o3drf_nerfstudio.encoders.base import ImageTextEncoder, Segmentation, Segmenter
 from o3drf_nerfstudio.encoders.labels import LabelEncoder, LabelEncoderConfig, LabelSegmenterConfig
+from o3drf_nerfstudio.relevancy import relevancy
 
 
 def _independent_unit(seed_text: str, dim: int) -> np.ndarray:

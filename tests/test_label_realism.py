@@ -9,7 +9,6 @@ import json
 import math
 import shutil
 from pathlib import Path
-from typing import Dict, List
 
 import cv2
 import numpy as np
@@ -40,7 +39,7 @@ def _unit(seed_text: str, dim: int) -> np.ndarray:
     return vector / np.sqrt(np.sum(vector**2))
 
 
-def _write_scene(root: Path, instances: List[np.ndarray], classes: Dict[int, str]) -> List[Path]:
+def _write_scene(root: Path, instances: list[np.ndarray], classes: dict[int, str]) -> list[Path]:
     """A scene folder the label segmenter reads: distinct random images (distinct seeds), their instance maps."""
     (root / "images").mkdir(parents=True)
     (root / "instances").mkdir()
@@ -65,7 +64,7 @@ def _disc(shape, centre, radius) -> np.ndarray:
     return (x - centre[0]) ** 2 + (y - centre[1]) ** 2 <= radius**2
 
 
-def _segment_all(config: LabelSegmenterConfig, paths: List[Path]) -> List[Segmentation]:
+def _segment_all(config: LabelSegmenterConfig, paths: list[Path]) -> list[Segmentation]:
     segmenter = config.setup()
     return [segmenter.segment(_read_rgb(path), path) for path in paths]
 
@@ -84,12 +83,12 @@ def test_realistic_supervision_is_deterministic_per_seed_and_image_content(scene
                                   part_probability=0.5)  # fmt: skip
     first, again = _segment_all(config, paths), _segment_all(config, paths)
     other_seed = _segment_all(dataclasses.replace(config, seed=1), paths)
-    assert all(np.array_equal(a.masks, b.masks) and a.labels == b.labels for a, b in zip(first, again))
-    assert any(a.labels != b.labels or not np.array_equal(a.masks, b.masks) for a, b in zip(first, other_seed))
+    assert all(np.array_equal(a.masks, b.masks) and a.labels == b.labels for a, b in zip(first, again, strict=True))
+    assert any(a.labels != b.labels or not np.array_equal(a.masks, b.masks) for a, b in zip(first, other_seed, strict=True))
     # Seeded by the pixels, not the path: a copy of the scene elsewhere draws the same errors.
     copy = Path(shutil.copytree(scene, tmp_path / "copy"))
     copied = _segment_all(dataclasses.replace(config, scene_root=copy), sorted((copy / "images").glob("*.png")))
-    assert all(np.array_equal(a.masks, b.masks) and a.labels == b.labels for a, b in zip(first, copied))
+    assert all(np.array_equal(a.masks, b.masks) and a.labels == b.labels for a, b in zip(first, copied, strict=True))
 
     encoder = LabelEncoderConfig(embedding_dim=32, supervision="realistic", seed=0).setup()
     image = _read_rgb(paths[0])
@@ -117,7 +116,7 @@ def test_boundary_shift_changes_a_disc_by_the_analytic_area(tmp_path: Path, shif
     assert area != pytest.approx(math.pi * radius**2, rel=0.05)
 
 
-def _scattered_objects(count_images: int, shape=(24, 60)) -> List[np.ndarray]:
+def _scattered_objects(count_images: int, shape=(24, 60)) -> list[np.ndarray]:
     """Five separated discs per image (ids 2..6), far enough apart never to merge."""
     instances = []
     for _ in range(count_images):
@@ -174,9 +173,9 @@ def test_part_masks_appear_at_the_configured_rate_inside_their_object(tmp_path: 
     parts = 0
     for segmentation in _segment_all(config, paths):
         regions = [RegionLabel.parse(label) for label in segmentation.labels]
-        wholes = {r.components[0][0]: m for r, m in zip(regions, segmentation.masks) if not r.part}
+        wholes = {r.components[0][0]: m for r, m in zip(regions, segmentation.masks, strict=True) if not r.part}
         assert len(wholes) == 5
-        for region, mask in zip(regions, segmentation.masks):
+        for region, mask in zip(regions, segmentation.masks, strict=True):
             if region.part:
                 parts += 1
                 whole = wholes[region.components[0][0]]
@@ -344,7 +343,7 @@ def test_a_copied_scene_hits_the_same_cache_entries(scene: Path, tmp_path: Path)
         moved.segment = must_not_segment  # type: ignore[method-assign]
         again = build_image_targets(sorted((copy / "images").glob("*.png")), moved, encoder, cache, progress=False)
         assert all(np.array_equal(a.table, b.table) and np.array_equal(a.mask_ids, b.mask_ids)
-                   for a, b in zip(first, again))  # fmt: skip
+                   for a, b in zip(first, again, strict=True))  # fmt: skip
 
 
 def test_a_scene_without_scene_json_is_keyed_by_its_instance_maps(tmp_path: Path) -> None:

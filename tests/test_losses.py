@@ -1,6 +1,5 @@
 """The language/DINO losses against numbers worked by hand."""
 
-import math
 
 import pytest
 import torch

@@ -2,11 +2,9 @@
 
 import pytest
 import torch
-
 from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.data.scene_box import SceneBox
 
-from o3drf_nerfstudio.losses import rendered_language_loss
 from tests.tiny import tiny_model_config
 
 EMBED, DINO = 8, 4

@@ -3,8 +3,9 @@
 import importlib
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
+
+import tomllib
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE_DIRS = {"o3drf_nerfstudio": "o3drf_nerfstudio", "o3drf_splat": "o3drf_splat", "o3drf_eval": "eval"}

@@ -83,7 +83,7 @@ def test_two_overlapping_gaussians_composite_front_to_back_over_background():
     colors, alphas, _ = render(scene, viewmats, Ks, 32, 32, backgrounds=torch.tensor([background], dtype=F64))
     a1, a2 = 0.6, 0.5
     transmittance = (1 - a1) * (1 - a2)
-    expected = [a1 * f + (1 - a1) * a2 * b + transmittance * g for f, b, g in zip(front, back, background)]
+    expected = [a1 * f + (1 - a1) * a2 * b + transmittance * g for f, b, g in zip(front, back, background, strict=True)]
     assert colors[0, 16, 16].tolist() == pytest.approx(expected, abs=1e-12)
     assert alphas[0, 16, 16, 0].item() == pytest.approx(1 - transmittance, abs=1e-12)
     # Far from both Gaussians only the background remains.

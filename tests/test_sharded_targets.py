@@ -13,9 +13,9 @@ import logging
 import os
 import signal
 import time
+from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import Dict, List, Sequence
 
 import numpy as np
 import pytest
@@ -45,7 +45,7 @@ class RecordingSegmenter(HalvesSegmenter):
 
     def __init__(self, slow: Sequence[str] = (), delay_s: float = 0.0):
         super().__init__()
-        self.segmented: List[str] = []
+        self.segmented: list[str] = []
         self.slow, self.delay_s = set(slow), delay_s
 
     def segment(self, image, image_path):
@@ -55,7 +55,7 @@ class RecordingSegmenter(HalvesSegmenter):
         return super().segment(image, image_path)
 
 
-def _log_writes_and_reads(events: List[list]) -> None:
+def _log_writes_and_reads(events: list[list]) -> None:
     """Wrap the builder's entry writers and its cache lookup so that each appends [what, entry, time]."""
     save_image, save_dense, load = builder.save_image_targets, builder.save_dense_targets, builder.load_entry
 
@@ -76,7 +76,7 @@ def _log_writes_and_reads(events: List[list]) -> None:
     )
 
 
-def _warnings_into(messages: List[str]) -> None:
+def _warnings_into(messages: list[str]) -> None:
     handler = logging.Handler(level=logging.WARNING)
     handler.emit = lambda record: messages.append(record.getMessage())  # type: ignore[method-assign]
     logging.getLogger("o3drf_nerfstudio").addHandler(handler)
@@ -85,27 +85,27 @@ def _warnings_into(messages: List[str]) -> None:
 def _check_targets(images: Sequence[Path], language, dense=None) -> None:
     """Each image's targets are what the fake backends give it by their definitions."""
     assert len(language) == len(images)
-    for path, targets in zip(images, language):
+    for path, targets in zip(images, language, strict=True):
         expected = expected_targets(path)
         np.testing.assert_array_equal(targets.mask_ids, expected.mask_ids)
         np.testing.assert_array_equal(targets.table, expected.table)
     if dense is not None:
         assert len(dense) == len(images)
-        for path, targets in zip(images, dense):
+        for path, targets in zip(images, dense, strict=True):
             image = np.asarray(Image.open(path).convert("RGB"))
             expected_features = (image[::2, ::2].astype(np.float32) / 255.0).astype(np.float16)
             np.testing.assert_array_equal(targets.features, expected_features)
 
 
-def _files(cache: Path) -> Dict[str, bytes]:
+def _files(cache: Path) -> dict[str, bytes]:
     return {str(path.relative_to(cache)): path.read_bytes() for path in sorted(cache.rglob("*.npz"))}
 
 
-def _logs(out: Path) -> List[Dict]:
+def _logs(out: Path) -> list[dict]:
     return [json.loads((out / f"rank{rank}.json").read_text()) for rank in range(WORLD_SIZE)]
 
 
-def _image_folder(root: Path, sizes=SIZES) -> List[Path]:
+def _image_folder(root: Path, sizes=SIZES) -> list[Path]:
     (root / "images").mkdir(parents=True)
     return write_images(root / "images", sizes)
 
@@ -113,9 +113,9 @@ def _image_folder(root: Path, sizes=SIZES) -> List[Path]:
 # ------------------------------------------------------------------------------------- sharding and the barrier
 
 
-def build_rank(rank: int, world_size: int, images: List[Path], cache: Path, out: Path, slow: List[str]) -> None:
+def build_rank(rank: int, world_size: int, images: list[Path], cache: Path, out: Path, slow: list[str]) -> None:
     """One rank of a build of language and dense targets; logs to ``out/rank<r>.json``."""
-    events: List[list] = []
+    events: list[list] = []
     _log_writes_and_reads(events)
     segmenter = RecordingSegmenter(slow=slow, delay_s=1.0)
     with ranks_of_process_group() as ranks:
@@ -204,9 +204,9 @@ def test_one_process_builds_everything_as_the_reference_does(tmp_path):
 # ------------------------------------------------------------------------------ entries lost after the barrier
 
 
-def damaging_rank(rank: int, world_size: int, images: List[Path], cache: Path, out: Path) -> None:
+def damaging_rank(rank: int, world_size: int, images: list[Path], cache: Path, out: Path) -> None:
     """Rank 1 writes a damaged file for its first language entry and nothing for its second (a lost write)."""
-    warnings: List[str] = []
+    warnings: list[str] = []
     _warnings_into(warnings)
     if rank == 1:
         save, calls = builder.save_image_targets, []
@@ -248,9 +248,9 @@ def test_an_entry_damaged_or_missing_after_the_barrier_is_rebuilt_by_the_reader_
     assert _files(cache) == _files(reference)  # the cache ends complete and sound
 
 
-def unshared_cache_rank(rank: int, world_size: int, images: List[Path], caches: List[Path], out: Path) -> None:
+def unshared_cache_rank(rank: int, world_size: int, images: list[Path], caches: list[Path], out: Path) -> None:
     """Each rank on its own cache folder, as ranks on two machines with a local cache each."""
-    warnings: List[str] = []
+    warnings: list[str] = []
     _warnings_into(warnings)
     segmenter = RecordingSegmenter()
     with ranks_of_process_group() as ranks:
@@ -275,7 +275,7 @@ def test_a_cache_folder_the_ranks_do_not_share_gives_correct_targets_and_says_wh
 # ------------------------------------------------------------------------------------------- a failing rank
 
 
-def failing_rank(rank: int, world_size: int, images: List[Path], cache: Path, out: Path) -> None:
+def failing_rank(rank: int, world_size: int, images: list[Path], cache: Path, out: Path) -> None:
     """Rank 1's segmenter lacks its weights; both ranks record how they ended."""
     segmenter = RecordingSegmenter()
     lazy = LazyBackend.loaded(segmenter)
@@ -310,7 +310,7 @@ def test_a_rank_without_weights_stops_every_rank_before_any_image_with_its_messa
 # ------------------------------------------------------------------------------------------- a SIGKILLed rank
 
 
-def stalling_rank(rank: int, world_size: int, images: List[Path], cache: Path, stall_at_write: int) -> None:
+def stalling_rank(rank: int, world_size: int, images: list[Path], cache: Path, stall_at_write: int) -> None:
     """Rank 1 stalls inside its ``stall_at_write``-th atomic write (after the temp file exists) until killed."""
     if rank == 1 and stall_at_write:
         fsync, calls = os.fsync, []
@@ -327,7 +327,7 @@ def stalling_rank(rank: int, world_size: int, images: List[Path], cache: Path, s
                                    progress=False)
 
 
-def resuming_rank(rank: int, world_size: int, images: List[Path], cache: Path, out: Path) -> None:
+def resuming_rank(rank: int, world_size: int, images: list[Path], cache: Path, out: Path) -> None:
     segmenter = RecordingSegmenter()
     with ranks_of_process_group() as ranks:
         build_targets_across_ranks(images, segmenter, MeanColourEncoder(), None, cache, ranks, progress=False)

@@ -7,9 +7,9 @@ import importlib
 import os
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
 
+import tomllib
 from nerfstudio.plugins.types import MethodSpecification
 
 from o3drf_nerfstudio.o3drf_config import o3drf_nerf_config, o3drf_nerf_small_config

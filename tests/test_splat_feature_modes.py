@@ -13,9 +13,9 @@ import dataclasses
 import pytest
 import torch
 
+import o3drf_splat.rasterizer as splat_rasterizer
 from o3drf_nerfstudio.queries import is_relevancy_output
 from o3drf_nerfstudio.queries import relevancy_maps as relevancy_maps_of
-import o3drf_splat.rasterizer as splat_rasterizer
 from o3drf_splat.language_features import MODE_CODES
 from tests.splat_helpers import EMBEDDING_DIM, tiny_splat_config, train_tiny_nerf
 from tests.test_query_channels import spectrum_features, texts_near
@@ -192,7 +192,7 @@ class SceneTexts:
 
     def __init__(self, features: torch.Tensor, canonical: list[str]) -> None:
         positives, negatives = texts_near(features, len(QUERIES), len(canonical), seed=22)
-        self.table = dict(zip(QUERIES + canonical, torch.cat([positives, negatives])))
+        self.table = dict(zip(QUERIES + canonical, torch.cat([positives, negatives]), strict=True))
 
     def encode_text(self, texts):
         return torch.stack([self.table[text] for text in texts])

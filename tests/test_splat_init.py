@@ -8,7 +8,6 @@ import logging
 import numpy as np
 import pytest
 import torch
-
 from nerfstudio.cameras.cameras import Cameras, CameraType
 from nerfstudio.model_components.ray_generators import RayGenerator
 

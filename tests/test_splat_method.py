@@ -14,7 +14,6 @@ import pytest
 import torch
 import torch.nn.functional as F
 import yaml
-
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.field_components.field_heads import FieldHeadNames
@@ -88,7 +87,7 @@ def test_running_topk_equals_one_shot_topk():
     batches = [torch.rand(n, generator=generator) for n in (7, 50, 1, 33, 20)]
     payloads = [torch.randn(len(b), 4, generator=generator) for b in batches]
     top = RunningTopK(16)
-    for scores, payload in zip(batches, payloads):
+    for scores, payload in zip(batches, payloads, strict=True):
         top.update(scores, payload)
     scores, payload = top.result()
     all_scores, all_payload = torch.cat(batches), torch.cat(payloads)

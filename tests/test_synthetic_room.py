@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 from pathlib import Path
 
@@ -51,7 +52,7 @@ def test_quad_boxes_and_surfaces_of_revolution_have_their_analytic_volumes() -> 
     solid = quads.revolution(profile, segments=segments)
     section = segments / 2 * np.sin(2 * np.pi / segments)
     expected = sum(
-        section * (z2 - z1) / 3 * (r1**2 + r2**2 + r1 * r2) for (r1, z1), (r2, z2) in zip(profile, profile[1:])
+        section * (z2 - z1) / 3 * (r1**2 + r2**2 + r1 * r2) for (r1, z1), (r2, z2) in itertools.pairwise(profile)
     )
     mesh = solid.to_trimesh()
     assert mesh.is_watertight and mesh.volume == pytest.approx(expected, rel=1e-9)
@@ -134,10 +135,10 @@ def test_the_room_is_deterministic_per_seed() -> None:
     first, _ = build_room(5)
     again, _ = build_room(5)
     other, _ = build_room(6)
-    for a, b, c in zip(first.objects, again.objects, other.objects):
+    for a, b, c in zip(first.objects, again.objects, other.objects, strict=True):
         assert np.array_equal(a.mesh.vertices, b.mesh.vertices) and a.albedo == b.albedo
         assert a.name == c.name
-    moved = [np.abs(a.mesh.vertices.mean(0) - c.mesh.vertices.mean(0)).max() for a, c in zip(first.objects, other.objects)]
+    moved = [np.abs(a.mesh.vertices.mean(0) - c.mesh.vertices.mean(0)).max() for a, c in zip(first.objects, other.objects, strict=True)]
     assert min(moved[3:]) > 0.005, "every piece of furniture moves with the seed"
 
 
@@ -270,7 +271,7 @@ def test_the_label_backends_read_the_replica_layout(room_dir: Path) -> None:
     present = [int(i) for i in np.unique(instances[both]) if i != 0]
     assert segmentation.labels.count("chair") == 2 and len(segmentation.labels) == len(present)
     assert np.array_equal(segmentation.masks.sum(axis=0), np.ones((HEIGHT, WIDTH)))  # one instance per pixel
-    for mask, instance_id in zip(segmentation.masks, present):
+    for mask, instance_id in zip(segmentation.masks, present, strict=True):
         assert np.array_equal(mask, instances[both] == instance_id)
     regions = LabelEncoderConfig(embedding_dim=16).setup().encode_regions(image, segmentation)
     first, second = (regions[k] for k, label in enumerate(segmentation.labels) if label == "chair")

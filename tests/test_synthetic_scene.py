@@ -6,7 +6,6 @@ import hashlib
 import json
 import os
 from pathlib import Path
-from typing import Dict, Tuple
 
 import cv2
 import numpy as np
@@ -27,7 +26,7 @@ def scene_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return generate_scene(tmp_path_factory.mktemp("synth") / "seed0", seed=0)
 
 
-def _tree_digests(root: Path) -> Dict[str, str]:
+def _tree_digests(root: Path) -> dict[str, str]:
     return {
         str(path.relative_to(root)): hashlib.sha256(path.read_bytes()).hexdigest()
         for path in sorted(root.rglob("*"))
@@ -39,7 +38,7 @@ def _read_json(path: Path) -> dict:
     return json.loads(path.read_text())
 
 
-def _camera_rays(transforms: dict, frame: dict) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _camera_rays(transforms: dict, frame: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rays through pixel centres written from the nerfstudio convention (not with the renderer's helper)."""
     pose = np.asarray(frame["transform_matrix"])
     width, height = transforms["w"], transforms["h"]

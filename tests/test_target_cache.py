@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Dict, List, Sequence
+from typing import Any
 
 import numpy as np
 import pytest
@@ -43,7 +44,7 @@ class HalvesSegmenter(Segmenter):
         self.extra_empty_mask = extra_empty_mask
         self.calls = 0
 
-    def settings(self) -> Dict[str, Any]:
+    def settings(self) -> dict[str, Any]:
         return {"variant": self.variant}
 
     def segment(self, image: np.ndarray, image_path: Path) -> Segmentation:
@@ -76,9 +77,9 @@ class MeanColourEncoder(ImageTextEncoder):
         self.fail_on_call = fail_on_call
         self.scale = scale
         self.calls = 0
-        self.labels_seen: List[List[str]] = []
+        self.labels_seen: list[list[str]] = []
 
-    def settings(self) -> Dict[str, Any]:
+    def settings(self) -> dict[str, Any]:
         return {"scale": self.scale}
 
     def encode_text(self, texts: Sequence[str]) -> torch.Tensor:
@@ -101,7 +102,7 @@ class SubsampleExtractor(DenseFeatureExtractor):
     def __init__(self):
         self.calls = 0
 
-    def settings(self) -> Dict[str, Any]:
+    def settings(self) -> dict[str, Any]:
         return {"stride": 2}
 
     def extract(self, image: np.ndarray) -> torch.Tensor:
@@ -109,7 +110,7 @@ class SubsampleExtractor(DenseFeatureExtractor):
         return torch.from_numpy(image[::2, ::2].astype(np.float32) / 255.0)
 
 
-def write_images(folder: Path, sizes: Sequence[tuple]) -> List[Path]:
+def write_images(folder: Path, sizes: Sequence[tuple]) -> list[Path]:
     rng = np.random.default_rng(0)
     paths = []
     for index, (height, width) in enumerate(sizes):
@@ -119,7 +120,7 @@ def write_images(folder: Path, sizes: Sequence[tuple]) -> List[Path]:
     return paths
 
 
-def entries(folder: Path) -> List[Path]:
+def entries(folder: Path) -> list[Path]:
     return sorted(folder.glob("*.npz"))
 
 
@@ -140,7 +141,7 @@ def expected_targets(path: Path) -> ImageTargets:
 
 
 @pytest.fixture
-def images(tmp_path: Path) -> List[Path]:
+def images(tmp_path: Path) -> list[Path]:
     folder = tmp_path / "images"
     folder.mkdir()
     return write_images(folder, [(6, 8), (5, 7), (8, 4)])
@@ -154,7 +155,7 @@ def test_build_then_rebuild_reads_identical_targets_from_the_cache(images, tmp_p
     segmenter, encoder = HalvesSegmenter(), MeanColourEncoder()
     first = build_image_targets(images, segmenter, encoder, cache, progress=True)
     assert (segmenter.calls, encoder.calls) == (3, 3)
-    for path, targets in zip(images, first):
+    for path, targets in zip(images, first, strict=True):
         expected = expected_targets(path)
         assert targets.mask_ids.dtype == np.int32 and targets.table.dtype == np.float16
         np.testing.assert_array_equal(targets.mask_ids, expected.mask_ids)  # sizes differ per image
@@ -164,7 +165,7 @@ def test_build_then_rebuild_reads_identical_targets_from_the_cache(images, tmp_p
     segmenter, encoder = HalvesSegmenter(), MeanColourEncoder()
     second = build_image_targets(images, segmenter, encoder, cache, progress=False)
     assert (segmenter.calls, encoder.calls) == (0, 0)
-    for a, b in zip(first, second):
+    for a, b in zip(first, second, strict=True):
         assert b.mask_ids.dtype == np.int32 and b.table.dtype == np.float16
         np.testing.assert_array_equal(a.mask_ids, b.mask_ids)
         np.testing.assert_array_equal(a.table, b.table)
@@ -254,7 +255,7 @@ def test_a_bad_entry_is_warned_about_once_deleted_and_recomputed(images, tmp_pat
     warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 1 and str(damaged) in warnings[0].getMessage()
     assert (segmenter.calls, encoder.calls) == (1, 1)
-    for a, b in zip(original, rebuilt):
+    for a, b in zip(original, rebuilt, strict=True):
         np.testing.assert_array_equal(a.mask_ids, b.mask_ids)
         np.testing.assert_array_equal(a.table, b.table)
     np.testing.assert_array_equal(read_image_targets(damaged, key, (5, 7), EMBEDDING_DIM).table, original[1].table)
@@ -263,7 +264,7 @@ def test_a_bad_entry_is_warned_about_once_deleted_and_recomputed(images, tmp_pat
 def test_a_bad_dense_entry_is_recomputed(images, tmp_path, caplog):
     cache = tmp_path / "cache"
     first = build_dense_targets(images, SubsampleExtractor(), cache, progress=False)
-    for path, targets in zip(images, first):
+    for path, targets in zip(images, first, strict=True):
         image = np.asarray(Image.open(path))
         np.testing.assert_array_equal(targets.features, (image[::2, ::2].astype(np.float32) / 255).astype(np.float16))
         assert targets.features.dtype == np.float16
@@ -276,7 +277,7 @@ def test_a_bad_dense_entry_is_recomputed(images, tmp_path, caplog):
         second = build_dense_targets(images, extractor, cache, progress=False)
     assert extractor.calls == 1
     assert sum(str(files[0]) in r.getMessage() for r in caplog.records) == 1
-    for a, b in zip(first, second):
+    for a, b in zip(first, second, strict=True):
         np.testing.assert_array_equal(a.features, b.features)
 
 
@@ -341,7 +342,7 @@ def test_an_interrupted_build_keeps_finished_images_and_the_rerun_does_only_the_
     segmenter, encoder = HalvesSegmenter(), MeanColourEncoder()
     resumed = build_image_targets(images, segmenter, encoder, cache, progress=False)
     assert (segmenter.calls, encoder.calls) == (3, 3)
-    for path, targets in zip(images, resumed):
+    for path, targets in zip(images, resumed, strict=True):
         np.testing.assert_array_equal(targets.table, expected_targets(path).table)
 
 
@@ -374,7 +375,7 @@ build_image_targets(images, HalvesSegmenter(), MeanColourEncoder(), cache, progr
 """
 
 
-def _run_until_killed(images: List[Path], cache: Path, stall_encode: int, stall_write: int, until) -> None:
+def _run_until_killed(images: list[Path], cache: Path, stall_encode: int, stall_write: int, until) -> None:
     """Build in another process that stalls at its ``stall_encode``-th encoding or ``stall_write``-th write;
     SIGKILL it once ``until(cache folder, its PID)`` holds."""
     import signal
@@ -417,7 +418,7 @@ def test_builds_killed_with_sigkill_resume_to_entries_equal_to_fresh_ones(tmp_pa
     assert not list((cache / LANGUAGE_KIND).glob(".*.tmp"))  # the dead writer's temp file is gone
     fresh = build_image_targets(images, HalvesSegmenter(), MeanColourEncoder(), tmp_path / "fresh", progress=False)
     assert len(entries(cache / LANGUAGE_KIND)) == len(images)
-    for path, a, b in zip(images, resumed, fresh):
+    for path, a, b in zip(images, resumed, fresh, strict=True):
         np.testing.assert_array_equal(a.mask_ids, b.mask_ids)
         np.testing.assert_array_equal(a.table, b.table)
         np.testing.assert_array_equal(b.table, expected_targets(path).table)
@@ -483,7 +484,7 @@ def test_images_without_masks_get_no_target_and_one_warning(images, tmp_path, ca
     with caplog.at_level(logging.WARNING):
         targets = build_image_targets(images, segmenter, encoder, cache, progress=False)
     assert encoder.calls == 1  # nothing to embed on the mask-less images
-    for empty, path in zip(targets[1:], images[1:]):
+    for empty, path in zip(targets[1:], images[1:], strict=True):
         assert empty.table.shape == (0, EMBEDDING_DIM) and empty.table.dtype == np.float16
         assert empty.mask_ids.shape == np.asarray(Image.open(path)).shape[:2]
         assert (empty.mask_ids == -1).all()

@@ -8,7 +8,7 @@ import dataclasses
 import hashlib
 import shutil
 from pathlib import Path
-from typing import Any, Dict
+from typing import Any
 
 import numpy as np
 import pytest
@@ -95,7 +95,7 @@ class SAMSegmenter(HalvesSegmenter):
         super().__init__()
         self.config = config
 
-    def settings(self) -> Dict[str, Any]:
+    def settings(self) -> dict[str, Any]:
         return {**sam_settings(self.config), "weights": weights_fingerprint(self.config.checkpoint)}
 
 
@@ -132,7 +132,7 @@ def test_a_copied_dataset_and_a_moved_checkpoint_hit_the_same_entries(tmp_path):
     copied_images = [copy / "images" / path.name for path in images]
     second = build_image_targets(copied_images, segmenter, MeanColourEncoder(), copy / ".o3drf_cache", progress=False)
     assert loader.loaded == []  # every entry hit: SAM never loaded
-    for a, b in zip(first, second):
+    for a, b in zip(first, second, strict=True):
         np.testing.assert_array_equal(a.mask_ids, b.mask_ids)
         np.testing.assert_array_equal(a.table, b.table)
 

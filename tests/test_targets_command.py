@@ -7,7 +7,6 @@ import os
 import subprocess
 import sys
 from pathlib import Path
-from typing import Dict
 
 import pytest
 import torch
@@ -31,7 +30,7 @@ def _label_backends(cache_dir: Path) -> BackendsConfig:
     return backends
 
 
-def _files(cache: Path) -> Dict[str, bytes]:
+def _files(cache: Path) -> dict[str, bytes]:
     return {str(path.relative_to(cache)): path.read_bytes() for path in sorted(cache.rglob("*.npz"))}
 
 

@@ -5,16 +5,14 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import List
 
 import numpy as np
 import pytest
 import tyro
-from PIL import Image
-
 from nerfstudio.configs.method_configs import AnnotatedBaseConfigUnion
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
 from nerfstudio.scripts.train import main as ns_train_main
+from PIL import Image
 
 from o3drf_nerfstudio.backends import BackendsConfig
 from o3drf_nerfstudio.datamanager import O3DRFDataManagerConfig
@@ -23,7 +21,7 @@ from o3drf_nerfstudio.training_inputs import TrainingDataError, TrainingImageErr
 from tests.test_target_cache import HalvesSegmenter, MeanColourEncoder
 
 
-def write_dataset(root: Path, num_images: int = 4, height: int = 12, width: int = 16) -> List[Path]:
+def write_dataset(root: Path, num_images: int = 4, height: int = 12, width: int = 16) -> list[Path]:
     """A minimal nerfstudio dataset: ``num_images`` noise PNGs on a circle of cameras looking at the origin."""
     (root / "images").mkdir(parents=True)
     rng = np.random.default_rng(0)

@@ -2,7 +2,6 @@
 load the checkpoint the way the viewer and evaluation do and run 3D queries."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -77,11 +76,11 @@ def test_relevancy_maps_at_a_dataset_view(trained):
 
 
 def test_o3drf_export_writes_points_and_mesh(trained, tmp_path):
-    from o3drf_eval.export import ExportArgs, main
-    from o3drf_eval.meshing import read_points_ply
     import trimesh
 
+    from o3drf_eval.export import ExportArgs, main
     from o3drf_eval.export_files import mesh_path, points_path
+    from o3drf_eval.meshing import read_points_ply
 
     _, config_path = trained
     # Relevancy of unit embeddings is at least sigmoid(-20) = 2e-9: a threshold of 1e-9 keeps every surface

@@ -50,7 +50,7 @@ def test_viewer_export_writes_the_files_of_o3drf_export(controls, tmp_path):
     # o3drf-export refuses a threshold of 0 (the viewer's slider may go there): 1e-9 keeps the same points, since
     # relevancy is a sigmoid of 10 x a cosine margin in [-2, 2], hence at least sigmoid(-20) = 2e-9.
     reference = main(ExportArgs(load_config=config, query=QUERIES, output_dir=tmp_path, threshold=1e-9, num_rays=RAYS))
-    for ours, theirs in zip(written, reference):
+    for ours, theirs in zip(written, reference, strict=True):
         assert Path(ours["points"]).parent == segment.export_dir
         assert Path(ours["points"]).name == Path(theirs["points"]).name
         assert Path(ours["points"]).read_bytes() == Path(theirs["points"]).read_bytes(), ours["query"]

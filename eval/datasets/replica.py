@@ -214,7 +214,7 @@ def class_meshes_from_vertex_labels(
     if unknown:
         logger.warning("class ids %s of %s are not in the class-id table; their faces belong to no class",
                        unknown[:10], labels_path)
-    names = [class_names.get(int(i)) if ok else None for i, ok in zip(label, agreed)]
+    names = [class_names.get(int(i)) if ok else None for i, ok in zip(label, agreed, strict=True)]
     return meshes_by_class(apply_transform(vertices, transform), triangles, names, exclude)
 
 

@@ -10,16 +10,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Type
+from typing import Literal
 
 import numpy as np
 import torch
-from PIL import Image
-
 from nerfstudio.cameras.cameras import Cameras, CameraType
 from nerfstudio.data.dataparsers.base_dataparser import DataParser, DataParserConfig, DataparserOutputs
 from nerfstudio.data.scene_box import SceneBox
 from nerfstudio.plugins.registry_dataparser import DataParserSpecification
+from PIL import Image
+
 from o3drf_nerfstudio.data.llff_format import list_images, read_poses_bounds, segmentation_view_indices
 from o3drf_nerfstudio.data.pose_normalisation import (
     CenterMethod,
@@ -34,7 +34,7 @@ from o3drf_nerfstudio.data.pose_normalisation import (
 class OVS3DDataParserConfig(DataParserConfig):
     """An LLFF-layout scene folder (``images/``, ``poses_bounds.npy``; 3D-OVS adds ``segmentations/``)."""
 
-    _target: Type = field(default_factory=lambda: OVS3DDataParser)
+    _target: type = field(default_factory=lambda: OVS3DDataParser)
     data: Path = Path("data/3dovs/bed")
     images_folder: str = "images"
     """Image folder inside the scene (e.g. images_4 for LLFF's downscaled copies); intrinsics follow its size."""

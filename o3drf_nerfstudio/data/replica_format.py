@@ -155,7 +155,7 @@ def list_frames(scene_dir: Path) -> ReplicaFrames:
     depth_by_index = {frame_index(depth): depth for depth in results.glob("depth*.png")}
     if not depth_by_index:
         return ReplicaFrames(indices=indices, images=images, depths=None)
-    missing = [image.name for image, index in zip(images, indices) if int(index) not in depth_by_index]
+    missing = [image.name for image, index in zip(images, indices, strict=True) if int(index) not in depth_by_index]
     if missing:
         raise FileNotFoundError(
             f"{results} has depth*.png files but none for {len(missing)} frames (first: {missing[:3]}); "

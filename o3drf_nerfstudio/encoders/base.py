@@ -10,9 +10,10 @@ from __future__ import annotations
 import abc
 import hashlib
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Protocol, Sequence
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -25,7 +26,7 @@ class Segmentation:
 
     masks: Bool[np.ndarray, "M H W"]
     """One boolean mask per object; M may be 0."""
-    labels: Optional[List[str]] = None
+    labels: list[str] | None = None
     """Class names, only from ground-truth segmenters (None for SAM)."""
 
     def __post_init__(self) -> None:
@@ -46,7 +47,7 @@ class Backend(abc.ABC):
     """Something whose settings change the targets it produces, so they key the target cache."""
 
     @abc.abstractmethod
-    def settings(self) -> Dict[str, Any]:
+    def settings(self) -> dict[str, Any]:
         """JSON-serialisable settings that determine the output (model name, checkpoint, thresholds...)."""
 
     def cache_key(self) -> str:
@@ -124,10 +125,10 @@ class WeightsBackendConfig(Protocol):
     def backend_name(self) -> str:
         """The backend's class name, as ``Backend.cache_key`` records it."""
 
-    def cache_settings(self) -> Dict[str, Any]:
+    def cache_settings(self) -> dict[str, Any]:
         """Everything but the weights' content that determines the output."""
 
-    def weights_file(self) -> Optional[Path]:
+    def weights_file(self) -> Path | None:
         """The file whose CONTENT identifies the weights; None when ``cache_settings`` already does (random
         weights, a published pretrained tag)."""
 

@@ -16,16 +16,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Literal, NamedTuple, Optional, Tuple, Type
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import timm
 import torch
 import torch.nn.functional as F
 from jaxtyping import Float, UInt8
-from PIL import Image
-
 from nerfstudio.configs.base_config import InstantiateConfig
+from PIL import Image
 
 from o3drf_nerfstudio.encoders.base import DenseFeatureExtractor, weights_fingerprint, weights_missing_error
 
@@ -73,10 +72,10 @@ DINO_VARIANTS = {
 class DINOExtractorConfig(InstantiateConfig):
     """DINO ViT dense features (LERF's regulariser target)."""
 
-    _target: Type = field(default_factory=lambda: DINOExtractor)
+    _target: type = field(default_factory=lambda: DINOExtractor)
     model_type: Literal["dino_vits8", "dino_vits16", "dino_vitb8", "dino_vitb16"] = "dino_vits8"
     """DINO backbone; LERF uses dino_vits8."""
-    checkpoint: Optional[Path] = None
+    checkpoint: Path | None = None
     """DINO's released weights file; default: ``<torch hub dir>/checkpoints/<its file name>``."""
     random_weights: bool = False
     """Seeded random weights: for tests and benchmarks only."""
@@ -93,7 +92,7 @@ class DINOExtractorConfig(InstantiateConfig):
     def backend_name(self) -> str:
         return self._target.__name__
 
-    def cache_settings(self) -> Dict[str, Any]:
+    def cache_settings(self) -> dict[str, Any]:
         """What determines the features besides the weights' content (not the checkpoint's path)."""
         return {
             "model_type": self.model_type,
@@ -103,7 +102,7 @@ class DINOExtractorConfig(InstantiateConfig):
             "facet": self.facet,
         }
 
-    def weights_file(self) -> Optional[Path]:
+    def weights_file(self) -> Path | None:
         if self.random_weights:
             return None
         return Path(self.checkpoint or default_dino_checkpoint(self.model_type)).expanduser()
@@ -123,7 +122,7 @@ def default_dino_checkpoint(model_type: str) -> Path:
     return Path(torch.hub.get_dir()) / "checkpoints" / DINO_VARIANTS[model_type].weights_file
 
 
-def resized_size(height: int, width: int, shorter_side: int) -> Tuple[int, int]:
+def resized_size(height: int, width: int, shorter_side: int) -> tuple[int, int]:
     """(H', W') with the shorter side ``shorter_side`` and the longer one scaled and truncated (as torchvision's
     ``Resize(int)``, which LERF's extractor uses)."""
     if height <= width:
@@ -132,7 +131,7 @@ def resized_size(height: int, width: int, shorter_side: int) -> Tuple[int, int]:
 
 
 def interpolate_pos_embed(
-    pos_embed: Float[torch.Tensor, "1 N C"], grid: Tuple[int, int], num_prefix_tokens: int = 1
+    pos_embed: Float[torch.Tensor, "1 N C"], grid: tuple[int, int], num_prefix_tokens: int = 1
 ) -> Float[torch.Tensor, "1 M C"]:
     """Resize the patch part of a square position-embedding grid to ``grid`` (bicubic); prefix tokens kept."""
     prefix, patches = pos_embed[:, :num_prefix_tokens], pos_embed[:, num_prefix_tokens:]
@@ -171,7 +170,7 @@ class DINOExtractor(DenseFeatureExtractor):
         self.model = model.eval().to(self.device)
         self.patch_size = int(model.patch_embed.patch_size[0])
 
-    def settings(self) -> Dict[str, Any]:
+    def settings(self) -> dict[str, Any]:
         return {**self.config.cache_settings(), "weights": self.weights}
 
     def preprocess(self, image: UInt8[np.ndarray, "H W 3"]) -> Float[torch.Tensor, "1 3 h w"]:

@@ -21,8 +21,8 @@ version of its object.
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import List, Sequence, Tuple
 
 import cv2
 import numpy as np
@@ -41,7 +41,7 @@ class RegionLabel:
     gives), a prefixed JSON record otherwise.
     """
 
-    components: Tuple[Tuple[str, float], ...]
+    components: tuple[tuple[str, float], ...]
     part: bool = False
 
     def text(self) -> str:
@@ -70,12 +70,12 @@ class MaskErrors:
     """The four error rates and sizes (see the module docstring); all zero gives the exact masks back."""
 
     miss_probability: float = 0.0
-    boundary_shift_px: Tuple[int, int] = (0, 0)
+    boundary_shift_px: tuple[int, int] = (0, 0)
     merge_probability: float = 0.0
     merge_gap_px: int = 1
     merge_min_area_ratio: float = 0.0
     part_probability: float = 0.0
-    part_area_fraction: Tuple[float, float] = (0.25, 0.5)
+    part_area_fraction: tuple[float, float] = (0.25, 0.5)
 
     def __post_init__(self) -> None:
         for name in ("miss_probability", "merge_probability", "part_probability", "merge_min_area_ratio"):
@@ -128,7 +128,7 @@ def part_of(mask: Bool[np.ndarray, "H W"], fraction: float, angle: float) -> Boo
 
 def imperfect_masks(
     masks: Bool[np.ndarray, "M H W"], names: Sequence[str], errors: MaskErrors, rng: np.random.Generator
-) -> Tuple[Bool[np.ndarray, "K H W"], List[RegionLabel]]:
+) -> tuple[Bool[np.ndarray, "K H W"], list[RegionLabel]]:
     """The exact masks of one view (one per object, named) with SAM-like errors; every draw comes from ``rng``.
 
     The number of draws does not depend on earlier outcomes, so each error's rate is what was configured
@@ -149,7 +149,7 @@ def imperfect_masks(
     areas = masks.sum(axis=(1, 2), dtype=np.int64)
     merged_into = list(range(count))  # a merged pair is kept at its lower index
     taken = missed.copy()
-    for (i, j), draw in zip(pairs, merge_draws):
+    for (i, j), draw in zip(pairs, merge_draws, strict=True):
         if taken[i] or taken[j] or draw >= errors.merge_probability:
             continue
         if min(areas[i], areas[j]) < errors.merge_min_area_ratio * max(areas[i], areas[j]):
@@ -158,8 +158,8 @@ def imperfect_masks(
             merged_into[j] = i
             taken[i] = taken[j] = True
 
-    regions: List[np.ndarray] = []
-    labels: List[RegionLabel] = []
+    regions: list[np.ndarray] = []
+    labels: list[RegionLabel] = []
     for i in range(count):
         if missed[i] or merged_into[i] != i:
             continue

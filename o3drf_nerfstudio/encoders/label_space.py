@@ -23,8 +23,8 @@ realistic space imitates those three properties:
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Dict, Mapping, Sequence, Tuple
 
 import numpy as np
 from jaxtyping import Float, UInt8
@@ -51,9 +51,9 @@ def image_rng(seed: int, image: UInt8[np.ndarray, "H W 3"], stream: str) -> np.r
     return np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, *map(int, words)]))
 
 
-def parse_word_concepts(entries: Sequence[str]) -> Dict[str, Tuple[str, ...]]:
+def parse_word_concepts(entries: Sequence[str]) -> dict[str, tuple[str, ...]]:
     """``("sphere=round", "marble=round", "marble=glass")`` -> ``{"sphere": ("round",), "marble": ("round", "glass")}``."""
-    concepts: Dict[str, list] = {}
+    concepts: dict[str, list] = {}
     for entry in entries:
         word, separator, concept = entry.partition("=")
         word, concept = word.strip().lower(), concept.strip().lower()
@@ -75,7 +75,7 @@ class TextSpace:
     own_weight: float
     concept_weight: float
     generic_phrase_offset: float
-    word_concepts: Mapping[str, Tuple[str, ...]]
+    word_concepts: Mapping[str, tuple[str, ...]]
 
     def word_direction(self, word: str) -> Float[np.ndarray, " D"]:
         vector = seeded_unit(f"word:{word}", self.embedding_dim)
@@ -132,7 +132,7 @@ def mixed_embedding(
     embeddings: Sequence[Float[np.ndarray, " D"]], shares: Sequence[float]
 ) -> Float[np.ndarray, " D"]:
     """``normalize(sum_i a_i e_i)``: a crop holding several objects, each weighted by its share of the area."""
-    vector = np.sum([share * embedding for share, embedding in zip(shares, embeddings)], axis=0)
+    vector = np.sum([share * embedding for share, embedding in zip(shares, embeddings, strict=True)], axis=0)
     return vector / np.linalg.norm(vector)
 
 

@@ -20,9 +20,10 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Literal, Optional, Sequence, Tuple, Type
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -57,7 +58,7 @@ def _sha256_of_file(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def read_class_names(labels_path: Path) -> Dict[int, str]:
+def read_class_names(labels_path: Path) -> dict[int, str]:
     """Instance id -> class name from a ``labels.json``."""
     if not labels_path.is_file():
         raise FileNotFoundError(f"labels file '{labels_path}' not found; {PRODUCED_BY}")
@@ -76,7 +77,7 @@ def read_class_names(labels_path: Path) -> Dict[int, str]:
     return names
 
 
-def _sha256_of_folder(folder: Path) -> Optional[str]:
+def _sha256_of_folder(folder: Path) -> str | None:
     """One hash of every file's name and bytes (sorted), or None when the folder does not exist."""
     if not folder.is_dir():
         return None
@@ -90,18 +91,18 @@ def _sha256_of_folder(folder: Path) -> Optional[str]:
 class LabelSegmenterConfig(InstantiateConfig):
     """Ground-truth masks of the synthetic scene (a stand-in for SAM; not a vision model)."""
 
-    _target: Type = field(default_factory=lambda: LabelSegmenter)
-    scene_root: Optional[Path] = None
+    _target: type = field(default_factory=lambda: LabelSegmenter)
+    scene_root: Path | None = None
     """The ``o3drf-synth`` output folder. Needed for ``settings()`` (the target-cache key hashes its labels.json
     and scene.json, not its location); images segmented must lie in its ``images/`` folder."""
-    supervision: Optional[Supervision] = None
+    supervision: Supervision | None = None
     """``clean``: the exact instance masks. ``realistic``: SAM-like errors on them (the knobs below). None
     follows ``--pipeline.backends.label-supervision`` (clean when this config is built on its own)."""
     seed: int = 0
     """Realistic supervision: seeds the errors, together with each image's pixels."""
     miss_probability: float = 0.1
     """Realistic supervision: chance that an object's mask is missing from a view."""
-    boundary_shift_px: Tuple[int, int] = (-2, 2)
+    boundary_shift_px: tuple[int, int] = (-2, 2)
     """Realistic supervision: each mask's boundary moves by a whole number of pixels drawn uniformly from this
     inclusive range per mask and view (negative erodes, positive dilates, by a disc)."""
     merge_probability: float = 0.3
@@ -113,7 +114,7 @@ class LabelSegmenterConfig(InstantiateConfig):
     (an object does not merge with the floor it stands on)."""
     part_probability: float = 0.2
     """Realistic supervision: chance that an object also gets a part mask in a view (a smaller, extra mask)."""
-    part_area_fraction: Tuple[float, float] = (0.2, 0.5)
+    part_area_fraction: tuple[float, float] = (0.2, 0.5)
     """Realistic supervision: a part mask holds this share of its object's pixels, drawn uniformly."""
 
     def mask_errors(self) -> MaskErrors:
@@ -152,7 +153,7 @@ class LabelSegmenter(Segmenter):
         image_path = Path(image_path)
         return LabelSegmenter.scene_root_of(image_path) / INSTANCES_FOLDER / f"{image_path.stem}.png"
 
-    def settings(self) -> Dict[str, Any]:
+    def settings(self) -> dict[str, Any]:
         if self.config.scene_root is None:
             raise ValueError(
                 "LabelSegmenterConfig.scene_root is not set: it must name the o3drf-synth scene folder, whose "
@@ -162,7 +163,7 @@ class LabelSegmenter(Segmenter):
         scene_file = root / SCENE_FILE
         # Content, not location: a copied or moved scene keeps its cache. The labels can be the same for two
         # seeds; scene.json records the seed and resolution, and without it the instance maps themselves count.
-        settings: Dict[str, Any] = {"labels_sha256": _sha256_of_file(self._labels_path(root))}
+        settings: dict[str, Any] = {"labels_sha256": _sha256_of_file(self._labels_path(root))}
         if scene_file.is_file():
             settings["scene_sha256"] = _sha256_of_file(scene_file)
         else:
@@ -270,14 +271,14 @@ a sphere's than to a box's, as in CLIP."""
 class LabelEncoderConfig(InstantiateConfig):
     """Class name -> fixed unit vector (a stand-in for CLIP; not a vision model)."""
 
-    _target: Type = field(default_factory=lambda: LabelEncoder)
+    _target: type = field(default_factory=lambda: LabelEncoder)
     embedding_dim: int = 512
     """Width of the vectors; the CPU demo may lower it (the own parts must stay nearly orthogonal)."""
-    generic_phrases: Tuple[str, ...] = DEFAULT_CANONICAL_PHRASES
+    generic_phrases: tuple[str, ...] = DEFAULT_CANONICAL_PHRASES
     """Texts placed at the centre of the label space (see ``label_vector``): the relevancy's canonical phrases."""
     shared_weight: float = 1.0
     """Clean supervision: weight of the direction all class vectors share."""
-    supervision: Optional[Supervision] = None
+    supervision: Supervision | None = None
     """``clean``: a region's embedding is its class's text vector. ``realistic``: CLIP-like text vectors and
     region embeddings (``label_space``; the knobs below). None follows ``--pipeline.backends.label-supervision``
     (clean when this config is built on its own)."""
@@ -295,7 +296,7 @@ class LabelEncoderConfig(InstantiateConfig):
     """Realistic supervision: weight of a word's concepts (``word_concepts``) in the word's direction."""
     clip_generic_phrase_offset: float = 0.3
     """Realistic supervision: generic phrases are ``normalize(g + offset r_phrase)``, near the generic direction."""
-    word_concepts: Tuple[str, ...] = DEFAULT_WORD_CONCEPTS
+    word_concepts: tuple[str, ...] = DEFAULT_WORD_CONCEPTS
     """Realistic supervision: ``word=concept`` pairs; words sharing a concept get correlated directions."""
     object_gap: float = 0.5
     """Realistic supervision: norm of a fixed per-class offset of its regions from its text (the same in every
@@ -343,8 +344,8 @@ class LabelEncoder(ImageTextEncoder):
         self.region_noise = config.region_noise() if self.realistic else None
         self.generic = {normalise_class_name(p) for p in config.generic_phrases}
 
-    def settings(self) -> Dict[str, Any]:
-        settings: Dict[str, Any] = {
+    def settings(self) -> dict[str, Any]:
+        settings: dict[str, Any] = {
             "embedding_dim": self.embedding_dim,
             # v2: names normalise hyphens and underscores to spaces (wall-plug = wall plug).
             "scheme": "shared+own/sha256-normalised-name-v2/numpy-default_rng/normal",
@@ -374,7 +375,7 @@ class LabelEncoder(ImageTextEncoder):
     def encode_regions(
         self, image: UInt8[np.ndarray, "H W 3"], segmentation: Segmentation
     ) -> Float[torch.Tensor, "M D"]:
-        labels: Optional[List[str]] = segmentation.labels
+        labels: list[str] | None = segmentation.labels
         if labels is None:
             raise ValueError(
                 "the label encoder needs a ground-truth segmenter such as LabelSegmenter: this Segmentation has no "
@@ -384,7 +385,7 @@ class LabelEncoder(ImageTextEncoder):
         if not self.realistic and all(len(r.components) == 1 and not r.part for r in regions):
             return self.encode_text(labels)
         rng = image_rng(self.config.seed, image, "label-encoder") if self.realistic else None
-        in_this_view: Dict[str, np.ndarray] = {}
+        in_this_view: dict[str, np.ndarray] = {}
 
         def object_embedding(name: str) -> np.ndarray:
             """A class's embedding in this view, drawn once per view and shared by its masks and parts."""
@@ -398,7 +399,7 @@ class LabelEncoder(ImageTextEncoder):
 
         vectors = []
         for region in regions:
-            names, shares = zip(*region.components)
+            names, shares = zip(*region.components, strict=True)
             vector = mixed_embedding([object_embedding(name) for name in names], shares)
             if region.part and rng is not None:
                 vector = part_embedding(vector, self.region_noise, rng)

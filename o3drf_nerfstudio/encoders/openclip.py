@@ -7,9 +7,10 @@ tags, ``~/.cache/clip`` for URL tags), looked up without any network access; not
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Tuple, Type
+from typing import Any
 
 import numpy as np
 import open_clip
@@ -18,9 +19,8 @@ import torch.nn.functional as F
 from huggingface_hub import constants as hf_constants
 from huggingface_hub import try_to_load_from_cache
 from jaxtyping import Float, UInt8
-from PIL import Image
-
 from nerfstudio.configs.base_config import InstantiateConfig
+from PIL import Image
 
 from o3drf_nerfstudio.encoders.base import ImageTextEncoder, Segmentation, weights_fingerprint, weights_missing_error
 from o3drf_nerfstudio.targets.crops import masked_square_crops
@@ -38,12 +38,12 @@ RESAMPLING = {"bicubic": Image.Resampling.BICUBIC, "bilinear": Image.Resampling.
 class OpenCLIPEncoderConfig(InstantiateConfig):
     """OpenCLIP image-text encoder (the paper and LERF: ViT-B/16 trained on LAION-2B)."""
 
-    _target: Type = field(default_factory=lambda: OpenCLIPEncoder)
+    _target: type = field(default_factory=lambda: OpenCLIPEncoder)
     model_name: str = "ViT-B-16"
     """open_clip architecture name (``open_clip.list_models()``)."""
     pretrained: str = "laion2b_s34b_b88k"
     """open_clip pretrained tag: which weights to find in the local cache, and the image normalisation."""
-    checkpoint: Optional[Path] = None
+    checkpoint: Path | None = None
     """A local weights file; overrides the cache lookup of ``pretrained``."""
     random_weights: bool = False
     """Seeded random weights: for tests and benchmarks only (embeddings carry no meaning)."""
@@ -54,10 +54,10 @@ class OpenCLIPEncoderConfig(InstantiateConfig):
     def backend_name(self) -> str:
         return self._target.__name__
 
-    def cache_settings(self) -> Dict[str, Any]:
+    def cache_settings(self) -> dict[str, Any]:
         return openclip_settings(self)
 
-    def weights_file(self) -> Optional[Path]:
+    def weights_file(self) -> Path | None:
         """An explicit checkpoint is identified by its content; cached weights by their pretrained tag."""
         if self.random_weights or self.checkpoint is None:
             return None
@@ -69,7 +69,7 @@ class OpenCLIPEncoderConfig(InstantiateConfig):
             resolve_openclip_weights(self.model_name, self.pretrained, self.checkpoint)
 
 
-def model_config(model_name: str) -> Dict[str, Any]:
+def model_config(model_name: str) -> dict[str, Any]:
     """open_clip's architecture config of ``model_name``; ValueError naming the choices if it has none."""
     config = open_clip.get_model_config(model_name)
     if config is None:
@@ -77,7 +77,7 @@ def model_config(model_name: str) -> Dict[str, Any]:
     return config
 
 
-def openclip_settings(config: OpenCLIPEncoderConfig) -> Dict[str, Any]:
+def openclip_settings(config: OpenCLIPEncoderConfig) -> dict[str, Any]:
     """What determines the embeddings besides an explicit checkpoint's content, from open_clip's registries alone
     (no model is built). The checkpoint's path is not one of them."""
     architecture = model_config(config.model_name)
@@ -98,9 +98,9 @@ def openclip_settings(config: OpenCLIPEncoderConfig) -> Dict[str, Any]:
 def resolve_openclip_weights(
     model_name: str,
     pretrained: str,
-    checkpoint: Optional[Path] = None,
-    hf_cache_dir: Optional[Path] = None,
-    url_cache_dir: Optional[Path] = None,
+    checkpoint: Path | None = None,
+    hf_cache_dir: Path | None = None,
+    url_cache_dir: Path | None = None,
 ) -> Path:
     """The weights file on disk for ``model_name``/``pretrained``; FileNotFoundError naming it if absent."""
     what = f"OpenCLIP {model_name} ({pretrained})"
@@ -121,7 +121,7 @@ def resolve_openclip_weights(
         )
     hf_cache_dir = Path(hf_cache_dir or HF_CACHE_DIR)
     url_cache_dir = Path(url_cache_dir or URL_CACHE_DIR)
-    missing: List[Tuple[Path, str, Path]] = []  # (where the file is expected, its source, its cache folder)
+    missing: list[tuple[Path, str, Path]] = []  # (where the file is expected, its source, its cache folder)
     if pretrained_cfg.get("hf_hub"):
         repo_id, filename = os.path.split(pretrained_cfg["hf_hub"])
         filenames = (filename,) if filename else HF_WEIGHT_FILES
@@ -143,7 +143,7 @@ def resolve_openclip_weights(
 
 def clip_input(
     crop: UInt8[np.ndarray, "S S 3"],
-    size: Tuple[int, int],
+    size: tuple[int, int],
     mean: Sequence[float],
     std: Sequence[float],
     interpolation: str = "bicubic",
@@ -201,7 +201,7 @@ class OpenCLIPEncoder(ImageTextEncoder):
         if self.interpolation not in RESAMPLING:
             raise ValueError(f"unsupported CLIP resize interpolation '{self.interpolation}'")
 
-    def settings(self) -> Dict[str, Any]:
+    def settings(self) -> dict[str, Any]:
         return {**self.settings_without_weights, "weights": self.weights}
 
     @torch.no_grad()

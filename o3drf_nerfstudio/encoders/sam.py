@@ -8,14 +8,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Literal, Optional, Type
+from typing import Any, Literal
 
 import numpy as np
 import torch
 from jaxtyping import UInt8
-from segment_anything import SamAutomaticMaskGenerator, sam_model_registry
-
 from nerfstudio.configs.base_config import InstantiateConfig
+from segment_anything import SamAutomaticMaskGenerator, sam_model_registry
 
 from o3drf_nerfstudio.encoders.base import Segmentation, Segmenter, weights_fingerprint, weights_missing_error
 
@@ -31,7 +30,7 @@ SAM_CHECKPOINT_URLS = {
 class SAMSegmenterConfig(InstantiateConfig):
     """Segment Anything, automatic mask generation."""
 
-    _target: Type = field(default_factory=lambda: SAMSegmenter)
+    _target: type = field(default_factory=lambda: SAMSegmenter)
     model_type: Literal["vit_h", "vit_l", "vit_b"] = "vit_h"
     """SAM image encoder; the paper uses ViT-H."""
     checkpoint: Path = Path("sam_vit_h_4b8939.pth")
@@ -65,10 +64,10 @@ class SAMSegmenterConfig(InstantiateConfig):
     def backend_name(self) -> str:
         return self._target.__name__
 
-    def cache_settings(self) -> Dict[str, Any]:
+    def cache_settings(self) -> dict[str, Any]:
         return sam_settings(self)
 
-    def weights_file(self) -> Optional[Path]:
+    def weights_file(self) -> Path | None:
         return None if self.random_weights else Path(self.checkpoint).expanduser()
 
     def check_weights(self) -> None:
@@ -80,7 +79,7 @@ class SAMSegmenterConfig(InstantiateConfig):
             raise weights_missing_error(f"SAM {self.model_type}", checkpoint.absolute(), f"wget {url}")
 
 
-def generator_kwargs(config: SAMSegmenterConfig) -> Dict[str, Any]:
+def generator_kwargs(config: SAMSegmenterConfig) -> dict[str, Any]:
     """The config's ``SamAutomaticMaskGenerator`` arguments."""
     return {
         "points_per_side": config.points_per_side,
@@ -97,7 +96,7 @@ def generator_kwargs(config: SAMSegmenterConfig) -> Dict[str, Any]:
     }
 
 
-def sam_settings(config: SAMSegmenterConfig) -> Dict[str, Any]:
+def sam_settings(config: SAMSegmenterConfig) -> dict[str, Any]:
     """What determines the masks besides the weights' content: every generator argument but the batch size.
 
     The checkpoint's path is not one of them (a moved checkpoint makes the same masks)."""
@@ -127,7 +126,7 @@ class SAMSegmenter(Segmenter):
         sam.to(torch.device(device)).eval()
         self.generator = SamAutomaticMaskGenerator(sam, **generator_kwargs(config))
 
-    def settings(self) -> Dict[str, Any]:
+    def settings(self) -> dict[str, Any]:
         return {**sam_settings(self.config), "weights": self.weights}
 
     @torch.no_grad()

@@ -22,7 +22,7 @@ OVERLAP_POLICIES = ("smallest", "largest")
 NO_MASK = -1
 
 
-def mask_priority(masks: Bool[np.ndarray, "M H W"], policy: str = "smallest") -> Int[np.ndarray, "M"]:
+def mask_priority(masks: Bool[np.ndarray, " M H W"], policy: str = "smallest") -> Int[np.ndarray, " M"]:
     """Mask indices from the one that wins an overlap to the one that loses every overlap."""
     if policy not in OVERLAP_POLICIES:
         raise ValueError(f"unknown overlap policy '{policy}'; choose one of {OVERLAP_POLICIES}")
@@ -43,7 +43,7 @@ def assign_mask_ids(masks: Bool[np.ndarray, "M H W"], policy: str = "smallest") 
     return mask_ids
 
 
-def masks_without_pixels(mask_ids: Int[np.ndarray, "H W"], num_masks: int) -> Int[np.ndarray, "K"]:
+def masks_without_pixels(mask_ids: Int[np.ndarray, " H W"], num_masks: int) -> Int[np.ndarray, " K"]:
     """Indices in ``[0, num_masks)`` that own no pixel of ``mask_ids`` (their table rows supervise nothing)."""
     owned = np.zeros(num_masks, dtype=bool)
     owned[np.unique(mask_ids[mask_ids >= 0])] = True

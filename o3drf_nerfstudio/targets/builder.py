@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import io
 import logging
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Callable, Generic, List, Mapping, Optional, Sequence, Tuple, TypeVar, Union
+from typing import Generic, TypeVar
 
 import numpy as np
 from jaxtyping import Float16, Int32, UInt8
@@ -47,10 +48,10 @@ MAX_LISTED_IMAGES = 10
 IMAGE_DECODE_ERRORS = (OSError, SyntaxError, ValueError)
 """What PIL raises for a damaged file (truncated: OSError; a broken PNG chunk: SyntaxError)."""
 
-PathLike = Union[str, Path]
+PathLike = str | Path
 EntryT = TypeVar("EntryT")
 BackendT = TypeVar("BackendT", Segmenter, ImageTextEncoder, DenseFeatureExtractor)
-MaybeLazy = Union[BackendT, LazyBackend[BackendT]]
+MaybeLazy = BackendT | LazyBackend[BackendT]
 
 
 def load_rgb(data: bytes, path: Path) -> UInt8[np.ndarray, "H W 3"]:
@@ -62,7 +63,7 @@ def load_rgb(data: bytes, path: Path) -> UInt8[np.ndarray, "H W 3"]:
         raise unreadable_image_error(path, error) from error
 
 
-def image_size(data: bytes, path: Path) -> Tuple[int, int]:
+def image_size(data: bytes, path: Path) -> tuple[int, int]:
     """(H, W) from the header only, so cached images are never decoded."""
     try:
         with Image.open(io.BytesIO(data)) as image:
@@ -108,10 +109,10 @@ class TargetPlan(Generic[EntryT]):
         image_paths: Sequence[Path],
         cache_dir: Path,
         backends: Sequence[LazyBackend],
-        settings: Optional[Mapping[str, object]],
-        read: Callable[[Path, str, Tuple[int, int]], EntryT],
+        settings: Mapping[str, object] | None,
+        read: Callable[[Path, str, tuple[int, int]], EntryT],
         compute: Callable[[UInt8[np.ndarray, "H W 3"], Path], EntryT],
-        save: Callable[[Path, str, EntryT, Tuple[int, int]], None],
+        save: Callable[[Path, str, EntryT, tuple[int, int]], None],
         progress: bool = True,
         label: str = "",
         keep_entries: bool = True,
@@ -126,7 +127,7 @@ class TargetPlan(Generic[EntryT]):
         self.progress = progress
         self.label = label
         self.keep_entries = keep_entries
-        self.entries: List[Optional[EntryT]] = [None] * len(self.image_paths)
+        self.entries: list[EntryT | None] = [None] * len(self.image_paths)
         cached = [False] * len(self.image_paths)
         remove_stale_temp_files(self.folder)
         if settings is not None:
@@ -153,7 +154,7 @@ class TargetPlan(Generic[EntryT]):
             for backend in self.backends:
                 backend.check_weights()
 
-    def complete(self) -> List[EntryT]:
+    def complete(self) -> list[EntryT]:
         """Compute and store every entry the cache lacked, release the backends, return all (kept) entries."""
         if self.pending:
             if self.settings is None:
@@ -186,7 +187,7 @@ class TargetPlan(Generic[EntryT]):
 
 
 def _nonempty_masks(
-    segmentation: Segmentation, image_shape: Tuple[int, int], image_path: Path, segmenter: Segmenter
+    segmentation: Segmentation, image_shape: tuple[int, int], image_path: Path, segmenter: Segmenter
 ) -> Segmentation:
     """The segmentation without masks that cover no pixel (they have no crop to embed)."""
     masks = segmentation.masks
@@ -200,7 +201,7 @@ def _nonempty_masks(
         return segmentation
     labels = segmentation.labels
     if labels is not None:
-        labels = [label for label, keep in zip(labels, nonempty) if keep]
+        labels = [label for label, keep in zip(labels, nonempty, strict=True) if keep]
     return Segmentation(masks=masks[nonempty], labels=labels)
 
 
@@ -226,7 +227,7 @@ def compute_image_targets(
     return targets
 
 
-def _settings(**backends: LazyBackend) -> Optional[dict]:
+def _settings(**backends: LazyBackend) -> dict | None:
     """The backends' cache keys by name; None when one of them cannot be known without its weights."""
     keys = {name: backend.cache_key for name, backend in backends.items()}
     return None if any(key is None for key in keys.values()) else keys
@@ -265,8 +266,8 @@ def plan_image_targets(
     )
 
 
-def images_without_masks(image_paths: Sequence[Path], targets: Sequence[ImageTargets]) -> List[str]:
-    return [str(path) for path, entry in zip(image_paths, targets) if entry.num_masks == 0]
+def images_without_masks(image_paths: Sequence[Path], targets: Sequence[ImageTargets]) -> list[str]:
+    return [str(path) for path, entry in zip(image_paths, targets, strict=True) if entry.num_masks == 0]
 
 
 def warn_images_without_masks(without_masks: Sequence[str]) -> None:
@@ -286,7 +287,7 @@ def build_image_targets(
     cache_dir: Path,
     overlap_policy: str = "smallest",
     progress: bool = True,
-) -> List[ImageTargets]:
+) -> list[ImageTargets]:
     """Language targets of each image, from ``cache_dir/language/`` or computed and stored there.
 
     Images where the segmenter finds nothing get all -1 ids and an empty table (one warning lists them).
@@ -341,7 +342,7 @@ def build_dense_targets(
     extractor: MaybeLazy[DenseFeatureExtractor],
     cache_dir: Path,
     progress: bool = True,
-) -> List[DenseTargets]:
+) -> list[DenseTargets]:
     """DINO features of each image, from ``cache_dir/dense/`` or computed and stored there."""
     plan = plan_dense_targets(image_paths, extractor, cache_dir, progress)
     plan.check_weights()
@@ -352,11 +353,11 @@ def build_training_targets(
     image_paths: Sequence[PathLike],
     segmenter: MaybeLazy[Segmenter],
     encoder: MaybeLazy[ImageTextEncoder],
-    extractor: Optional[MaybeLazy[DenseFeatureExtractor]],
+    extractor: MaybeLazy[DenseFeatureExtractor] | None,
     cache_dir: Path,
     overlap_policy: str = "smallest",
     progress: bool = True,
-) -> Tuple[List[ImageTargets], Optional[List[DenseTargets]]]:
+) -> tuple[list[ImageTargets], list[DenseTargets] | None]:
     """Language and (if ``extractor``) DINO targets, every needed backend's weights checked before any image.
 
     A backend none of whose outputs is missing from the cache is neither checked nor loaded.
@@ -373,7 +374,7 @@ def build_training_targets(
 
 def concat_tables(
     targets: Sequence[ImageTargets],
-) -> Tuple[Float16[np.ndarray, "N D"], List[Int32[np.ndarray, "H W"]]]:
+) -> tuple[Float16[np.ndarray, "N D"], list[Int32[np.ndarray, "H W"]]]:
     """One table for all images and each image's ids into it: ``global = offset(image) + local``, -1 stays -1.
 
     A ray's target is then ``table[global_ids[image][y, x]]`` (``np.stack`` the maps when sizes agree).
@@ -387,7 +388,7 @@ def concat_tables(
     offsets = np.cumsum(counts) - counts
     global_ids = [
         np.where(t.mask_ids >= 0, t.mask_ids.astype(np.int64) + offset, -1).astype(np.int32)
-        for t, offset in zip(targets, offsets)
+        for t, offset in zip(targets, offsets, strict=True)
     ]
     table = np.concatenate([t.table for t in targets], axis=0).astype(np.float16)
     return table, global_ids

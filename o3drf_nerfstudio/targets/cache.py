@@ -23,9 +23,10 @@ import socket
 import tempfile
 import time
 import zipfile
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterator, Mapping, Optional, Tuple, TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 from jaxtyping import Float16, Int32
@@ -159,7 +160,7 @@ def remove_stale_temp_files(folder: Path) -> int:
     return removed
 
 
-def read_entry(path: Path, key: str, names: Tuple[str, ...]) -> Dict[str, np.ndarray]:
+def read_entry(path: Path, key: str, names: tuple[str, ...]) -> dict[str, np.ndarray]:
     """The arrays ``names`` of the entry at ``path``; CacheEntryError if unreadable, incomplete or stale."""
     try:
         with np.load(path, allow_pickle=False) as entry:
@@ -183,7 +184,7 @@ def read_entry(path: Path, key: str, names: Tuple[str, ...]) -> Dict[str, np.nda
 EntryT = TypeVar("EntryT")
 
 
-def load_entry(path: Path, parse: Callable[[Path], EntryT]) -> Optional[EntryT]:
+def load_entry(path: Path, parse: Callable[[Path], EntryT]) -> EntryT | None:
     """``parse(path)`` if the entry exists and is valid; else None, deleting a bad entry with one warning."""
     if not path.exists():
         return None
@@ -196,7 +197,7 @@ def load_entry(path: Path, parse: Callable[[Path], EntryT]) -> Optional[EntryT]:
         return None
 
 
-def validate_image_targets(targets: ImageTargets, image_size: Tuple[int, int], embedding_dim: int) -> None:
+def validate_image_targets(targets: ImageTargets, image_size: tuple[int, int], embedding_dim: int) -> None:
     """CacheEntryError unless ``targets`` fits an image of ``image_size`` (H, W) and ``embedding_dim``."""
     mask_ids, table = targets.mask_ids, targets.table
     if mask_ids.dtype != np.int32 or mask_ids.shape != tuple(image_size):
@@ -231,18 +232,18 @@ def save_image_targets(path: Path, key: str, targets: ImageTargets) -> None:
     write_entry(path, key, {"mask_ids": targets.mask_ids, "table": targets.table})
 
 
-def read_image_targets(path: Path, key: str, image_size: Tuple[int, int], embedding_dim: int) -> ImageTargets:
+def read_image_targets(path: Path, key: str, image_size: tuple[int, int], embedding_dim: int) -> ImageTargets:
     arrays = read_entry(path, key, ("mask_ids", "table"))
     targets = ImageTargets(mask_ids=arrays["mask_ids"], table=arrays["table"])
     validate_image_targets(targets, image_size, embedding_dim)
     return targets
 
 
-def save_dense_targets(path: Path, key: str, targets: DenseTargets, image_size: Tuple[int, int]) -> None:
+def save_dense_targets(path: Path, key: str, targets: DenseTargets, image_size: tuple[int, int]) -> None:
     write_entry(path, key, {"features": targets.features, "image_size": np.array(image_size, dtype=np.int64)})
 
 
-def read_dense_targets(path: Path, key: str, image_size: Tuple[int, int], feature_dim: int) -> DenseTargets:
+def read_dense_targets(path: Path, key: str, image_size: tuple[int, int], feature_dim: int) -> DenseTargets:
     """The patch grid's size is the extractor's business; the source image's size is recorded and checked."""
     arrays = read_entry(path, key, ("features", "image_size"))
     if tuple(int(v) for v in arrays["image_size"].reshape(-1)) != tuple(image_size):

@@ -11,13 +11,11 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Literal, Tuple
+from typing import Annotated, Literal
 
 import torch
 import torch.distributed as dist
 import tyro
-from typing_extensions import Annotated
-
 from nerfstudio.configs.dataparser_configs import AnnotatedDataParserUnion
 from nerfstudio.data.dataparsers.base_dataparser import DataParserConfig
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
@@ -67,11 +65,11 @@ def rank_device(device_type: str, local_rank: int) -> str:
     return f"cuda:{local_rank}"
 
 
-def build(command: TargetsCommand, ranks: RankGroup) -> List[ShardReport]:
+def build(command: TargetsCommand, ranks: RankGroup) -> list[ShardReport]:
     """Every rank's report of building ``command``'s dataset's targets over ``ranks``."""
     data = Path(command.data).expanduser()
 
-    def images_and_device() -> Tuple[List[Path], str]:
+    def images_and_device() -> tuple[list[Path], str]:
         check_training_data(command.dataparser, data)
         dataparser: DataParserConfig = command.dataparser
         dataparser.data = data
@@ -92,7 +90,7 @@ def build(command: TargetsCommand, ranks: RankGroup) -> List[ShardReport]:
     return built.reports
 
 
-def main(command: TargetsCommand) -> List[ShardReport]:
+def main(command: TargetsCommand) -> list[ShardReport]:
     """Run ``command`` as this process's rank (joining torchrun's group if launched by it); rank 0 prints the table."""
     joined = join_torchrun_group()
     try:

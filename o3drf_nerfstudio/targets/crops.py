@@ -7,8 +7,6 @@ would be cut on its long side) and nothing of its surroundings (a plain bounding
 
 from __future__ import annotations
 
-from typing import List
-
 import numpy as np
 from jaxtyping import Bool, UInt8
 
@@ -49,7 +47,7 @@ def tight_crop(
 
 def masked_square_crops(
     image: UInt8[np.ndarray, "H W 3"], masks: Bool[np.ndarray, "M H W"], background: int = 0
-) -> List[UInt8[np.ndarray, "S S 3"]]:
+) -> list[UInt8[np.ndarray, "S S 3"]]:
     """``tight_crop`` of each mask, in mask order (the squares differ in size)."""
     if masks.ndim != 3:
         raise ValueError(f"masks must be [M, H, W], got shape {masks.shape}")

@@ -6,8 +6,8 @@ whatever ``o3drf-targets`` built, training finds cached.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import List, Optional, Sequence, Tuple
 
 from nerfstudio.data.dataparsers.base_dataparser import DataParserConfig
 
@@ -19,7 +19,7 @@ from o3drf_nerfstudio.targets.sharded import RankedTargets, build_targets_across
 
 def lazy_target_backends(
     backends: BackendsConfig, device: str, data: Path, cache_root: Path
-) -> Tuple[LazyBackend, LazyBackend, Optional[LazyBackend]]:
+) -> tuple[LazyBackend, LazyBackend, LazyBackend | None]:
     """SAM, OpenCLIP and DINO keyed by their weights' content and loaded only if needed; the label backends
     (no weights, built in an instant) as they are."""
     if backends.segmenter == "sam":
@@ -40,7 +40,7 @@ def lazy_target_backends(
     return segmenter, encoder, extractor
 
 
-def training_image_paths(dataparser: DataParserConfig) -> List[Path]:
+def training_image_paths(dataparser: DataParserConfig) -> list[Path]:
     """The images ``ns-train`` trains on: the dataparser's train split (``dataparser.data`` set)."""
     outputs = dataparser.setup().get_dataparser_outputs(split="train")
     return [Path(path) for path in outputs.image_filenames]

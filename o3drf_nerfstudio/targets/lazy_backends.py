@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Callable, Dict, Generic, List, Mapping, Optional, TypeVar
+from typing import Any, Generic, TypeVar
 
 from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
@@ -28,7 +29,7 @@ WEIGHTS_RECORD_FOLDER = "weights"
 BackendT = TypeVar("BackendT", bound=Backend)
 
 
-def backend_cache_key(backend_name: str, settings: Mapping[str, Any], weights: Optional[str]) -> str:
+def backend_cache_key(backend_name: str, settings: Mapping[str, Any], weights: str | None) -> str:
     """``Backend.cache_key()`` of a backend whose ``settings()`` are ``{**settings, "weights": weights}``."""
     return json.dumps({"class": backend_name, **settings, "weights": weights}, sort_keys=True, default=str)
 
@@ -38,7 +39,7 @@ def _record_folder(cache_root: Path, backend_name: str, settings: Mapping[str, A
     return Path(cache_root) / WEIGHTS_RECORD_FOLDER / sha256_hex(description.encode())[:32]
 
 
-def recorded_fingerprints(cache_root: Path, backend_name: str, settings: Mapping[str, Any]) -> List[str]:
+def recorded_fingerprints(cache_root: Path, backend_name: str, settings: Mapping[str, Any]) -> list[str]:
     """The fingerprints of the weights this cache's entries of (backend, settings) were computed with."""
     return sorted(path.stem for path in _record_folder(cache_root, backend_name, settings).glob("*.json"))
 
@@ -62,7 +63,7 @@ class LazyBackend(Generic[BackendT]):
     def __init__(
         self,
         name: str,
-        cache_key: Optional[str],
+        cache_key: str | None,
         load: Callable[[], BackendT],
         check_weights: Callable[[], None] = lambda: None,
         on_load: Callable[[BackendT], None] = lambda backend: None,
@@ -75,7 +76,7 @@ class LazyBackend(Generic[BackendT]):
         self._load = load
         self._check_weights = check_weights
         self._on_load = on_load
-        self._backend: Optional[BackendT] = None
+        self._backend: BackendT | None = None
 
     @classmethod
     def loaded(cls, backend: BackendT) -> "LazyBackend[BackendT]":
@@ -120,7 +121,7 @@ def lazy_weights_backend(
     """The backend ``load()`` builds from ``config``, keyed by its weights' content and loaded only if needed."""
     name, settings = config.backend_name, config.cache_settings()
     weights = config.weights_file()
-    fingerprint: Optional[str] = None
+    fingerprint: str | None = None
     known = True
     if weights is not None and weights.is_file():
         fingerprint = weights_fingerprint(weights)
@@ -133,7 +134,7 @@ def lazy_weights_backend(
                         fingerprint)
 
     def record(backend: Backend) -> None:
-        loaded: Dict[str, Any] = backend.settings()
+        loaded: dict[str, Any] = backend.settings()
         if weights is not None and loaded.get("weights"):
             record_fingerprint(cache_root, name, settings, str(loaded["weights"]), weights)
 

@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import contextlib
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import timedelta
-from typing import Any, Iterator, List, Optional
+from typing import Any
 
 import torch.distributed as dist
 
@@ -22,7 +23,7 @@ SHARD_WAIT_TIMEOUT = timedelta(hours=6)
 TORCHRUN_VARIABLES = ("RANK", "LOCAL_RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT")
 
 
-def shard_indices(num_images: int, rank: int, world_size: int) -> List[int]:
+def shard_indices(num_images: int, rank: int, world_size: int) -> list[int]:
     """The images rank ``rank`` builds: ``i % world_size == rank``.
 
     Interleaved rather than contiguous, so a cache half-filled by an interrupted run (its first images) leaves
@@ -39,7 +40,7 @@ class RankGroup:
 
     rank: int = 0
     world_size: int = 1
-    group: Optional[Any] = None
+    group: Any | None = None
     """A ``torch.distributed`` gloo group of all ranks; None for a single process."""
 
     @property
@@ -51,11 +52,11 @@ class RankGroup:
         """What this rank's progress bars and log lines start with ("" for a single process)."""
         return f"rank {self.rank}/{self.world_size}: " if self.is_distributed else ""
 
-    def exchange(self, record: Any) -> List[Any]:
+    def exchange(self, record: Any) -> list[Any]:
         """Every rank's ``record``, in rank order; a barrier too (no rank returns before all have called it)."""
         if not self.is_distributed:
             return [record]
-        records: List[Any] = [None] * self.world_size
+        records: list[Any] = [None] * self.world_size
         dist.all_gather_object(records, record, group=self.group)
         return records
 

@@ -16,9 +16,10 @@ once with that rank's message instead of leaving them waiting:
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, List, Optional, Sequence, Tuple, TypeVar, Union
+from typing import Any, TypeVar
 
 from rich.table import Table
 
@@ -36,7 +37,7 @@ from o3drf_nerfstudio.targets.cache import DenseTargets, ImageTargets
 from o3drf_nerfstudio.targets.ranks import RankGroup, shard_indices
 
 LOGGER = logging.getLogger(__name__)
-PathLike = Union[str, Path]
+PathLike = str | Path
 ResultT = TypeVar("ResultT")
 
 
@@ -62,9 +63,9 @@ class ShardReport:
 class RankedTargets:
     """The targets of every image (empty lists when the build only verified) and every rank's report."""
 
-    image_targets: List[ImageTargets]
-    dense_targets: Optional[List[DenseTargets]]
-    reports: List[ShardReport]
+    image_targets: list[ImageTargets]
+    dense_targets: list[DenseTargets] | None
+    reports: list[ShardReport]
 
 
 class RankFailedError(RuntimeError):
@@ -73,7 +74,7 @@ class RankFailedError(RuntimeError):
 
 def agreed_step(
     ranks: RankGroup, step: str, action: Callable[[], ResultT], share: Callable[[ResultT], Any]
-) -> Tuple[ResultT, List[Any]]:
+) -> tuple[ResultT, list[Any]]:
     """Run ``action`` on this rank, then wait for every rank; return the result and every rank's ``share(result)``.
 
     A rank whose action raised tells the others and re-raises; the others raise ``RankFailedError`` with its
@@ -99,26 +100,26 @@ def _plans(
     paths: Sequence[Path],
     segmenter: MaybeLazy[Segmenter],
     encoder: MaybeLazy[ImageTextEncoder],
-    extractor: Optional[MaybeLazy[DenseFeatureExtractor]],
+    extractor: MaybeLazy[DenseFeatureExtractor] | None,
     cache_dir: Path,
     overlap_policy: str,
     progress: bool,
     label: str,
     keep_entries: bool,
-) -> List[TargetPlan]:
+) -> list[TargetPlan]:
     language = plan_image_targets(paths, segmenter, encoder, cache_dir, overlap_policy, progress, label, keep_entries)
     if extractor is None:
         return [language]
     return [language, plan_dense_targets(paths, extractor, cache_dir, progress, label, keep_entries)]
 
 
-def _checked(plans: List[TargetPlan]) -> List[TargetPlan]:
+def _checked(plans: list[TargetPlan]) -> list[TargetPlan]:
     for plan in plans:
         plan.check_weights()
     return plans
 
 
-def _warn_missing_after_barrier(ranks: RankGroup, plans: List[TargetPlan]) -> None:
+def _warn_missing_after_barrier(ranks: RankGroup, plans: list[TargetPlan]) -> None:
     for plan in plans:
         if plan.pending and plan.settings is not None:  # None: nothing was read (weights absent, reported next)
             names = [plan.image_paths[index].name for index in plan.pending]
@@ -135,7 +136,7 @@ def build_targets_across_ranks(
     image_paths: Sequence[PathLike],
     segmenter: MaybeLazy[Segmenter],
     encoder: MaybeLazy[ImageTextEncoder],
-    extractor: Optional[MaybeLazy[DenseFeatureExtractor]],
+    extractor: MaybeLazy[DenseFeatureExtractor] | None,
     cache_dir: Path,
     ranks: RankGroup,
     overlap_policy: str = "smallest",
@@ -154,7 +155,7 @@ def build_targets_across_ranks(
     others = [index for index in range(len(paths)) if index % ranks.world_size != ranks.rank]
     label = ranks.label
 
-    def plans(indices: List[int], keep: bool) -> List[TargetPlan]:
+    def plans(indices: list[int], keep: bool) -> list[TargetPlan]:
         chosen = [paths[index] for index in indices]
         shown = progress and bool(chosen)  # no empty bars (a single process has no other ranks' entries)
         return _plans(chosen, segmenter, encoder, extractor, cache_dir, overlap_policy, shown, label, keep)
@@ -168,7 +169,7 @@ def build_targets_across_ranks(
         share=lambda entries: images_without_masks([paths[index] for index in own], entries[0]),
     )
 
-    def read_others() -> List[TargetPlan]:
+    def read_others() -> list[TargetPlan]:
         other_plans = plans(others, keep_entries)
         _warn_missing_after_barrier(ranks, other_plans)
         for plan in _checked(other_plans):
@@ -180,7 +181,7 @@ def build_targets_across_ranks(
         share=lambda other_plans: [
             ShardReport(ranks.rank, mine.kind, len(own), mine.num_cached, len(mine.pending), len(theirs.image_paths),
                         len(theirs.pending))
-            for mine, theirs in zip(own_plans, other_plans)
+            for mine, theirs in zip(own_plans, other_plans, strict=True)
         ],
     )
     if ranks.rank == 0:
@@ -188,12 +189,12 @@ def build_targets_across_ranks(
     flat_reports = [report for rank_reports in reports for report in rank_reports]
     if not keep_entries:
         return RankedTargets([], None if extractor is None else [], flat_reports)
-    merged: List[List[Any]] = []
+    merged: list[list[Any]] = []
     for kind_index, own_kind in enumerate(own_entries):
-        entries: List[Any] = [None] * len(paths)
-        for index, entry in zip(own, own_kind):
+        entries: list[Any] = [None] * len(paths)
+        for index, entry in zip(own, own_kind, strict=True):
             entries[index] = entry
-        for index, entry in zip(others, other_plans[kind_index].entries):
+        for index, entry in zip(others, other_plans[kind_index].entries, strict=True):
             entries[index] = entry
         merged.append(entries)
     return RankedTargets(merged[0], merged[1] if extractor is not None else None, flat_reports)
