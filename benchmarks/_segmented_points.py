@@ -78,7 +78,9 @@ def write_points_file(
     np.savez_compressed(buffer, **arrays)
     size = buffer.getbuffer().nbytes
     if size > MAX_BYTES:
-        raise ValueError(f"the points file would take {size / 2**20:.1f} MiB (> {MAX_BYTES >> 20} MiB): lower --num-points")
+        raise ValueError(
+            f"the points file would take {size / 2**20:.1f} MiB (> {MAX_BYTES >> 20} MiB): lower --num-points"
+        )
     write_bytes_atomic(Path(path), buffer.getvalue())
     return size
 

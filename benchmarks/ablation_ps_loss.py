@@ -168,14 +168,20 @@ def run_score(args: argparse.Namespace) -> dict[str, Any]:
     payload = {
         "benchmark": "ablation_ps_loss/score",
         "environment": environment(torch.device("cpu")),
-        "settings": {"pitch": args.pitch, "radius": args.radius, "cleanup": args.cleanup,
-                     "results": [str(p) for p in args.results]},  # fmt: skip
+        "settings": {
+            "pitch": args.pitch,
+            "radius": args.radius,
+            "cleanup": args.cleanup,
+            "results": [str(p) for p in args.results],
+        },  # fmt: skip
         "target_ratio": TARGET_RATIO,
         "paper_mean_f1": PAPER_MEAN_F1,
         "conditions": rows,
         "diagnostics": diagnostics,
-        "jobs": {name: {"record": {k: v for k, v in records[name].items() if k != "config_yml"},
-                        "scores": scored.get(name)} for name in records},  # fmt: skip
+        "jobs": {
+            name: {"record": {k: v for k, v in records[name].items() if k != "config_yml"}, "scores": scored.get(name)}
+            for name in records
+        },  # fmt: skip
         "skipped": skipped,
         "failed": failed,
     }

@@ -189,8 +189,9 @@ def run_query(features16: torch.Tensor, texts: torch.Tensor, device, repeats, wa
         "relevancy(), fp32 features": lambda: relevancy(features32, positives, negatives),
         "one fp16 matmul of 14 texts, fp16 features": lambda: fused_relevancy(features16, texts, NUM_QUERIES),
         "one fp32 matmul of 14 texts, fp32 features": lambda: fused_relevancy(features32, texts, NUM_QUERIES),
-        "one fp16 matmul of 40 text differences, fp16 features": lambda: relevancy_by_margins(features16, positives,
-                                                                                          negatives),
+        "one fp16 matmul of 40 text differences, fp16 features": lambda: relevancy_by_margins(
+            features16, positives, negatives
+        ),
     }
     reference = relevancy(features16, positives, negatives)
     rows = []
@@ -233,8 +234,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     best_bake = min(agreeing_bakes, key=lambda r: r["median_ms"])
     best_query = min(matching_queries, key=lambda r: r["median_ms"])
     print(f"fastest agreeing bake: {best_bake['name']} {best_bake['median_ms']:.2f} ms (target {BAKE_TARGET_MS} ms)")
-    print(f"fastest matching query: {best_query['name']} {best_query['median_ms']:.3f} ms "
-          f"(target {QUERY_TARGET_MS} ms)")
+    print(
+        f"fastest matching query: {best_query['name']} {best_query['median_ms']:.3f} ms (target {QUERY_TARGET_MS} ms)"
+    )
     payload = {
         "benchmark": "bake_query",
         "environment": environment(device),

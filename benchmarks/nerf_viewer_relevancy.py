@@ -43,8 +43,12 @@ class RandomTexts:
 def build(mode: str, device: torch.device, rays: int):
     config = O3DRFModelConfig(implementation="torch", camera_optimizer=CameraOptimizerConfig(mode="off"),
                               eval_num_rays_per_chunk=rays, relevancy_render=mode)  # fmt: skip
-    model = config.setup(scene_box=SceneBox(aabb=torch.tensor([[-1.0] * 3, [1.0] * 3])), num_train_data=2,
-                         metadata={"o3drf": {"embedding_dim": EMBEDDING_DIM, "dino_dim": DINO_DIM}}, device="cpu")
+    model = config.setup(
+        scene_box=SceneBox(aabb=torch.tensor([[-1.0] * 3, [1.0] * 3])),
+        num_train_data=2,
+        metadata={"o3drf": {"embedding_dim": EMBEDDING_DIM, "dino_dim": DINO_DIM}},
+        device="cpu",
+    )
     model.set_text_encoder_factory(RandomTexts)
     return model.to(device).eval()
 

@@ -62,8 +62,16 @@ class StoredScene:
         self.class_of_query.update({name: name for name in points.points})
         self.kept: dict[str, int] = {}
 
-    def segment_many(self, queries: Sequence[str], threshold: float | None = None, num_points: int = 0,
-                     num_rays: int = 0, seed: int = 0, mesh: bool = True, cleanup: bool = True) -> dict[str, Segmented]:
+    def segment_many(
+        self,
+        queries: Sequence[str],
+        threshold: float | None = None,
+        num_points: int = 0,
+        num_rays: int = 0,
+        seed: int = 0,
+        mesh: bool = True,
+        cleanup: bool = True,
+    ) -> dict[str, Segmented]:
         """The stored points of each query, cleaned when this scene was built with ``cleanup`` (the stage's mode;
         the caller's ``cleanup`` flag is the evaluator's default and is ignored), Poisson-meshed when ``mesh``.
         The threshold, point cap, rays and seed were applied on the GPU machine when the points were selected."""
@@ -265,8 +273,11 @@ def markdown(rows: list[dict], diagnostics: list[dict], skipped: list[str], fail
         cells = [_relevancy_cell(d[k]) for k in
                  ("surface", "front_low_weight", "front_weighted", "behind_0.02m", "behind_0.05m", "median_depth",
                   "median_depth_off_surface")]  # fmt: skip
-        lines.append(f"| {d['layout']} / {d['supervision']} / {d['loss']} | " + " | ".join(cells)
-                     + f" | {_pm(d['share_median_off_surface'], 2)} |")
+        lines.append(
+            f"| {d['layout']} / {d['supervision']} / {d['loss']} | "
+            + " | ".join(cells)
+            + f" | {_pm(d['share_median_off_surface'], 2)} |"
+        )
     if skipped or failed:
         lines += ["", f"Skipped (deadline): {', '.join(skipped) or 'none'}. Failed: {', '.join(failed) or 'none'}."]
     return "\n".join(lines) + "\n"

@@ -105,8 +105,9 @@ def _two_d_scores(samples) -> dict[str, object]:
         "miou": mean([s.iou for s in samples]),
         "map": mean([s.ap for s in samples]),
         "samples": len(samples),
-        "per_class": {name: {"iou": mean(v["iou"]), "ap": mean(v["ap"]), "views": len(v["iou"])}
-                      for name, v in by_class.items()},  # fmt: skip
+        "per_class": {
+            name: {"iou": mean(v["iou"]), "ap": mean(v["ap"]), "views": len(v["iou"])} for name, v in by_class.items()
+        },  # fmt: skip
     }
 
 

@@ -182,12 +182,16 @@ def compare_gradients(scene: Scene, colors: torch.Tensor) -> dict[str, dict[str,
     def gradients(render) -> list[torch.Tensor]:
         leaves = [getattr(scene, name).clone().requires_grad_(True) for name in names]
         leaf_colors = colors.clone().requires_grad_(True)
-        rendered, alphas, _ = render(dataclasses.replace(scene, **dict(zip(names, leaves, strict=True))), leaf_colors, None)
+        rendered, alphas, _ = render(
+            dataclasses.replace(scene, **dict(zip(names, leaves, strict=True))), leaf_colors, None
+        )
         loss = (rendered * colour_weights).sum() + (alphas * alpha_weights).sum()
         return list(torch.autograd.grad(loss, [*leaves, leaf_colors]))
 
     result = {}
-    for name, g_grad, r_grad in zip((*names, "colors"), gradients(render_gsplat), gradients(render_reference), strict=True):
+    for name, g_grad, r_grad in zip(
+        (*names, "colors"), gradients(render_gsplat), gradients(render_reference), strict=True
+    ):
         result[name] = {
             "max_rel": ((r_grad - g_grad).abs().max() / g_grad.abs().max().clamp(min=1e-30)).item(),
             "l2_rel": ((r_grad - g_grad).norm() / g_grad.norm().clamp(min=1e-30)).item(),
@@ -279,7 +283,10 @@ def main() -> int:
             verdict = "ok" if error <= tolerance else "FAIL"
             print(f"{name:<{width}}  error {error:.2e}  tolerance {tolerance:.0e}  {verdict}")
         if args.out:
-            payload = {"device": args.device, "checks": [dict(zip(("name", "error", "tolerance"), c, strict=True)) for c in checks]}
+            payload = {
+                "device": args.device,
+                "checks": [dict(zip(("name", "error", "tolerance"), c, strict=True)) for c in checks],
+            }
             write_json_atomically(args.out, payload)
         return 1 if failed else 0
 

@@ -287,8 +287,11 @@ def print_rows(rows: list[dict[str, Any]]) -> None:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = base_parser(__doc__.split("\n\n")[0])
-    parser.add_argument("--check", action="store_true",
-                        help="exit 1 unless the subspace modes match exact to 1e-4 and query meets its targets")
+    parser.add_argument(
+        "--check",
+        action="store_true",
+        help="exit 1 unless the subspace modes match exact to 1e-4 and query meets its targets",
+    )
     parser.add_argument("--load-config", type=Path, help="also a trained o3drf-splat scene (its config.yml)")
     parser.add_argument("--queries", help="';'-separated texts for the trained scene, encoded by its own encoder")
     parser.add_argument("--num-gaussians", type=int, help="random scene size (default 1M on GPU, 3000 on CPU)")
@@ -326,7 +329,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "environment": environment(device),
         "renderer": resolve_backend("auto", device),
         "num_gaussians": n,
-        "features": "synthetic (benchmarks/render_features.py)" + (f" + {args.load_config}" if args.load_config else ""),
+        "features": "synthetic (benchmarks/render_features.py)"
+        + (f" + {args.load_config}" if args.load_config else ""),
         "channel_chunk": CHANNEL_CHUNK,
         "query_max_error": QUERY_MAX_ERROR,
         "targets": TARGETS,

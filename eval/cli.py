@@ -67,8 +67,14 @@ class VolumeF1Command:
             pred, gt = self._checked_meshes()
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", EmptyVolumeWarning)  # the note below says it
-                result = volume_f1(pred, gt, pitch=self.pitch, radius=self.radius, shell=self.shell,
-                                   max_grid_points=self.max_grid_points)
+                result = volume_f1(
+                    pred,
+                    gt,
+                    pitch=self.pitch,
+                    radius=self.radius,
+                    shell=self.shell,
+                    max_grid_points=self.max_grid_points,
+                )
         except (MissingInputError, MeshInputError, GridTooLargeError) as error:
             return fail(str(error))
         note = "" if len(pred[1]) else "the prediction has no faces: nothing was segmented, F1 0"
@@ -88,8 +94,14 @@ class VolumeF1Command:
         if note:
             console.print(f"[yellow]note: {note}")
         if self.json_path is not None:
-            record = {"pred": str(self.pred), "gt": str(self.gt), "pitch": self.pitch, "radius": self.radius,
-                      "shell": self.shell, "note": note}
+            record = {
+                "pred": str(self.pred),
+                "gt": str(self.gt),
+                "pitch": self.pitch,
+                "radius": self.radius,
+                "shell": self.shell,
+                "note": note,
+            }
             record.update(result._asdict())
             write_text_atomic(self.json_path, json.dumps(record, indent=2) + "\n")
         return 0

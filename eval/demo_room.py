@@ -54,10 +54,12 @@ def dataset_views(scene_dir: Path) -> DepthViews:
     """Every view of the room with its exact depth (the nerfstudio files: OpenGL poses, millimetre PNGs)."""
     transforms = json.loads((scene_dir / "transforms.json").read_text())
     scale = float(transforms["depth_unit_scale_factor"])
-    depth = np.stack([
-        cv2.imread(str(scene_dir / frame["depth_file_path"]), cv2.IMREAD_UNCHANGED).astype(np.float32) * scale
-        for frame in transforms["frames"]
-    ])
+    depth = np.stack(
+        [
+            cv2.imread(str(scene_dir / frame["depth_file_path"]), cv2.IMREAD_UNCHANGED).astype(np.float32) * scale
+            for frame in transforms["frames"]
+        ]
+    )
     poses = np.array([frame["transform_matrix"] for frame in transforms["frames"]], dtype=np.float64)
     return DepthViews(poses, depth, transforms["fl_x"], transforms["fl_y"], transforms["cx"], transforms["cy"])
 
@@ -79,17 +81,32 @@ def surface_report(recorder: RecordingScene, gt: dict[str, trimesh.Trimesh], vie
     return {"pool_distance": distance_summary(pool_distances), "per_class": per_class}
 
 
-def score_room(scene, scene_dir: Path, threshold: float, num_points: int, num_rays: int, pitch: float,
-               radius: float, seed: int, mesh_dir: Path) -> dict:
+def score_room(
+    scene,
+    scene_dir: Path,
+    threshold: float,
+    num_points: int,
+    num_rays: int,
+    pitch: float,
+    radius: float,
+    seed: int,
+    mesh_dir: Path,
+) -> dict:
     """``o3drf-eval replica``'s scoring of every class of the room, and the surface metrics."""
     gt = ground_truth(scene_dir)
     classes = replica_eval.select_classes(gt, None)
     recorder = RecordingScene(scene, num_rays, seed)
-    score = replica_eval.score_scene(recorder, gt, classes, scene_dir.name, threshold, num_points, pitch, radius,
-                                     mesh_folder=mesh_dir)
+    score = replica_eval.score_scene(
+        recorder, gt, classes, scene_dir.name, threshold, num_points, pitch, radius, mesh_folder=mesh_dir
+    )
     per_class = {
-        c.class_name: {"precision": float(c.precision), "recall": float(c.recall), "f1": float(c.f1),
-                       "num_points": c.num_segmented_points, "note": c.note}
+        c.class_name: {
+            "precision": float(c.precision),
+            "recall": float(c.recall),
+            "f1": float(c.f1),
+            "num_points": c.num_segmented_points,
+            "note": c.note,
+        }
         for c in score.classes
     }
     return {"per_class": per_class, "surface": surface_report(recorder, gt, dataset_views(scene_dir))}

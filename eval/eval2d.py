@@ -101,14 +101,14 @@ class Scene2DScore:
         return record
 
 
-def resize_relevancy(
-    relevancy: Float[np.ndarray, "Q h w"], height: int, width: int
-) -> Float[np.ndarray, "Q H W"]:
+def resize_relevancy(relevancy: Float[np.ndarray, "Q h w"], height: int, width: int) -> Float[np.ndarray, "Q H W"]:
     """Bilinear resize of each map to ``height x width`` (unchanged when the size already matches)."""
     relevancy = np.asarray(relevancy, dtype=np.float32)
     if relevancy.shape[1:] == (height, width):
         return relevancy
-    resized = [Image.fromarray(np.ascontiguousarray(plane)).resize((width, height), Image.BILINEAR) for plane in relevancy]
+    resized = [
+        Image.fromarray(np.ascontiguousarray(plane)).resize((width, height), Image.BILINEAR) for plane in relevancy
+    ]
     return np.stack([np.asarray(plane, dtype=np.float32) for plane in resized])
 
 
@@ -154,19 +154,31 @@ def _score_view(model: RenderingScene, view: LabelledView, queries: list[str], t
             note = f"{unrendered} pixels rendered no finite relevancy: scored as 0" if unrendered else ""
             plane = resize_relevancy(np.nan_to_num(plane, nan=0.0, posinf=1.0, neginf=0.0)[None], height, width)[0]
             mask = view.masks[query]
-            samples.append(MaskSample(view.image_name, query, relevancy_iou(plane, mask, threshold),
-                                      average_precision(plane, mask), note))
+            samples.append(
+                MaskSample(
+                    view.image_name, query, relevancy_iou(plane, mask, threshold), average_precision(plane, mask), note
+                )
+            )
     return samples
 
 
 def scene_markdown(score: Scene2DScore, load_config: Path) -> str:
     headers = ["view", "query", "IoU (%)", "AP (%)", "note"]
-    rows = [[s.image_name, s.query, format_number(100 * s.iou, 2), format_number(100 * s.ap, 2), s.note]
-            for s in score.samples]
+    rows = [
+        [s.image_name, s.query, format_number(100 * s.iou, 2), format_number(100 * s.ap, 2), s.note]
+        for s in score.samples
+    ]
     summary = markdown_table(
         ["scene", "mIoU (%)", "mAP (%)", "samples", "undefined"],
-        [[score.scene, format_number(100 * score.mean("iou"), 2), format_number(100 * score.mean("ap"), 2),
-          str(len(score.samples)), str(score.num_undefined)]],
+        [
+            [
+                score.scene,
+                format_number(100 * score.mean("iou"), 2),
+                format_number(100 * score.mean("ap"), 2),
+                str(len(score.samples)),
+                str(score.num_undefined),
+            ]
+        ],
     )
     status = "" if score.complete else "**partial: the evaluation is running or was stopped**\n\n"
     return (
@@ -177,14 +189,22 @@ def scene_markdown(score: Scene2DScore, load_config: Path) -> str:
 
 
 def _print_summary(score: Scene2DScore, paper: dict[str, dict[str, tuple[float, float]]], report: Path) -> None:
-    rows = [[METHOD_NAMES.get(score.method, score.method), format_number(100 * score.mean("iou"), 2),
-             format_number(100 * score.mean("ap"), 2)]]
+    rows = [
+        [
+            METHOD_NAMES.get(score.method, score.method),
+            format_number(100 * score.mean("iou"), 2),
+            format_number(100 * score.mean("ap"), 2),
+        ]
+    ]
     if score.scene in paper.get(score.method, {}):
         paper_miou, paper_map = paper[score.method][score.scene]
         rows.append([f"{METHOD_NAMES[score.method]} (paper)", f"{paper_miou:.2f}", f"{paper_map:.2f}"])
     console = Console()
-    console.print(rich_table(f"{score.dataset} {score.scene} (threshold {score.threshold:g})",
-                             ["method", "mIoU (%)", "mAP (%)"], rows))
+    console.print(
+        rich_table(
+            f"{score.dataset} {score.scene} (threshold {score.threshold:g})", ["method", "mIoU (%)", "mAP (%)"], rows
+        )
+    )
     if score.num_undefined:
         console.print(f"[yellow]{score.num_undefined} samples have an empty ground-truth mask and are left out")
     console.print(f"report: {report}")
@@ -211,8 +231,13 @@ def _evaluate(
         record = {"load_config": str(load_config), **score.as_record()}
         return write_report(folder, f"{dataset}_{scene}_{model.method}", scene_markdown(score, load_config), record)[0]
 
-    samples = score_views(model, views, threshold, description=f"{title} {scene}",
-                          on_view_scored=lambda so_far: write(so_far, complete=False))
+    samples = score_views(
+        model,
+        views,
+        threshold,
+        description=f"{title} {scene}",
+        on_view_scored=lambda so_far: write(so_far, complete=False),
+    )
     return Scene2DScore(title, scene, model.method, threshold, samples), write(samples, complete=True)
 
 
@@ -271,8 +296,10 @@ class OVS3DCommand:
         try:
             require_file(self.load_config, "nerfstudio config (--load-config)")
             require_dir(self.scene_root, "3D-OVS scene folder (--scene-root)")
-            views = [LabelledView(view.image_name, view.masks)
-                     for view in read_ovs3d_views(self.scene_root, self.images_folder)]
+            views = [
+                LabelledView(view.image_name, view.masks)
+                for view in read_ovs3d_views(self.scene_root, self.images_folder)
+            ]
         except (MissingInputError, FileNotFoundError, ValueError) as error:
             return fail(str(error))
         scene = self.scene or self.scene_root.name

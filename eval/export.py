@@ -150,7 +150,9 @@ class LoadedScene:
         read_run_config(load_config)
         _, pipeline, checkpoint_path, _ = eval_setup(Path(load_config), test_mode="inference")
         if not hasattr(pipeline.model, "relevancy_at_points"):
-            raise RunConfigError(f"{load_config} is a {type(pipeline.model).__name__} run, not o3drf-nerf or o3drf-splat")
+            raise RunConfigError(
+                f"{load_config} is a {type(pipeline.model).__name__} run, not o3drf-nerf or o3drf-splat"
+            )
         return cls(load_config, pipeline, checkpoint_path)
 
     # ------------------------------------------------------------------------------------------------ 3D
@@ -171,12 +173,23 @@ class LoadedScene:
         the paper's protocol). ``crop`` bounds the candidates by an oriented box in the model's frame.
         """
         threshold = self.default_threshold if threshold is None else float(threshold)
-        found = self.model.segment_queries(self._pool(num_rays, seed, crop), queries, threshold=threshold,
-                                           num_points=num_points, seed=seed,
-                                           cleanup=CleanupConfig() if cleanup else None)
+        found = self.model.segment_queries(
+            self._pool(num_rays, seed, crop),
+            queries,
+            threshold=threshold,
+            num_points=num_points,
+            seed=seed,
+            cleanup=CleanupConfig() if cleanup else None,
+        )
         result = {}
-        for query, part in track(found.items(), "Poisson meshing", total=len(found), transient=True, disable=not mesh,
-                                 console=Console(stderr=True)):
+        for query, part in track(
+            found.items(),
+            "Poisson meshing",
+            total=len(found),
+            transient=True,
+            disable=not mesh,
+            console=Console(stderr=True),
+        ):
             points = self._to_original(part.points.numpy())
             view_points = self._to_original(part.origins.numpy())
             mesh_points = mesh_view_points = surface = None
@@ -187,12 +200,19 @@ class LoadedScene:
                 mesh_view_points = self._to_original(source.origins.numpy())
                 surface = poisson_mesh(mesh_points, view_points=mesh_view_points) if mesh else None
             colors = part.colors.numpy().clip(0, 1)
-            result[query] = Segmented(query, threshold, points.astype(np.float32), colors, view_points, surface,
-                                      mesh_points, mesh_view_points)
+            result[query] = Segmented(
+                query, threshold, points.astype(np.float32), colors, view_points, surface, mesh_points, mesh_view_points
+            )
         return result
 
-    def segment(self, query: str, threshold: float | None = None, num_points: int = PAPER_NUM_POINTS,
-                num_rays: int = DEFAULT_NUM_RAYS, seed: int = 0) -> Segmented:
+    def segment(
+        self,
+        query: str,
+        threshold: float | None = None,
+        num_points: int = PAPER_NUM_POINTS,
+        num_rays: int = DEFAULT_NUM_RAYS,
+        seed: int = 0,
+    ) -> Segmented:
         if not query.strip():
             raise ValueError("Empty query: give the text of the object to segment")
         return self.segment_many([query], threshold, num_points, num_rays, seed)[query.strip()]
@@ -218,15 +238,24 @@ class LoadedScene:
         from o3drf_nerfstudio import surface_query
 
         code = inspect.getsource(surface_query) + inspect.getsource(type(self.model).query_pool)
-        key = pool_key(self.checkpoint_path, self.config_path.read_text(encoding="utf-8"), _cameras_digest(cameras),
-                       hashlib.sha256(code.encode("utf-8")).hexdigest(), num_rays, seed,
-                       None if crop is None else (crop.center, crop.rotation, crop.scale))
+        key = pool_key(
+            self.checkpoint_path,
+            self.config_path.read_text(encoding="utf-8"),
+            _cameras_digest(cameras),
+            hashlib.sha256(code.encode("utf-8")).hexdigest(),
+            num_rays,
+            seed,
+            None if crop is None else (crop.center, crop.rotation, crop.scale),
+        )
         folder = self.config_path.parent / CACHE_FOLDER
         stored = load_pool(folder, key)
         if stored is not None:
-            return surface_query.SurfacePoints(*(torch.from_numpy(stored[name]) for name in ("points", "colors", "origins")))
-        pool = self.model.query_pool(cameras, num_rays=num_rays, seed=seed,
-                                     crop=None if crop is None else crop.oriented_box())
+            return surface_query.SurfacePoints(
+                *(torch.from_numpy(stored[name]) for name in ("points", "colors", "origins"))
+            )
+        pool = self.model.query_pool(
+            cameras, num_rays=num_rays, seed=seed, crop=None if crop is None else crop.oriented_box()
+        )
         save_pool(folder, key, {name: getattr(pool, name).numpy() for name in ("points", "colors", "origins")})
         return pool
 
@@ -289,14 +318,20 @@ def write_segmented(segmented: Segmented, output_dir: Path) -> dict:
     result; the returned ``note`` says why there is none.
     """
     query = segmented.query
-    written = {"query": query, "threshold": segmented.threshold, "num_points": int(len(segmented.points)),
-               "points": str(write_points_ply(points_path(output_dir, query), segmented.points, segmented.colors))}
+    written = {
+        "query": query,
+        "threshold": segmented.threshold,
+        "num_points": int(len(segmented.points)),
+        "points": str(write_points_ply(points_path(output_dir, query), segmented.points, segmented.colors)),
+    }
     mesh_file = mesh_path(output_dir, query)
     if segmented.mesh is not None:
         written["mesh"] = str(write_bytes_atomic(mesh_file, trimesh.exchange.ply.export_ply(segmented.mesh)))
     else:
-        written["note"] = (f"only {written['num_points']} points above the threshold {segmented.threshold:g}, "
-                           f"fewer than the {MIN_MESH_POINTS} a mesh needs; lower --threshold or check the query")
+        written["note"] = (
+            f"only {written['num_points']} points above the threshold {segmented.threshold:g}, "
+            f"fewer than the {MIN_MESH_POINTS} a mesh needs; lower --threshold or check the query"
+        )
         if mesh_file.exists():
             mesh_file.unlink()
             written["removed"] = str(mesh_file)
@@ -344,17 +379,25 @@ def main(args: ExportArgs) -> list[dict]:
     check_output_dir(args.output_dir, "--output-dir")
     crop = CropBox.from_flags(args.obb_center, args.obb_rotation, args.obb_scale)
     scene = LoadedScene.load(args.load_config)
-    segmented = scene.segment_many(queries, args.threshold, args.num_points, args.num_rays, args.seed,
-                                   cleanup=args.cleanup, crop=crop)
+    segmented = scene.segment_many(
+        queries, args.threshold, args.num_points, args.num_rays, args.seed, cleanup=args.cleanup, crop=crop
+    )
     results = []
     for query, part in segmented.items():
         result = write_segmented(part, args.output_dir)
         if "note" in result:
             console.print(f"[yellow]'{query}': {result['note']}")
-        console.print(f"[green]'{query}'[/green]: {result['num_points']} points -> {result['points']} {result.get('mesh', '')}")
+        console.print(
+            f"[green]'{query}'[/green]: {result['num_points']} points -> {result['points']} {result.get('mesh', '')}"
+        )
         results.append(result)
-    run = {"load_config": str(args.load_config), "num_points": args.num_points, "num_rays": args.num_rays,
-           "seed": args.seed, "cleanup": args.cleanup}
+    run = {
+        "load_config": str(args.load_config),
+        "num_points": args.num_points,
+        "num_rays": args.num_rays,
+        "seed": args.seed,
+        "cleanup": args.cleanup,
+    }
     manifest_entries = [_relative_names(result) for result in results]
     console.print(f"manifest: {write_manifest(args.output_dir, run, manifest_entries)}")
     return results
@@ -378,5 +421,7 @@ def entrypoint() -> None:
         sys.exit(EXIT_BAD_INPUT)
     missing = [r["query"] for r in results if "mesh" not in r]
     if missing:
-        print(f"o3drf-export: no mesh for {missing} (see manifest.json); exit status {EXIT_INCOMPLETE}", file=sys.stderr)
+        print(
+            f"o3drf-export: no mesh for {missing} (see manifest.json); exit status {EXIT_INCOMPLETE}", file=sys.stderr
+        )
         sys.exit(EXIT_INCOMPLETE)

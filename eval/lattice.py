@@ -84,9 +84,7 @@ class RegularGrid:
             yield self.points_at(indices)
 
 
-def volume_grid(
-    bounds_min: Float[np.ndarray, "3"], bounds_max: Float[np.ndarray, "3"], pitch: float
-) -> RegularGrid:
+def volume_grid(bounds_min: Float[np.ndarray, "3"], bounds_max: Float[np.ndarray, "3"], pitch: float) -> RegularGrid:
     """The cell-centre grid of spacing ``pitch`` covering the box ``[bounds_min, bounds_max]``.
 
     Along each axis there are ``ceil(extent / pitch)`` points (at least one), centred in the box: an extent

@@ -36,9 +36,7 @@ def mask_iou(pred_mask: Bool[np.ndarray, "H W"], gt_mask: Bool[np.ndarray, "H W"
     return int(np.count_nonzero(pred_mask & gt_mask)) / union
 
 
-def relevancy_iou(
-    relevancy: Float[np.ndarray, "H W"], gt_mask: Bool[np.ndarray, "H W"], threshold: float
-) -> float:
+def relevancy_iou(relevancy: Float[np.ndarray, "H W"], gt_mask: Bool[np.ndarray, "H W"], threshold: float) -> float:
     """IoU of ``relevancy > threshold`` against the ground-truth mask."""
     return mask_iou(threshold_relevancy(relevancy, threshold), gt_mask)
 
@@ -93,9 +91,7 @@ def mean_average_precision(
 def _mean_of_defined(values: list[float]) -> float:
     defined = [v for v in values if not np.isnan(v)]
     if not defined:
-        warnings.warn(
-            f"all {len(values)} samples are undefined (NaN): the mean is NaN", EmptyMaskWarning, stacklevel=3
-        )
+        warnings.warn(f"all {len(values)} samples are undefined (NaN): the mean is NaN", EmptyMaskWarning, stacklevel=3)
         return float("nan")
     return float(np.mean(defined))
 

@@ -98,8 +98,9 @@ def save_pool(folder: Path, key: dict[str, Any], arrays: dict[str, np.ndarray]) 
     try:
         return write_bytes_atomic(path, buffer.getvalue())
     except OSError as error:
-        LOGGER.warning("cannot write the query pool cache %s (%s); the next query will cast the rays again", path,
-                       error)
+        LOGGER.warning(
+            "cannot write the query pool cache %s (%s); the next query will cast the rays again", path, error
+        )
         return None
 
 

@@ -57,6 +57,7 @@ from o3drf_eval.volume import (
 PAPER_NUM_POINTS = 30000
 """Points the paper exports per query for the NeRF meshes."""
 
+
 class SegmentingScene(Protocol):
     """What the 3D evaluation needs from a trained model (``o3drf_eval.export.LoadedScene``)."""
 
@@ -167,10 +168,26 @@ def score_scene(
     """
     scene_low, scene_high = _scene_bounds(list(ground_truth.values()))
     queries = {name: class_query(name) for name in classes}
-    segmented = model.segment_many(list(dict.fromkeys(queries.values())), threshold=threshold,
-                                   num_points=num_points, num_rays=num_rays, seed=seed, cleanup=cleanup)
-    settings = dict(scene=scene, method=model.method, threshold=threshold, pitch=pitch, radius=radius,
-                    num_points=num_points, num_rays=num_rays, seed=seed, cleanup=cleanup, shell=shell)
+    segmented = model.segment_many(
+        list(dict.fromkeys(queries.values())),
+        threshold=threshold,
+        num_points=num_points,
+        num_rays=num_rays,
+        seed=seed,
+        cleanup=cleanup,
+    )
+    settings = dict(
+        scene=scene,
+        method=model.method,
+        threshold=threshold,
+        pitch=pitch,
+        radius=radius,
+        num_points=num_points,
+        num_rays=num_rays,
+        seed=seed,
+        cleanup=cleanup,
+        shell=shell,
+    )
     scores, predicted = [], {}
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     with Progress(*columns, console=Console(stderr=True)) as progress:
@@ -178,8 +195,19 @@ def score_scene(
         for class_name in classes:
             progress.update(task, description=f"{scene}: volume F1 of {queries[class_name]}")
             part = segmented[queries[class_name]]
-            scores.append(_score_class(class_name, queries[class_name], part, ground_truth[class_name], pitch,
-                                       radius, shell, max_grid_points, (scene_low, scene_high)))
+            scores.append(
+                _score_class(
+                    class_name,
+                    queries[class_name],
+                    part,
+                    ground_truth[class_name],
+                    pitch,
+                    radius,
+                    shell,
+                    max_grid_points,
+                    (scene_low, scene_high),
+                )
+            )
             if part.mesh is not None:
                 predicted[class_name] = part.mesh
             if on_class_scored is not None:
@@ -222,9 +250,17 @@ def _score_class(
         result = VolumeF1(0.0, 0.0, 0.0, 0, 0)
     if len(mesh.faces) and result.num_pred == 0 and result.num_gt:
         notes.append("mesh encloses no grid point")
-    return ClassScore(class_name=class_name, query=query, precision=result.precision, recall=result.recall,
-                      f1=result.f1, num_pred_inside=result.num_pred, num_gt_inside=result.num_gt,
-                      num_segmented_points=int(len(part.points)), note="; ".join(notes))
+    return ClassScore(
+        class_name=class_name,
+        query=query,
+        precision=result.precision,
+        recall=result.recall,
+        f1=result.f1,
+        num_pred_inside=result.num_pred,
+        num_gt_inside=result.num_gt,
+        num_segmented_points=int(len(part.points)),
+        note="; ".join(notes),
+    )
 
 
 # ---------------------------------------------------------------------------------------------- commands
@@ -297,9 +333,23 @@ class _ReplicaScoringOptions(ReplicaGroundTruthOptions):
             record = {"load_config": str(load_config), **score.as_record()}
             return write_report(out, stem, scene_markdown(score, load_config), record)[0]
 
-        score = score_scene(model, ground_truth, classes, scene, threshold, self.num_points, self.pitch,
-                            self.radius, meshes, num_rays=self.num_rays, seed=self.seed, cleanup=self.cleanup,
-                            shell=self.shell, max_grid_points=self.max_grid_points, on_class_scored=write)
+        score = score_scene(
+            model,
+            ground_truth,
+            classes,
+            scene,
+            threshold,
+            self.num_points,
+            self.pitch,
+            self.radius,
+            meshes,
+            num_rays=self.num_rays,
+            seed=self.seed,
+            cleanup=self.cleanup,
+            shell=self.shell,
+            max_grid_points=self.max_grid_points,
+            on_class_scored=write,
+        )
         return score, write(score)
 
 
@@ -323,10 +373,19 @@ class ReplicaCommand(_ReplicaScoringOptions):
         except MissingInputError as error:
             return fail(str(error))
         headers = ["class", "precision", "recall", "F1", "note"]
-        rows = [[c.class_name, format_number(c.precision), format_number(c.recall), format_number(c.f1), c.note]
-                for c in score.classes]
-        rows.append(["mean", format_number(score.mean("precision")), format_number(score.mean("recall")),
-                     format_number(score.mean("f1")), ""])
+        rows = [
+            [c.class_name, format_number(c.precision), format_number(c.recall), format_number(c.f1), c.note]
+            for c in score.classes
+        ]
+        rows.append(
+            [
+                "mean",
+                format_number(score.mean("precision")),
+                format_number(score.mean("recall")),
+                format_number(score.mean("f1")),
+                "",
+            ]
+        )
         console = Console()
         title = f"Replica {self.scene} ({score.method}, threshold {score.threshold:g})"
         console.print(rich_table(title, headers, rows))
@@ -379,8 +438,10 @@ class ReplicaAllCommand(_ReplicaScoringOptions):
             for scene in self.scenes:
                 runs[scene], skipped = find_run_configs(self.configs_dir, scene)
                 for config in skipped:
-                    console.print(f"[yellow]note: skipping {config.parent}: no nerfstudio_models/step-*.ckpt "
-                                  "(stopped before its first save); using an older run of the method if there is one")
+                    console.print(
+                        f"[yellow]note: skipping {config.parent}: no nerfstudio_models/step-*.ckpt "
+                        "(stopped before its first save); using an older run of the method if there is one"
+                    )
             missing = [scene for scene, found in runs.items() if not found]
             if missing:
                 raise MissingInputError(
@@ -394,8 +455,9 @@ class ReplicaAllCommand(_ReplicaScoringOptions):
                 for method_folder, config in sorted(runs[scene].items()):
                     score, _ = self.evaluate(config, scene, ground_truth, out / scene, run_name=method_folder)
                     results.setdefault(method_folder, {})[scene] = score
-            incomplete = {run: sorted(set(self.scenes) - set(per)) for run, per in results.items()
-                          if len(per) != len(self.scenes)}
+            incomplete = {
+                run: sorted(set(self.scenes) - set(per)) for run, per in results.items() if len(per) != len(self.scenes)
+            }
             if incomplete:
                 raise MissingInputError(
                     f"runs missing for some scenes: {incomplete}; every method needs a run per scene for the "

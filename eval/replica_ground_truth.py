@@ -68,7 +68,8 @@ def resolve_ground_truth(
             return files
         problems.append(f"per-vertex labels: missing {missing}")
     raise MissingInputError(
-        f"no ground truth for Replica scene {scene!r}: " + "; ".join(problems)
+        f"no ground truth for Replica scene {scene!r}: "
+        + "; ".join(problems)
         + ". Point --replica-root at the folder holding the scene (original release: <scene>/habitat/), or pass "
         "--gt-mesh/--gt-vertex-labels/--gt-class-names"
     )

@@ -19,14 +19,34 @@ if TYPE_CHECKING:
 def scene_markdown(score: SceneScore, load_config: Path) -> str:
     headers = ["class", "query", "precision", "recall", "F1", "pred inside", "gt inside", "note"]
     rows = [
-        [c.class_name, c.query, format_number(c.precision), format_number(c.recall), format_number(c.f1),
-         str(c.num_pred_inside), str(c.num_gt_inside), c.note]
+        [
+            c.class_name,
+            c.query,
+            format_number(c.precision),
+            format_number(c.recall),
+            format_number(c.f1),
+            str(c.num_pred_inside),
+            str(c.num_gt_inside),
+            c.note,
+        ]
         for c in score.classes
     ]
-    rows.append(["**mean**", "", format_number(score.mean("precision")), format_number(score.mean("recall")),
-                 f"**{format_number(score.mean('f1'))}**", "", "", ""])
-    status = "" if score.complete else (
-        f"**partial: {len(score.classes)} classes scored so far** (the evaluation is running or was stopped)\n\n"
+    rows.append(
+        [
+            "**mean**",
+            "",
+            format_number(score.mean("precision")),
+            format_number(score.mean("recall")),
+            f"**{format_number(score.mean('f1'))}**",
+            "",
+            "",
+            "",
+        ]
+    )
+    status = (
+        ""
+        if score.complete
+        else (f"**partial: {len(score.classes)} classes scored so far** (the evaluation is running or was stopped)\n\n")
     )
     return (
         f"# Replica {score.scene}: volume F1 ({METHOD_NAMES.get(score.method, score.method)})\n\n{status}"

@@ -56,16 +56,22 @@ class SegmentControls:
         gui = panel.viewer.viser_server.gui
         with panel.folder:
             self.show_button = gui.add_button(
-                "Show 3D segment", order=panel.extension_order(),
+                "Show 3D segment",
+                order=panel.extension_order(),
                 hint="Segment the queries in 3D with the threshold above and draw the points, then the mesh",
             )
             self.export_button = gui.add_button(
-                "Export .ply", order=panel.extension_order(),
+                "Export .ply",
+                order=panel.extension_order(),
                 hint="Write <query>_points.ply and <query>_mesh.ply, as o3drf-export does, into the run's exports/",
             )
             self.clear_button = gui.add_button("Clear 3D segment", order=panel.extension_order())
             self.rays = gui.add_number(
-                "Rays (NeRF)", DEFAULT_NUM_RAYS, min=1024, step=1024, order=panel.extension_order(),
+                "Rays (NeRF)",
+                DEFAULT_NUM_RAYS,
+                min=1024,
+                step=1024,
+                order=panel.extension_order(),
                 visible=panel.method == "o3drf-nerf",
                 hint="Rays cast over the training cameras for the surface points (o3drf-export --num-rays)",
             )
@@ -123,8 +129,9 @@ class SegmentControls:
         )
         try:
             with self.panel.exclusive_model(), self.panel.texts.without_queries():
-                segments = scene.segment_many(queries, threshold=key[1], num_points=PAPER_NUM_POINTS,
-                                              num_rays=key[2], mesh=mesh)
+                segments = scene.segment_many(
+                    queries, threshold=key[1], num_points=PAPER_NUM_POINTS, num_rays=key[2], mesh=mesh
+                )
         finally:
             for notice in notices:
                 notice.remove()
@@ -134,8 +141,10 @@ class SegmentControls:
     def _pool_note(self, num_rays: int) -> str:
         if self.panel.method != "o3drf-nerf":
             return ""
-        return (f"; the surface points are cast once per ray count ({num_rays} rays over the training cameras, "
-                "progress in the terminal)")
+        return (
+            f"; the surface points are cast once per ray count ({num_rays} rays over the training cameras, "
+            "progress in the terminal)"
+        )
 
     @staticmethod
     def _has_meshes(segments: dict[str, Segmented]) -> bool:
@@ -159,16 +168,30 @@ class SegmentControls:
             colour = tuple(int(round(255 * c)) for c in query_colour(index))
             node = f"{SCENE_ROOT}/{export_stem(query)}"  # one node per exact query text, as its files
             points = (frame.to_dataparser(part.points) * VISER_SCALE).astype(np.float32)
-            self._nodes.append(scene_api.add_point_cloud(
-                f"{node}/points", points=points, colors=colour, point_size=POINT_SIZE, point_shape="circle"))
+            self._nodes.append(
+                scene_api.add_point_cloud(
+                    f"{node}/points", points=points, colors=colour, point_size=POINT_SIZE, point_shape="circle"
+                )
+            )
             if part.mesh is not None:
                 vertices = (frame.to_dataparser(np.asarray(part.mesh.vertices)) * VISER_SCALE).astype(np.float32)
-                self._nodes.append(scene_api.add_mesh_simple(
-                    f"{node}/mesh", vertices=vertices, faces=np.asarray(part.mesh.faces, dtype=np.int32),
-                    color=colour, opacity=MESH_OPACITY, side="double"))
+                self._nodes.append(
+                    scene_api.add_mesh_simple(
+                        f"{node}/mesh",
+                        vertices=vertices,
+                        faces=np.asarray(part.mesh.faces, dtype=np.int32),
+                        color=colour,
+                        opacity=MESH_OPACITY,
+                        side="double",
+                    )
+                )
         if empty:
-            self.panel.notify("Nothing segmented", f"No point of {', '.join(map(repr, empty))} has relevancy above "
-                              f"{self.panel.texts.threshold:.2f}: lower the threshold", colour="yellow")
+            self.panel.notify(
+                "Nothing segmented",
+                f"No point of {', '.join(map(repr, empty))} has relevancy above "
+                f"{self.panel.texts.threshold:.2f}: lower the threshold",
+                colour="yellow",
+            )
 
     def _in_background(self, action: Callable[[], object]) -> None:
         """Run a button's work off viser's message thread, one at a time (both buttons disabled meanwhile), errors

@@ -153,9 +153,7 @@ def _load_mesh_file(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return loaded.vertices, loaded.faces
 
 
-def _winding_numbers(
-    vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, exact: bool = False
-) -> np.ndarray:
+def _winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, exact: bool = False) -> np.ndarray:
     wind = igl.winding_number if exact else igl.fast_winding_number
     return wind(vertices, faces, np.ascontiguousarray(points, dtype=np.float64))
 

@@ -87,7 +87,9 @@ class O3DRFDataManager(VanillaDataManager[O3DRFInputDataset]):
         check_training_data(config.dataparser, config.data if config.data is not None else config.dataparser.data)
         super().__init__(config, device, test_mode, world_size, local_rank, **kwargs)
         # The model is built from the dataset's metadata: it needs the widths, never the backends' weights.
-        self.train_dataset.metadata[METADATA_KEY] = widths_metadata(self.backends.embedding_dim, self.backends.dense_dim)
+        self.train_dataset.metadata[METADATA_KEY] = widths_metadata(
+            self.backends.embedding_dim, self.backends.dense_dim
+        )
 
     def setup_train(self):
         super().setup_train()

@@ -89,9 +89,7 @@ class LanguageField(nn.Module):
             return (self.spatial_distortion(positions) + 2.0) / 4.0
         return SceneBox.get_normalized_positions(positions, self.aabb)
 
-    def forward(
-        self, positions: Float[torch.Tensor, "*batch 3"], with_dino: bool = True
-    ) -> dict[str, torch.Tensor]:
+    def forward(self, positions: Float[torch.Tensor, "*batch 3"], with_dino: bool = True) -> dict[str, torch.Tensor]:
         """``{"language": [*batch, D] unit-norm, "dino": [*batch, C]}`` (dino only when the head exists)."""
         batch_shape = positions.shape[:-1]
         grid = self.encoding(self.normalized_positions(positions).reshape(-1, 3))

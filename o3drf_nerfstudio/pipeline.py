@@ -45,9 +45,7 @@ class O3DRFPipeline(VanillaPipeline):
         grad_scaler: GradScaler | None = None,
     ):
         if not isinstance(config.datamanager, O3DRFDataManagerConfig):
-            raise TypeError(
-                f"o3drf-nerf needs an O3DRFDataManagerConfig, got {type(config.datamanager).__name__}"
-            )
+            raise TypeError(f"o3drf-nerf needs an O3DRFDataManagerConfig, got {type(config.datamanager).__name__}")
         config.datamanager.backends = config.backends
         # Adapted from nerfstudio 1.1.5's VanillaPipeline.__init__ (same steps, same DDP settings), except that DDP
         # gets device_ids only on CUDA: torch refuses them for a CPU module, which a gloo run on CPUs has.

@@ -23,7 +23,16 @@ COMPOSITED = "composited"
 """The output that shows every query at once, one colour each, over the dimmed image."""
 RELEVANCY_PREFIX = "relevancy: "
 QUERY_COLOURS = (
-    "#e6194b", "#3cb44b", "#4363d8", "#ffe119", "#911eb4", "#f58231", "#42d4f4", "#f032e6", "#9a6324", "#a9a9a9",
+    "#e6194b",
+    "#3cb44b",
+    "#4363d8",
+    "#ffe119",
+    "#911eb4",
+    "#f58231",
+    "#42d4f4",
+    "#f032e6",
+    "#9a6324",
+    "#a9a9a9",
 )
 """One colour per query in ``composited`` and the viewer's legend (ten of Sasha Trubetskoy's 20 distinct colours);
 the 11th query reuses the first colour."""

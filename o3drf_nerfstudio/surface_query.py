@@ -97,7 +97,9 @@ def surface_points(
                 keep = outputs["accumulation"][:, 0] > min_accumulation
                 if crop is not None:
                     keep &= crop.within(points)
-                parts.append(SurfacePoints(points[keep].cpu(), outputs["rgb"][keep].cpu(), ray_bundle.origins[keep].cpu()))
+                parts.append(
+                    SurfacePoints(points[keep].cpu(), outputs["rgb"][keep].cpu(), ray_bundle.origins[keep].cpu())
+                )
                 bar.update(task, advance=count)
     finally:
         model.train(was_training)

@@ -67,8 +67,14 @@ def notify(
 ) -> list:
     """A notification in every connected browser (a loading one stays until removed); the handles."""
     return [
-        client.add_notification(title, body, loading=loading, with_close_button=not loading,
-                                auto_close=False if loading else auto_close_ms, color=colour)
+        client.add_notification(
+            title,
+            body,
+            loading=loading,
+            with_close_button=not loading,
+            auto_close=False if loading else auto_close_ms,
+            color=colour,
+        )
         for client in viewer.viser_server.get_clients().values()
     ]
 

@@ -99,12 +99,19 @@ class QueryPanel(ViewerControl):
             self._prompt = gui.add_markdown(QUERY_PROMPT, order=1.0)
             self.query_box = gui.add_text("Query", "", order=2.0, hint="What to find; several separated by ';'")
             self.threshold_slider = gui.add_slider(
-                "Threshold", 0.0, 1.0, 0.01, self.texts.threshold, order=3.0,
+                "Threshold",
+                0.0,
+                1.0,
+                0.01,
+                self.texts.threshold,
+                order=3.0,
                 hint="composited colours pixels whose relevancy exceeds this; the 3D segment keeps such points",
             )
             self.legend = gui.add_markdown("", order=4.0, visible=False)
             self.canonical_box = gui.add_text(
-                "Canonical phrases", "; ".join(self.texts.canonical), order=EXTENSION_ORDERS[1] + 1,
+                "Canonical phrases",
+                "; ".join(self.texts.canonical),
+                order=EXTENSION_ORDERS[1] + 1,
                 hint="The negatives of the relevancy score, ';'-separated (at least one)",
             )
             self.status = gui.add_markdown("", order=EXTENSION_ORDERS[1] + 2, visible=False)
@@ -145,8 +152,9 @@ class QueryPanel(ViewerControl):
 
     def _start_at_first_training_camera(self, client) -> None:
         cameras = self.viewer.pipeline.datamanager.train_dataset.cameras
-        pose = bridge.viser_pose(cameras.camera_to_worlds[0].cpu().numpy(), float(cameras.fy[0]),
-                                 float(cameras.height[0]))
+        pose = bridge.viser_pose(
+            cameras.camera_to_worlds[0].cpu().numpy(), float(cameras.fy[0]), float(cameras.height[0])
+        )
         moved = threading.Event()
 
         # viser knows a browser's camera only after its first camera message: move it then, once.
@@ -177,8 +185,11 @@ class QueryPanel(ViewerControl):
     def on_canonical(self, text: str) -> None:
         if not self.texts.set_canonical(text):
             kept = "; ".join(self.texts.canonical)
-            self.notify("At least one canonical phrase is needed",
-                        f"Kept: {kept}. To change them, type the new phrases over the old ones.", colour="yellow")
+            self.notify(
+                "At least one canonical phrase is needed",
+                f"Kept: {kept}. To change them, type the new phrases over the old ones.",
+                colour="yellow",
+            )
             if self.viewer is not None:
                 self.canonical_box.value = kept
             return
@@ -221,7 +232,8 @@ class QueryPanel(ViewerControl):
                 return
             self._frame_notices = self.notify(
                 f"Rendering {width}x{height} px on {self.model.device}",
-                "The view updates when the frame is done; moving the camera starts a smaller one.", loading=True,
+                "The view updates when the frame is done; moving the camera starts a smaller one.",
+                loading=True,
             )
         self.status.content = f"Rendering {width}x{height} px ..."
         self.status.visible = True
@@ -239,8 +251,9 @@ class QueryPanel(ViewerControl):
         if self._hide_start_frustum and bridge.hide_training_frustum(self.viewer, 0):
             self._hide_start_frustum = False
         queries = list(self.texts.queries)
-        maxima = {q: float(outputs[relevancy_output_name(q)].max()) for q in queries
-                  if relevancy_output_name(q) in outputs}
+        maxima = {
+            q: float(outputs[relevancy_output_name(q)].max()) for q in queries if relevancy_output_name(q) in outputs
+        }
         if maxima:
             self._max_in_view = maxima
             self._refresh_legend()
@@ -277,4 +290,3 @@ class QueryViewMixin:
             outputs = super().get_outputs_for_camera(camera, obb_box=obb_box)  # type: ignore[misc]
         self.viewer_panel.after_render(outputs)
         return outputs
-

@@ -77,7 +77,9 @@ def distinct_pixel_indices(cameras: Cameras, count: int, generator: torch.Genera
         per_camera = torch.minimum(torch.bincount(picks, minlength=len(sizes)), sizes)
         while int(per_camera.sum()) < count:
             room = sizes - per_camera
-            extra = torch.multinomial(room.double(), count - int(per_camera.sum()), replacement=True, generator=generator)
+            extra = torch.multinomial(
+                room.double(), count - int(per_camera.sum()), replacement=True, generator=generator
+            )
             per_camera = torch.minimum(per_camera + torch.bincount(extra, minlength=len(sizes)), sizes)
     rows = []
     for camera, (num, width, size) in enumerate(zip(per_camera.tolist(), widths.tolist(), sizes.tolist(), strict=True)):
@@ -139,6 +141,8 @@ def densest_points(
         model.train(was_training)
     densities, payload = top.result()
     if len(densities) < num_points:
-        LOGGER.warning("Only %d NeRF samples for %d Gaussians: raise the number of initialisation rays", len(densities), num_points)
+        LOGGER.warning(
+            "Only %d NeRF samples for %d Gaussians: raise the number of initialisation rays", len(densities), num_points
+        )
     payload = payload.float().cpu()
     return InitialGaussians(payload[:, :3], payload[:, 3:6].clamp(0, 1), payload[:, 6:9]), densities.float().cpu()

@@ -71,10 +71,15 @@ def exported_point_cloud(
     wanted = num_points
     while True:
         count = min(math.ceil(wanted / rays_per_batch) * rays_per_batch, max_rays - cast)
-        parts.append(surface_points(model, cameras, num_rays=count, rays_per_batch=rays_per_batch,
-                                    seed=seed + len(parts), progress=progress))
+        parts.append(
+            surface_points(
+                model, cameras, num_rays=count, rays_per_batch=rays_per_batch, seed=seed + len(parts), progress=progress
+            )
+        )
         cast += count
-        cloud = SurfacePoints(*(torch.cat([getattr(p, name) for p in parts]) for name in ("points", "colors", "origins")))
+        cloud = SurfacePoints(
+            *(torch.cat([getattr(p, name) for p in parts]) for name in ("points", "colors", "origins"))
+        )
         inliers = np.flatnonzero(
             statistical_inliers(cloud.points.numpy(), EXPORTER_OUTLIER_NEIGHBOURS, EXPORTER_OUTLIER_STD_RATIO)
         )
@@ -95,7 +100,9 @@ def exported_point_cloud(
             len(inliers), cast, num_points, len(inliers),
         )  # fmt: skip
     keep = torch.from_numpy(inliers[:num_points])
-    return InitialGaussians(cloud.points[keep].float(), cloud.colors[keep].float().clamp(0, 1), cloud.origins[keep].float())
+    return InitialGaussians(
+        cloud.points[keep].float(), cloud.colors[keep].float().clamp(0, 1), cloud.origins[keep].float()
+    )
 
 
 def nearest_neighbour_scales(means: Float[torch.Tensor, "N 3"], k: int = 3) -> Float[torch.Tensor, "N 3"]:

@@ -227,7 +227,9 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
             return True
         if state["baked_language"].dtype != self._baked_dtype:
             return True
-        return self.config.feature_render_mode == "pca" and state["feature_basis"].shape[1] != self.config.pca_components
+        return (
+            self.config.feature_render_mode == "pca" and state["feature_basis"].shape[1] != self.config.pca_components
+        )
 
     def load_state_dict(self, state_dict, strict: bool = True, **kwargs):  # type: ignore[override]
         """Resize to the checkpoint's Gaussians; bake only if the checkpoint lacks the features (needs the NeRF);
@@ -318,7 +320,9 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
         if self.crop_box is not None and not self.training:
             crop_ids = self.crop_box.within(self.means).squeeze()
             if crop_ids.sum() == 0:
-                return self.get_empty_outputs(int(camera.width.item()), int(camera.height.item()), self.background_color)
+                return self.get_empty_outputs(
+                    int(camera.width.item()), int(camera.height.item()), self.background_color
+                )
 
         def crop(tensor: torch.Tensor) -> torch.Tensor:
             return tensor if crop_ids is None else tensor[crop_ids]
@@ -353,11 +357,16 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
         encoded = None if self.training or not self.texts.has_queries else self.texts.encoded(self.device)
         language, single_call = None, False
         if encoded is not None:
+
             def channels_of(extra: int) -> LanguageChannels:
                 return self.language_channels(encoded.positives, encoded.negatives, extra)
 
-            language, single_call = language_layout(channels_of, 3 + (render_mode == "RGB+ED"),
-                                                    self.config.feature_channel_chunk, self.config.single_rasterization)
+            language, single_call = language_layout(
+                channels_of,
+                3 + (render_mode == "RGB+ED"),
+                self.config.feature_channel_chunk,
+                self.config.single_rasterization,
+            )
         render, language_render, alpha, self.info = render_colour_and_channels(
             self.backend, colors=colors, channels=None if language is None else crop(language.channels),
             single_call=single_call, sh_degree=sh_degree, render_mode=render_mode,
@@ -413,7 +422,9 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
         else:
             # Scoring every centre and picking columns beats gathering a copy of the channels first.
             channels = self.float_render_channels()
-            scores = feature_relevancy(self.config.feature_render_mode, channels, self.feature_basis, positives, negatives)
+            scores = feature_relevancy(
+                self.config.feature_render_mode, channels, self.feature_basis, positives, negatives
+            )
         return scores[:, indices.to(scores.device)]
 
     @torch.no_grad()
@@ -465,8 +476,15 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
         ``surface_query.segment_queries``)."""
         if pool.indices is None:
             raise ValueError("the pool holds no Gaussian indices: build it with this model's query_pool")
-        return segment_queries(lambda texts: self.relevancy_of_gaussians(pool.indices, texts), pool, queries,
-                               threshold=threshold, num_points=num_points, seed=seed, cleanup=cleanup)
+        return segment_queries(
+            lambda texts: self.relevancy_of_gaussians(pool.indices, texts),
+            pool,
+            queries,
+            threshold=threshold,
+            num_points=num_points,
+            seed=seed,
+            cleanup=cleanup,
+        )
 
     @torch.no_grad()
     def mesh_input(self, segmented: SurfacePoints, num_points: int, seed: int = 0) -> SurfacePoints:

@@ -36,7 +36,9 @@ def read_nerf_config(config_path: Path) -> TrainerConfig:
     try:
         config = yaml.load(config_path.read_text(), Loader=yaml.Loader)
     except yaml.YAMLError as error:
-        raise ValueError(f"--load-nerf {config_path}: not a nerfstudio config.yml ({error.__class__.__name__})") from error
+        raise ValueError(
+            f"--load-nerf {config_path}: not a nerfstudio config.yml ({error.__class__.__name__})"
+        ) from error
     if not isinstance(config, TrainerConfig):
         raise ValueError(f"--load-nerf {config_path}: not a nerfstudio config.yml (it holds a {type(config).__name__})")
     if config.method_name not in NERF_METHODS:

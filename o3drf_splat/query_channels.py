@@ -185,7 +185,9 @@ def build_query_channels(
     return None
 
 
-def norm_bounds(rendered: Float[torch.Tensor, "*batch c"]) -> tuple[Float[torch.Tensor, "*batch"], Float[torch.Tensor, "*batch"]]:
+def norm_bounds(
+    rendered: Float[torch.Tensor, "*batch c"],
+) -> tuple[Float[torch.Tensor, "*batch"], Float[torch.Tensor, "*batch"]]:
     """``(L, H)``: the lower and upper bounds of ``|e|`` from rendered ``(A^T e, B^T e, s)``."""
     lower_squared = rendered[..., :-1].square().sum(-1)
     upper_squared = lower_squared + rendered[..., -1].square()

@@ -28,8 +28,14 @@ INSTALL_HINT = (
 )
 CHROMIUM_FLAGS = (
     # The closed network refuses Chromium's background connections; these keep it from trying.
-    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
 )
 T = TypeVar("T")
 
@@ -79,10 +85,14 @@ def running_viewer(config: Path, log: Path, startup_timeout: float = 300.0) -> I
     with open(log, "wb") as output:
         process = subprocess.Popen(
             [str(ns_viewer), "--load-config", str(config), "--viewer.websocket-port", str(port)],
-            stdout=output, stderr=subprocess.STDOUT, env=env, start_new_session=True,
+            stdout=output,
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
         )
     url = f"http://127.0.0.1:{port}/"
     try:
+
         def serving() -> bool:
             if process.poll() is not None:
                 raise RuntimeError(f"ns-viewer exited with {process.returncode}; its log: {log}")
@@ -136,13 +146,16 @@ class ViserPage:
         return self.driver.find_elements(By.XPATH, xpath)
 
     def input(self, label: str):
-        found = self._find(f"//label[normalize-space()='{label}']/ancestor::div[contains(@class,'mantine-Flex-root')]"
-                           "[1]//input")
+        found = self._find(
+            f"//label[normalize-space()='{label}']/ancestor::div[contains(@class,'mantine-Flex-root')][1]//input"
+        )
         return found[0] if found else None
 
     def slider(self, label: str):
-        found = self._find(f"//label[normalize-space()='{label}']/ancestor::div[contains(@class,'mantine-Flex-root')]"
-                           "[1]//*[@role='slider']")
+        found = self._find(
+            f"//label[normalize-space()='{label}']/ancestor::div[contains(@class,'mantine-Flex-root')]"
+            "[1]//*[@role='slider']"
+        )
         return found[0] if found else None
 
     def button(self, text: str):
@@ -198,8 +211,11 @@ def screenshot(config: Path, queries: str, out: Path, max_colours: int = 128) ->
     """A screenshot of ``ns-viewer`` on ``config`` showing ``queries`` (what the README shows), as a small PNG."""
     from PIL import Image
 
-    with tempfile.TemporaryDirectory() as scratch, running_viewer(config, Path(scratch) / "ns-viewer.log") as url, \
-            chromium(1400, 860) as driver:
+    with (
+        tempfile.TemporaryDirectory() as scratch,
+        running_viewer(config, Path(scratch) / "ns-viewer.log") as url,
+        chromium(1400, 860) as driver,
+    ):
         driver.get(url)
         page = ViserPage(driver)
         wait_for(lambda: page.input("Query"), 120, "the o3drf panel's Query box")
@@ -207,8 +223,11 @@ def screenshot(config: Path, queries: str, out: Path, max_colours: int = 128) ->
         page.type_into("Query", queries)
         wait_for(lambda: page.text_shown("in view"), 300, "a frame holding the queries")
         driver.find_element("tag name", "body").click()  # away from the box: its tooltip would cover the panel
-        wait_for(lambda: page.text_shown("Resolution: 512x") and not page.text_shown("Rendering"), 900,
-                 "the full-resolution (512 px) frame")
+        wait_for(
+            lambda: page.text_shown("Resolution: 512x") and not page.text_shown("Rendering"),
+            900,
+            "the full-resolution (512 px) frame",
+        )
         raw = Path(scratch) / "raw.png"
         driver.save_screenshot(str(raw))
         image = Image.open(raw).convert("RGB").quantize(colors=max_colours)

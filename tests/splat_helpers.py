@@ -31,7 +31,9 @@ def train_tiny_nerf(root: Path) -> Path:
     return train(config)
 
 
-def tiny_splat_config(nerf_config: Path, output_dir: Path, steps: int = 3, **model_overrides) -> O3DRFSplatTrainerConfig:
+def tiny_splat_config(
+    nerf_config: Path, output_dir: Path, steps: int = 3, **model_overrides
+) -> O3DRFSplatTrainerConfig:
     """o3drf-splat from ``nerf_config`` with a few hundred Gaussians, the reference rasterizer, full resolution."""
     config = dataclasses.replace(copy.deepcopy(o3drf_splat_config()), load_nerf=nerf_config)
     config.output_dir = Path(output_dir)

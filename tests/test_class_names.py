@@ -15,8 +15,13 @@ from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES, relevancy
 
 @pytest.mark.parametrize(
     "raw, expected",
-    [("wall-plug", "wall plug"), ("Wall_Plug", "wall plug"), ("  tv--screen \t", "tv screen"),
-     ("kitchen_utensil-holder", "kitchen utensil holder"), ("red box", "red box")],
+    [
+        ("wall-plug", "wall plug"),
+        ("Wall_Plug", "wall plug"),
+        ("  tv--screen \t", "tv screen"),
+        ("kitchen_utensil-holder", "kitchen utensil holder"),
+        ("red box", "red box"),
+    ],
 )
 def test_normalise_class_name_turns_separators_into_single_spaces(raw, expected):
     assert normalise_class_name(raw) == expected

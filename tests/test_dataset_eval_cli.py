@@ -44,8 +44,9 @@ class FakeScene:
     default_threshold: float = 0.55
     calls: list = field(default_factory=list)
 
-    def segment_many(self, queries, threshold=None, num_points=30000, num_rays=1 << 20, seed=0, mesh=True,
-                     cleanup=True):
+    def segment_many(
+        self, queries, threshold=None, num_points=30000, num_rays=1 << 20, seed=0, mesh=True, cleanup=True
+    ):
         self.calls.append((list(queries), threshold, num_points, num_rays, seed, cleanup))
         return {query: segmented(query, self.meshes[query], threshold, num_points=5) for query in queries}
 
@@ -98,9 +99,21 @@ def test_replica_command_f1_equals_volume_f1(tmp_path, monkeypatch):
     scene = FakeScene(meshes=predictions())
     monkeypatch.setattr(replica_eval, "load_scene", lambda path: scene)
 
-    status = run_cli("replica", "--load-config", str(config), "--replica-root", str(tmp_path / "Replica"),
-                     "--scene", "office0", "--pitch", str(PITCH), "--radius", str(RADIUS),
-                     "--out", str(tmp_path / "out"))
+    status = run_cli(
+        "replica",
+        "--load-config",
+        str(config),
+        "--replica-root",
+        str(tmp_path / "Replica"),
+        "--scene",
+        "office0",
+        "--pitch",
+        str(PITCH),
+        "--radius",
+        str(RADIUS),
+        "--out",
+        str(tmp_path / "out"),
+    )
     assert status == 0
     # One batched call: the paper's Replica threshold for the NeRF, class names turned into plain-word queries.
     assert scene.calls == [(["box", "wall plug"], 0.55, 30000, 1 << 20, 0, True)]
@@ -131,11 +144,32 @@ def test_replica_command_class_selection_and_threshold(tmp_path, monkeypatch, ca
     config = touch(tmp_path / "run" / "config.yml")
     scene = FakeScene(meshes=predictions())
     monkeypatch.setattr(replica_eval, "load_scene", lambda path: scene)
-    common = ("--load-config", str(config), "--replica-root", str(tmp_path / "Replica"), "--pitch", str(PITCH),
-              "--no-save-meshes")
+    common = (
+        "--load-config",
+        str(config),
+        "--replica-root",
+        str(tmp_path / "Replica"),
+        "--pitch",
+        str(PITCH),
+        "--no-save-meshes",
+    )
 
-    assert run_cli("replica", *common, "--classes", "wall-plug", "--threshold", "0.7", "--num-rays", "4096",
-                   "--seed", "3", "--no-cleanup") == 0
+    assert (
+        run_cli(
+            "replica",
+            *common,
+            "--classes",
+            "wall-plug",
+            "--threshold",
+            "0.7",
+            "--num-rays",
+            "4096",
+            "--seed",
+            "3",
+            "--no-cleanup",
+        )
+        == 0
+    )
     assert scene.calls == [(["wall plug"], 0.7, 30000, 4096, 3, False)]
     record = json.loads((tmp_path / "run" / "eval" / "replica_office0_nerf.json").read_text())  # default --out
     assert [c["class_name"] for c in record["classes"]] == ["wall-plug"]
@@ -153,23 +187,39 @@ def test_replica_missing_inputs_are_clear_errors(tmp_path, monkeypatch, capsys):
     assert f"Replica root folder not found: {tmp_path / 'nowhere'}" in capsys.readouterr().err
 
     (tmp_path / "Replica").mkdir()
-    assert run_cli("replica", "--load-config", str(config), "--replica-root", str(tmp_path / "Replica"),
-                   "--scene", "room1") == 2
+    assert (
+        run_cli(
+            "replica", "--load-config", str(config), "--replica-root", str(tmp_path / "Replica"), "--scene", "room1"
+        )
+        == 2
+    )
     error = capsys.readouterr().err
     assert "no ground truth for Replica scene 'room1'" in error
     assert str(tmp_path / "Replica" / "room_1" / "habitat") in error
     assert str(tmp_path / "Replica" / "semantic_labels_room1.txt") in error
 
     write_replica_gt(tmp_path / "Replica", "office0")
-    assert run_cli("replica", "--load-config", str(tmp_path / "missing.yml"),
-                   "--replica-root", str(tmp_path / "Replica")) == 2
+    assert (
+        run_cli("replica", "--load-config", str(tmp_path / "missing.yml"), "--replica-root", str(tmp_path / "Replica"))
+        == 2
+    )
     assert f"nerfstudio config (--load-config) not found: {tmp_path / 'missing.yml'}" in capsys.readouterr().err
 
 
 def test_replica_gt_command_writes_class_meshes(tmp_path):
     write_replica_gt(tmp_path / "Replica", "office_0")
-    assert run_cli("replica-gt", "--replica-root", str(tmp_path / "Replica"), "--scene", "office0",
-                   "--out", str(tmp_path / "gt")) == 0
+    assert (
+        run_cli(
+            "replica-gt",
+            "--replica-root",
+            str(tmp_path / "Replica"),
+            "--scene",
+            "office0",
+            "--out",
+            str(tmp_path / "gt"),
+        )
+        == 0
+    )
     index = json.loads((tmp_path / "gt" / "office0" / "classes.json").read_text())
     box = trimesh.load(tmp_path / "gt" / "office0" / index["box"], process=False)
     assert len(box.faces) == 12 and np.allclose(box.bounds, GT_BOX.bounds)
@@ -190,16 +240,30 @@ def test_replica_all_uses_newest_run_with_a_checkpoint_per_scene_and_averages(tm
         return FakeScene(meshes=predictions())
 
     monkeypatch.setattr(replica_eval, "load_scene", load)
-    status = run_cli("replica-all", "--configs-dir", str(runs), "--replica-root", str(tmp_path / "Replica"),
-                     "--scenes", "office0", "room0", "--pitch", str(PITCH), "--radius", str(RADIUS),
-                     "--no-save-meshes")
+    status = run_cli(
+        "replica-all",
+        "--configs-dir",
+        str(runs),
+        "--replica-root",
+        str(tmp_path / "Replica"),
+        "--scenes",
+        "office0",
+        "room0",
+        "--pitch",
+        str(PITCH),
+        "--radius",
+        str(RADIUS),
+        "--no-save-meshes",
+    )
     assert status == 0
     assert [p.parent.name for p in loaded] == ["2024-03-01_120000"] * 2
     printed = capsys.readouterr().out
     assert printed.count("note: skipping") == 2 and "2024-05-01_080000" in printed
 
-    per_class = [volume_f1(predictions()["box"], GT_BOX, pitch=PITCH, radius=RADIUS).f1,
-                 volume_f1(predictions()["wall plug"], GT_PLUG, pitch=PITCH, radius=RADIUS).f1]
+    per_class = [
+        volume_f1(predictions()["box"], GT_BOX, pitch=PITCH, radius=RADIUS).f1,
+        volume_f1(predictions()["wall plug"], GT_PLUG, pitch=PITCH, radius=RADIUS).f1,
+    ]
     record = json.loads((runs / "eval_replica" / "replica_all.json").read_text())
     run = record["runs"]["o3drf-nerf"]
     assert run["method"] == "nerf"
@@ -263,8 +327,12 @@ def test_3dovs_command_matches_hand_computed_miou_map(tmp_path, monkeypatch):
     scene = FakeScene(relevancy={"IMG_00": per_view, "IMG_03": per_view})
     monkeypatch.setattr(eval2d, "load_scene", lambda path: scene)
 
-    assert run_cli("3dovs", "--load-config", str(config), "--scene-root", str(tmp_path / "bed"),
-                   "--out", str(tmp_path / "out")) == 0
+    assert (
+        run_cli(
+            "3dovs", "--load-config", str(config), "--scene-root", str(tmp_path / "bed"), "--out", str(tmp_path / "out")
+        )
+        == 0
+    )
     assert scene.calls == [("IMG_00", ["bed", "white sheet"]), ("IMG_03", ["bed", "white sheet"])]
     record = json.loads((tmp_path / "out" / "3dovs_bed_nerf.json").read_text())
     assert record["threshold"] == 0.55
@@ -298,8 +366,20 @@ def test_replica_empty_and_misplaced_predictions_score_zero_with_a_note(tmp_path
     far_away = cube([50.0, 50.0, 50.0])  # what a mesh left in another frame looks like
     scene = FakeScene(meshes={"box": trimesh.Trimesh(), "wall plug": far_away})
     monkeypatch.setattr(replica_eval, "load_scene", lambda path: scene)
-    assert run_cli("replica", "--load-config", str(config), "--replica-root", str(tmp_path / "Replica"),
-                   "--pitch", "0.05", "--radius", "0.05") == 0
+    assert (
+        run_cli(
+            "replica",
+            "--load-config",
+            str(config),
+            "--replica-root",
+            str(tmp_path / "Replica"),
+            "--pitch",
+            "0.05",
+            "--radius",
+            "0.05",
+        )
+        == 0
+    )
     record = json.loads((tmp_path / "run" / "eval" / "replica_office0_nerf.json").read_text())
     box, plug = record["classes"]
     assert (box["f1"], box["num_pred_inside"], box["note"]) == (0.0, 0, "nothing segmented")
@@ -316,8 +396,20 @@ def test_replica_class_with_too_few_points_scores_zero_with_a_note(tmp_path, mon
     config = touch(tmp_path / "run" / "config.yml")
     scene = FakeScene(meshes={"box": predictions()["box"], "wall plug": None})
     monkeypatch.setattr(replica_eval, "load_scene", lambda path: scene)
-    assert run_cli("replica", "--load-config", str(config), "--replica-root", str(tmp_path / "Replica"),
-                   "--pitch", str(PITCH), "--radius", str(RADIUS)) == 0
+    assert (
+        run_cli(
+            "replica",
+            "--load-config",
+            str(config),
+            "--replica-root",
+            str(tmp_path / "Replica"),
+            "--pitch",
+            str(PITCH),
+            "--radius",
+            str(RADIUS),
+        )
+        == 0
+    )
     record = json.loads((tmp_path / "run" / "eval" / "replica_office0_nerf.json").read_text())
     box, plug = record["classes"]
     assert box["f1"] == pytest.approx(volume_f1(predictions()["box"], GT_BOX, pitch=PITCH, radius=RADIUS).f1)
@@ -343,8 +435,9 @@ def test_replica_report_keeps_the_classes_scored_before_a_failure(tmp_path, monk
 
     monkeypatch.setattr(replica_eval, "volume_f1", fails_on_the_second_class)
     with pytest.raises(RuntimeError, match="killed"):
-        run_cli("replica", "--load-config", str(config), "--replica-root", str(tmp_path / "Replica"),
-                "--pitch", str(PITCH))
+        run_cli(
+            "replica", "--load-config", str(config), "--replica-root", str(tmp_path / "Replica"), "--pitch", str(PITCH)
+        )
     record = json.loads((tmp_path / "run" / "eval" / "replica_office0_nerf.json").read_text())
     assert record["complete"] is False and [c["class_name"] for c in record["classes"]] == ["box"]
     assert "partial: 1 classes scored so far" in (tmp_path / "run" / "eval" / "replica_office0_nerf.md").read_text()
@@ -352,18 +445,19 @@ def test_replica_report_keeps_the_classes_scored_before_a_failure(tmp_path, monk
 
 @pytest.mark.parametrize(
     "flags, message",
-    [(("--threshold", "2"), "--threshold must lie strictly between 0 and 1"),
-     (("--num-rays", "0"), "--num-rays must be >= 1"),
-     (("--num-points", "-5"), "--num-points must be >= 1"),
-     (("--pitch", "1.0"), "--pitch 1 is coarse against every ground-truth class"),
-     (("--pitch", "1e-5"), "use a pitch of")],
+    [
+        (("--threshold", "2"), "--threshold must lie strictly between 0 and 1"),
+        (("--num-rays", "0"), "--num-rays must be >= 1"),
+        (("--num-points", "-5"), "--num-points must be >= 1"),
+        (("--pitch", "1.0"), "--pitch 1 is coarse against every ground-truth class"),
+        (("--pitch", "1e-5"), "use a pitch of"),
+    ],
 )
 def test_replica_bad_numbers_are_refused_before_loading(tmp_path, monkeypatch, capsys, flags, message):
     write_replica_gt(tmp_path / "Replica", "office0")
     config = touch(tmp_path / "run" / "config.yml")
     monkeypatch.setattr(replica_eval, "load_scene", lambda path: pytest.fail("must not load a model"))
-    assert run_cli("replica", "--load-config", str(config), "--replica-root", str(tmp_path / "Replica"),
-                   *flags) == 2
+    assert run_cli("replica", "--load-config", str(config), "--replica-root", str(tmp_path / "Replica"), *flags) == 2
     assert message in capsys.readouterr().err
 
 
@@ -372,8 +466,18 @@ def test_replica_unusable_out_is_refused_before_loading(tmp_path, monkeypatch, c
     config = touch(tmp_path / "run" / "config.yml")
     monkeypatch.setattr(replica_eval, "load_scene", lambda path: pytest.fail("must not load a model"))
     (tmp_path / "report").write_text("a file")
-    assert run_cli("replica", "--load-config", str(config), "--replica-root", str(tmp_path / "Replica"),
-                   "--out", str(tmp_path / "report")) == 2
+    assert (
+        run_cli(
+            "replica",
+            "--load-config",
+            str(config),
+            "--replica-root",
+            str(tmp_path / "Replica"),
+            "--out",
+            str(tmp_path / "report"),
+        )
+        == 2
+    )
     assert "report folder (--out)" in capsys.readouterr().err
 
 

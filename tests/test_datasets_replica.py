@@ -63,8 +63,10 @@ def project_opengl(camera_to_world: np.ndarray, point: np.ndarray, fx, fy, cx, c
 # Seven cameras on a circle around a table at (1, 2, 0.8), all looking at it (z up, as Replica is).
 TARGET = np.array([1.0, 2.0, 0.8])
 POSES = np.stack(
-    [look_at_opencv(TARGET + np.array([2.0 * np.cos(a), 2.0 * np.sin(a), 0.5 + 0.1 * k]), TARGET)
-     for k, a in enumerate(np.linspace(0, 2 * np.pi, 7, endpoint=False))]
+    [
+        look_at_opencv(TARGET + np.array([2.0 * np.cos(a), 2.0 * np.sin(a), 0.5 + 0.1 * k]), TARGET)
+        for k, a in enumerate(np.linspace(0, 2 * np.pi, 7, endpoint=False))
+    ]
 )
 
 
@@ -96,7 +98,13 @@ def test_trajectory_and_intrinsics_parse_to_known_camera(tmp_path):
     assert poses.shape == (2, 4, 4)
     np.testing.assert_allclose(poses[1], np.eye(4))
     assert (camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy, camera.depth_scale) == (
-        40, 24, 30.0, 32.0, 20.0, 12.0, 6553.5
+        40,
+        24,
+        30.0,
+        32.0,
+        20.0,
+        12.0,
+        6553.5,
     )
 
     gl = opencv_to_opengl(poses[0])
@@ -119,7 +127,13 @@ def test_default_intrinsics_when_cam_params_absent(tmp_path):
     assert find_cam_params(tmp_path / "office0") is None
     camera = DEFAULT_REPLICA_CAMERA
     assert (camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy, camera.depth_scale) == (
-        1200, 680, 600.0, 600.0, 600.0, 340.0, 6553.5
+        1200,
+        680,
+        600.0,
+        600.0,
+        600.0,
+        340.0,
+        6553.5,
     )
     (tmp_path / "cam_params.json").write_text("{}")
     assert find_cam_params(tmp_path / "office0") == tmp_path / "cam_params.json"
@@ -246,8 +260,10 @@ def write_semantic_ply(path: Path, vertices: np.ndarray, faces: list[list[int]],
     face = np.empty(len(faces), dtype=[("vertex_indices", "O"), ("object_id", "i4")])
     face["vertex_indices"] = [np.asarray(f, dtype=np.int32) for f in faces]
     face["object_id"] = object_ids
-    elements = [PlyElement.describe(vertex, "vertex"),
-                PlyElement.describe(face, "face", val_types={"vertex_indices": "i4"})]
+    elements = [
+        PlyElement.describe(vertex, "vertex"),
+        PlyElement.describe(face, "face", val_types={"vertex_indices": "i4"}),
+    ]
     PlyData(elements, text=False).write(str(path))
 
 
@@ -323,15 +339,21 @@ def test_find_habitat_files_accepts_both_spellings(tmp_path):
 
 
 def test_vertex_label_class_meshes_take_the_majority_label(tmp_path):
-    write_semantic_ply(tmp_path / "office0_mesh.ply", GT_VERTICES,
-                       [[0, 1, 2], [1, 4, 5], [2, 3, 6], [0, 1, 6], [0, 2, 6]], [0] * 5)
+    write_semantic_ply(
+        tmp_path / "office0_mesh.ply", GT_VERTICES, [[0, 1, 2], [1, 4, 5], [2, 3, 6], [0, 1, 6], [0, 2, 6]], [0] * 5
+    )
     # Vertex labels: 0,1 -> basket (3); 2,3 -> chair (20); 4,5 -> basket; 6 -> undefined (-1).
     (tmp_path / "labels.txt").write_text("\n".join(map(str, [3, 3, 20, 20, 3, 3, -1])) + "\n")
     (tmp_path / "names.txt").write_text("-1 undefined\n3 basket\n20 chair\n44 indoor-plant\n")
-    assert read_class_name_table(tmp_path / "names.txt") == {-1: "undefined", 3: "basket", 20: "chair",
-                                                              44: "indoor-plant"}
-    meshes = class_meshes_from_vertex_labels(tmp_path / "office0_mesh.ply", tmp_path / "labels.txt",
-                                             read_class_name_table(tmp_path / "names.txt"))
+    assert read_class_name_table(tmp_path / "names.txt") == {
+        -1: "undefined",
+        3: "basket",
+        20: "chair",
+        44: "indoor-plant",
+    }
+    meshes = class_meshes_from_vertex_labels(
+        tmp_path / "office0_mesh.ply", tmp_path / "labels.txt", read_class_name_table(tmp_path / "names.txt")
+    )
     v = GT_VERTICES
     # (3, 3, 20) -> basket, (3, 3, 3) -> basket, (20, 20, -1) -> chair, (3, 3, -1) -> basket;
     # (3, 20, -1) has no majority and is dropped.

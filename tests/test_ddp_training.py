@@ -27,8 +27,15 @@ STEPS = 3
 def _language_field() -> LanguageField:
     torch.manual_seed(0)
     return LanguageField(
-        torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]), embedding_dim=EMBEDDING_DIM, num_levels=2, max_res=16,
-        log2_hashmap_size=8, features_per_level=2, hidden_dim=16, num_layers=2, implementation="torch",
+        torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]),
+        embedding_dim=EMBEDDING_DIM,
+        num_levels=2,
+        max_res=16,
+        log2_hashmap_size=8,
+        features_per_level=2,
+        hidden_dim=16,
+        num_layers=2,
+        implementation="torch",
     )
 
 
@@ -117,8 +124,11 @@ def train_rank(rank: int, world_size: int, config, out: Path) -> None:
         grouped: list[int] = [id(p) for params in groups.values() for p in params]
         record["grouped_twice"] = len(grouped) - len(set(grouped))
         # nerfstudio's empty device_indicator_param is in no group, and holds nothing to train
-        record["ungrouped"] = [name for name, p in self.pipeline._model.named_parameters()
-                               if p.requires_grad and p.numel() and id(p) not in grouped]
+        record["ungrouped"] = [
+            name
+            for name, p in self.pipeline._model.named_parameters()
+            if p.requires_grad and p.numel() and id(p) not in grouped
+        ]
         record["language_group_is_the_field"] = [id(p) for p in groups["language_field"]] == [
             id(p) for p in language_field.parameters()
         ]

@@ -14,9 +14,23 @@ def test_room_demo_from_a_relative_folder_and_export_from_another(tmp_path, monk
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
     monkeypatch.chdir(tmp_path / "a")
-    report = run(DemoArgs(scene="room", out=Path("demo_out"), steps=3, num_views=16, width=32, height=18,
-                          embedding_dim=16, num_rays=4096, num_points=2000, device="cpu", splat=False,
-                          pitch=0.05, radius=0.1))
+    report = run(
+        DemoArgs(
+            scene="room",
+            out=Path("demo_out"),
+            steps=3,
+            num_views=16,
+            width=32,
+            height=18,
+            embedding_dim=16,
+            num_rays=4096,
+            num_points=2000,
+            device="cpu",
+            splat=False,
+            pitch=0.05,
+            radius=0.1,
+        )
+    )
     out = tmp_path / "a" / "demo_out"
     on_disk = json.loads((out / "report.json").read_text())
     assert on_disk == json.loads(json.dumps(report)) and on_disk["scene"] == "room"
@@ -35,7 +49,10 @@ def test_room_demo_from_a_relative_folder_and_export_from_another(tmp_path, monk
     markdown = (out / "report.md").read_text()
     assert "synthetic room" in markdown and "Surface pool:" in markdown and "| wall-plug |" in markdown
     assert [Path(p).name for p in on_disk["relevancy_maps"]] == [
-        "relevancy_wall.png", "relevancy_floor.png", "relevancy_table.png"]
+        "relevancy_wall.png",
+        "relevancy_floor.png",
+        "relevancy_table.png",
+    ]
     assert all(Image.open(p).size == (32, 18) for p in on_disk["relevancy_maps"])
 
     # The run was trained with replica-data on the room; its saved config names only absolute paths.
@@ -50,6 +67,14 @@ def test_room_demo_from_a_relative_folder_and_export_from_another(tmp_path, monk
     from o3drf_eval.export import ExportArgs, main
 
     monkeypatch.chdir(tmp_path / "b")
-    results = main(ExportArgs(load_config=config_path, query="wall", output_dir=Path("exports"), threshold=0.0,
-                              num_points=100, num_rays=1024))
+    results = main(
+        ExportArgs(
+            load_config=config_path,
+            query="wall",
+            output_dir=Path("exports"),
+            threshold=0.0,
+            num_points=100,
+            num_rays=1024,
+        )
+    )
     assert results[0]["query"] == "wall" and (tmp_path / "b" / Path(results[0]["points"])).is_file()

@@ -9,8 +9,21 @@ from o3drf_eval.demo import DemoArgs, run
 
 def test_short_demo_writes_a_valid_report(tmp_path):
     out = tmp_path / "demo"
-    report = run(DemoArgs(out=out, steps=3, num_views=8, width=32, height=24, embedding_dim=16, num_rays=4096,
-                          num_points=2000, device="cpu", splat_steps=2, num_gaussians=400))
+    report = run(
+        DemoArgs(
+            out=out,
+            steps=3,
+            num_views=8,
+            width=32,
+            height=24,
+            embedding_dim=16,
+            num_rays=4096,
+            num_points=2000,
+            device="cpu",
+            splat_steps=2,
+            num_gaussians=400,
+        )
+    )
     on_disk = json.loads((out / "report.json").read_text())
     assert on_disk == json.loads(json.dumps(report))
     labels = json.loads((out / "scene" / "labels.json").read_text())

@@ -113,10 +113,14 @@ def test_pitch_too_fine_for_the_grid_budget_is_refused_before_computing(monkeypa
 
 @pytest.mark.parametrize(
     "name, content, message",
-    [("notes.ply", "ply\nhello\n", "could not read a mesh from"),  # trimesh: IndexError
-     ("notes.txt", "a mug\n", "'.txt' is not a mesh format")],  # trimesh: NotImplementedError
+    [
+        ("notes.ply", "ply\nhello\n", "could not read a mesh from"),  # trimesh: IndexError
+        ("notes.txt", "a mug\n", "'.txt' is not a mesh format"),
+    ],  # trimesh: NotImplementedError
 )
-def test_unreadable_prediction_files_give_a_message(monkeypatch, capsys, box_and_half, tmp_path, name, content, message):
+def test_unreadable_prediction_files_give_a_message(
+    monkeypatch, capsys, box_and_half, tmp_path, name, content, message
+):
     _, gt = box_and_half
     bad = tmp_path / name
     bad.write_text(content)
@@ -142,8 +146,10 @@ def test_empty_prediction_scores_zero_with_a_note(monkeypatch, capsys, box_and_h
     empty = tmp_path / "empty.ply"
     empty.write_bytes(trimesh.exchange.ply.export_ply(trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), int))))
     out = tmp_path / "f1.json"
-    assert _run_in_process(monkeypatch, "f1", "--pred", str(empty), "--gt", str(gt), "--pitch", "0.1",
-                           "--json", str(out)) == 0
+    assert (
+        _run_in_process(monkeypatch, "f1", "--pred", str(empty), "--gt", str(gt), "--pitch", "0.1", "--json", str(out))
+        == 0
+    )
     record = json.loads(out.read_text())
     assert (record["f1"], record["num_pred"]) == (0.0, 0)
     assert "prediction has no faces" in record["note"]

@@ -24,8 +24,9 @@ def segmented(query: str, num_points: int, with_mesh: bool = True, threshold: fl
     rng = np.random.default_rng(num_points)
     points = rng.uniform(size=(num_points, 3)).astype(np.float32)
     mesh = trimesh.creation.icosphere(subdivisions=1, radius=0.1) if with_mesh else None
-    return Segmented(query, threshold, points, rng.uniform(size=(num_points, 3)).astype(np.float32),
-                     np.zeros((num_points, 3)), mesh)
+    return Segmented(
+        query, threshold, points, rng.uniform(size=(num_points, 3)).astype(np.float32), np.zeros((num_points, 3)), mesh
+    )
 
 
 class FakeScene:
@@ -35,8 +36,9 @@ class FakeScene:
         self.results = results
         self.calls: list = []
 
-    def segment_many(self, queries, threshold=None, num_points=30000, num_rays=1 << 20, seed=0, mesh=True,
-                     cleanup=True, crop=None):
+    def segment_many(
+        self, queries, threshold=None, num_points=30000, num_rays=1 << 20, seed=0, mesh=True, cleanup=True, crop=None
+    ):
         self.calls.append((list(queries), threshold, num_points, num_rays, seed, cleanup))
         self.crop = crop
         return {query: self.results[query] for query in queries}
@@ -78,14 +80,27 @@ def test_queries_sharing_a_slug_keep_their_own_files(monkeypatch, tmp_path):
 
 
 def test_a_query_without_a_mesh_removes_its_stale_mesh(monkeypatch, tmp_path):
-    assert run_export(monkeypatch, FakeScene({"mug": segmented("mug", 50)}), "--query", "mug",
-                      "--output-dir", str(tmp_path)) == 0
+    assert (
+        run_export(
+            monkeypatch, FakeScene({"mug": segmented("mug", 50)}), "--query", "mug", "--output-dir", str(tmp_path)
+        )
+        == 0
+    )
     first = json.loads((tmp_path / "manifest.json").read_text())
     mesh_file = tmp_path / first["queries"][0]["mesh"]
     assert mesh_file.is_file() and first["complete"] is True
 
-    assert run_export(monkeypatch, FakeScene({"mug": segmented("mug", 3, with_mesh=False)}), "--query", "mug",
-                      "--output-dir", str(tmp_path)) == export.EXIT_INCOMPLETE
+    assert (
+        run_export(
+            monkeypatch,
+            FakeScene({"mug": segmented("mug", 3, with_mesh=False)}),
+            "--query",
+            "mug",
+            "--output-dir",
+            str(tmp_path),
+        )
+        == export.EXIT_INCOMPLETE
+    )
     assert not mesh_file.exists()  # an earlier run's mesh no longer passes for this run's result
     second = json.loads((tmp_path / "manifest.json").read_text())
     assert second["queries"][0]["removed"] == mesh_file.name and second["queries"][0]["mesh"] is None
@@ -101,16 +116,21 @@ def test_write_segmented_keeps_its_signature_and_returns_what_it_wrote(tmp_path)
 
 @pytest.mark.parametrize(
     "flags, message",
-    [(("--threshold", "-1"), "--threshold must lie strictly between 0 and 1"),
-     (("--threshold", "2.0"), "keeps no point"),
-     (("--threshold", "nan"), "--threshold"),
-     (("--num-points", "-5"), "--num-points must be >= 1"),
-     (("--num-rays", "0"), "--num-rays must be >= 1")],
+    [
+        (("--threshold", "-1"), "--threshold must lie strictly between 0 and 1"),
+        (("--threshold", "2.0"), "keeps no point"),
+        (("--threshold", "nan"), "--threshold"),
+        (("--num-points", "-5"), "--num-points must be >= 1"),
+        (("--num-rays", "0"), "--num-rays must be >= 1"),
+    ],
 )
 def test_out_of_range_numbers_are_refused_before_loading(monkeypatch, capsys, tmp_path, flags, message):
     monkeypatch.setattr(export.LoadedScene, "load", classmethod(lambda cls, path: pytest.fail("loaded a model")))
-    monkeypatch.setattr(sys, "argv", ["o3drf-export", "--load-config", "run/config.yml", "--query", "mug",
-                                      "--output-dir", str(tmp_path), *flags])
+    monkeypatch.setattr(
+        sys,
+        "argv",
+        ["o3drf-export", "--load-config", "run/config.yml", "--query", "mug", "--output-dir", str(tmp_path), *flags],
+    )
     with pytest.raises(SystemExit) as exit_info:
         export.entrypoint()
     assert exit_info.value.code == 2
@@ -180,12 +200,31 @@ def test_fake_scene_takes_what_loaded_scene_takes():
 
 def test_crop_box_flags_reach_the_pool_and_must_come_together(monkeypatch, tmp_path):
     scene = FakeScene({"chair": segmented("chair", 0, with_mesh=False)})
-    code = run_export(monkeypatch, scene, "--query", "chair", "--output-dir", str(tmp_path / "a"),
-                      "--obb-center", "0", "0", "1", "--obb-rotation", "0", "0", "0", "--obb-scale", "2", "2", "2")
+    code = run_export(
+        monkeypatch,
+        scene,
+        "--query",
+        "chair",
+        "--output-dir",
+        str(tmp_path / "a"),
+        "--obb-center",
+        "0",
+        "0",
+        "1",
+        "--obb-rotation",
+        "0",
+        "0",
+        "0",
+        "--obb-scale",
+        "2",
+        "2",
+        "2",
+    )
     assert scene.crop == export.CropBox((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), (2.0, 2.0, 2.0))
     assert code == 3  # the fake's 0 points make no mesh
-    code = run_export(monkeypatch, scene, "--query", "chair", "--output-dir", str(tmp_path / "b"),
-                      "--obb-center", "0", "0", "1")
+    code = run_export(
+        monkeypatch, scene, "--query", "chair", "--output-dir", str(tmp_path / "b"), "--obb-center", "0", "0", "1"
+    )
     assert code == 2
     box = export.CropBox((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), (2.0, 2.0, 2.0)).oriented_box()
     import torch

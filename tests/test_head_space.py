@@ -24,7 +24,9 @@ def test_head_space_equals_rendering_the_normalised_embedding(hidden_width):
     weight, bias = random_head(hidden_width, dim, seed=hidden_width)
     generator = torch.Generator().manual_seed(1)
     hidden = torch.relu(torch.randn(rays, samples, hidden_width, generator=generator))  # a ReLU trunk's output
-    weights = torch.rand(rays, samples, 1, generator=generator) * (torch.rand(rays, samples, 1, generator=generator) < 0.6)
+    weights = torch.rand(rays, samples, 1, generator=generator) * (
+        torch.rand(rays, samples, 1, generator=generator) < 0.6
+    )
     weights[-1] = 0.0  # a ray that meets nothing
     features = F.normalize(hidden @ weight.T + bias, dim=-1)  # what the field returns per sample
     positives = F.normalize(features[:3, 0] + 0.3 * torch.randn(3, dim, generator=generator), dim=-1)
@@ -68,7 +70,9 @@ def test_model_viewer_default_equals_the_exact_path():
         with torch.no_grad():
             torch.manual_seed(1)  # the proposal sampler is deterministic in eval; seeded anyway
             outputs[name] = model(rays)
-    assert float(outputs["exact"]["relevancy: a"].max() - outputs["exact"]["relevancy: a"].min()) > 5e-3  # 500x the tolerance
+    assert (
+        float(outputs["exact"]["relevancy: a"].max() - outputs["exact"]["relevancy: a"].min()) > 5e-3
+    )  # 500x the tolerance
     for key in ("relevancy: a", "relevancy: b", "composited", "rgb"):
         torch.testing.assert_close(outputs["fast"][key], outputs["exact"][key], atol=1e-5, rtol=0)
     assert "language" not in outputs["fast"] and "language" not in outputs["exact"]

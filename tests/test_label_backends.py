@@ -49,8 +49,18 @@ def test_encoder_is_deterministic_unit_norm_and_matches_sha256_recipe(encoder: L
     assert not torch.allclose(vectors[0], vectors[4])
 
 
-NAMES = ["floor", "red box", "blue sphere", "green cylinder", "yellow torus", "pencil", "marble", "purple cone",
-         "orange capsule", "grey pillar"]
+NAMES = [
+    "floor",
+    "red box",
+    "blue sphere",
+    "green cylinder",
+    "yellow torus",
+    "pencil",
+    "marble",
+    "purple cone",
+    "orange capsule",
+    "grey pillar",
+]
 CANONICAL = ["object", "things", "stuff", "texture"]
 
 

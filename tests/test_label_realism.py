@@ -84,7 +84,9 @@ def test_realistic_supervision_is_deterministic_per_seed_and_image_content(scene
     first, again = _segment_all(config, paths), _segment_all(config, paths)
     other_seed = _segment_all(dataclasses.replace(config, seed=1), paths)
     assert all(np.array_equal(a.masks, b.masks) and a.labels == b.labels for a, b in zip(first, again, strict=True))
-    assert any(a.labels != b.labels or not np.array_equal(a.masks, b.masks) for a, b in zip(first, other_seed, strict=True))
+    assert any(
+        a.labels != b.labels or not np.array_equal(a.masks, b.masks) for a, b in zip(first, other_seed, strict=True)
+    )
     # Seeded by the pixels, not the path: a copy of the scene elsewhere draws the same errors.
     copy = Path(shutil.copytree(scene, tmp_path / "copy"))
     copied = _segment_all(dataclasses.replace(config, scene_root=copy), sorted((copy / "images").glob("*.png")))
@@ -94,7 +96,9 @@ def test_realistic_supervision_is_deterministic_per_seed_and_image_content(scene
     image = _read_rgb(paths[0])
     regions = encoder.encode_regions(image, first[0])
     assert torch.equal(regions, encoder.encode_regions(image, first[0]))
-    other = LabelEncoderConfig(embedding_dim=32, supervision="realistic", seed=1).setup().encode_regions(image, first[0])
+    other = (
+        LabelEncoderConfig(embedding_dim=32, supervision="realistic", seed=1).setup().encode_regions(image, first[0])
+    )
     assert not torch.allclose(regions, other)
     assert torch.allclose(regions.norm(dim=-1), torch.ones(len(regions)), atol=1e-5)
 
@@ -358,7 +362,9 @@ def test_a_scene_without_scene_json_is_keyed_by_its_instance_maps(tmp_path: Path
 
 def test_one_preset_switches_both_backends_and_each_knob_is_documented(scene: Path, capsys) -> None:
     labels = ["--segmenter", "labels", "--image-text-encoder", "labels"]
-    backends = tyro.cli(BackendsConfig, args=[*labels, "--label-supervision", "realistic", "--label-segmenter.seed", "4"])
+    backends = tyro.cli(
+        BackendsConfig, args=[*labels, "--label-supervision", "realistic", "--label-segmenter.seed", "4"]
+    )
     segmenter, encoder = backends.make_segmenter("cpu", scene), backends.make_image_text_encoder("cpu")
     assert segmenter.realistic and encoder.realistic and segmenter.config.seed == 4
     default = tyro.cli(BackendsConfig, args=labels)

@@ -9,8 +9,18 @@ from o3drf_nerfstudio.language_field import LanguageField
 def _field(**kwargs):
     torch.manual_seed(0)
     aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
-    return LanguageField(aabb, embedding_dim=48, num_levels=4, max_res=64, log2_hashmap_size=12,
-                         features_per_level=2, hidden_dim=32, num_layers=2, implementation="torch", **kwargs)
+    return LanguageField(
+        aabb,
+        embedding_dim=48,
+        num_levels=4,
+        max_res=64,
+        log2_hashmap_size=12,
+        features_per_level=2,
+        hidden_dim=32,
+        num_layers=2,
+        implementation="torch",
+        **kwargs,
+    )
 
 
 def test_outputs_are_unit_norm_and_positions_get_no_gradient():

@@ -1,6 +1,5 @@
 """The language/DINO losses against numbers worked by hand."""
 
-
 import pytest
 import torch
 

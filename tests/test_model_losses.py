@@ -26,7 +26,9 @@ def _batch_and_rays(num_rays=32, seed=0):
         torch.tensor([0.0, 0.0, -1.0]) + 0.2 * torch.randn(num_rays, 3, generator=generator), dim=-1
     )
     rays = RayBundle(
-        origins=origins, directions=directions, pixel_area=torch.full((num_rays, 1), 1e-4),
+        origins=origins,
+        directions=directions,
+        pixel_area=torch.full((num_rays, 1), 1e-4),
         camera_indices=torch.zeros((num_rays, 1), dtype=torch.long),
     )
     batch = {

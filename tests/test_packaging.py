@@ -27,7 +27,10 @@ def test_declared_packages_match_the_folders_on_disk():
 
 def _ns_train(*args: str) -> str:
     result = subprocess.run(
-        [sys.executable, "-m", "nerfstudio.scripts.train", *args], capture_output=True, text=True, timeout=300,
+        [sys.executable, "-m", "nerfstudio.scripts.train", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
         env={"COLUMNS": "250", "PATH": "/usr/bin:/bin", "HOME": str(Path.home())},
     )
     assert result.returncode == 0, result.stderr[-2000:]

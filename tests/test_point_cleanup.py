@@ -20,6 +20,7 @@ def _cylinder(rng, count, centre=(0.0, 0.0), radius=0.05, height=0.24):
 @pytest.mark.parametrize("neighbours, std_ratio", [(20, 10.0), (20, 2.0), (20, 0.3), (5, 0.1)])
 def test_statistical_inliers_equal_open3d(neighbours, std_ratio):
     import open3d as o3d  # the reference (a dependency of the package; only meshing imports it elsewhere)
+
     rng = np.random.default_rng(1)
     points = np.concatenate([rng.uniform(size=(3000, 3)), rng.uniform(-3, 4, size=(40, 3))])
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
@@ -89,7 +90,9 @@ def test_cleanup_drops_a_compact_clump_below_the_share():
     clump = rng.normal([0.5, 0.5, 0.1], 0.005, size=(150, 3))
     points = np.concatenate([_cylinder(rng, 12700), clump])
     assert not clean_points(points)[12700:].any()
-    assert clean_points(points, CleanupConfig(min_cluster_share=0.01))[12700:].mean() > 0.95  # its tail points are outliers
+    assert (
+        clean_points(points, CleanupConfig(min_cluster_share=0.01))[12700:].mean() > 0.95
+    )  # its tail points are outliers
 
 
 def test_cleanup_of_tiny_and_degenerate_sets():

@@ -51,8 +51,10 @@ def test_every_setting_and_the_checkpoint_change_the_key(tmp_path, checkpoint):
 
 @pytest.mark.parametrize(
     "damage, message",
-    [(lambda path: path.write_bytes(b"\x00garbage" * 10), "unreadable"),
-     (lambda path: path.write_bytes(path.read_bytes()[:100]), "unreadable")],
+    [
+        (lambda path: path.write_bytes(b"\x00garbage" * 10), "unreadable"),
+        (lambda path: path.write_bytes(path.read_bytes()[:100]), "unreadable"),
+    ],
     ids=["random bytes", "truncated"],
 )
 def test_damaged_files_are_warned_about_and_not_used(tmp_path, checkpoint, caplog, damage, message):

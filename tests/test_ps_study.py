@@ -56,7 +56,10 @@ def test_jobs_come_in_priority_order_with_paired_losses() -> None:
                                           "tabletop-clean-pointwise-seed1", "tabletop-clean-rendered-seed1"]  # fmt: skip
     blocks = [(j.supervision, j.layout) for j in jobs[::6]]
     assert blocks == [("clean", "tabletop"), ("clean", "room"), ("realistic", "tabletop"), ("realistic", "room")]
-    assert [j.name for j in select_jobs(jobs, "22-")] == ["room-realistic-pointwise-seed2", "room-realistic-rendered-seed2"]
+    assert [j.name for j in select_jobs(jobs, "22-")] == [
+        "room-realistic-pointwise-seed2",
+        "room-realistic-rendered-seed2",
+    ]
     assert select_jobs(jobs, "0,3,1-2") == jobs[:4]
     for bad in ("24", "5-2", "a-b"):
         with pytest.raises(ValueError, match="--jobs"):

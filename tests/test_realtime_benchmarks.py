@@ -21,7 +21,9 @@ def test_query_norm_estimates_stay_within_their_bounds(tmp_path):
     result = load(out, query_norm_estimates.main(argv))
     assert result["bound_violations"] == []
     rows = result["rows"]
-    assert {(row["features"], row["queries"]) for row in rows} == {(f, q) for f in ("main", "clip-like") for q in (1, 10)}
+    assert {(row["features"], row["queries"]) for row in rows} == {
+        (f, q) for f in ("main", "clip-like") for q in (1, 10)
+    }
     for row in rows:
         assert row["max_error"]["sqrt(LH)"] <= row["pixel_bound_max"] + 1e-5
         assert row["channels"] in (8, 16, 32, 64, 96)

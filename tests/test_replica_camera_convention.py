@@ -27,7 +27,12 @@ def test_default_camera_is_the_release_camera_in_nerfstudio_convention():
     # The release: 1200 x 680, fx = fy = 600, cx = 599.5, cy = 339.5 with integer pixel centres.
     camera = DEFAULT_REPLICA_CAMERA
     assert (camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy) == (
-        1200, 680, 600.0, 600.0, 600.0, 340.0
+        1200,
+        680,
+        600.0,
+        600.0,
+        600.0,
+        340.0,
     )
 
 
@@ -43,8 +48,9 @@ def test_point_projected_by_nice_slam_intrinsics_lies_on_nerfstudios_ray_of_that
     # OpenCV camera coordinates of a point 2 m in front of frame 3 that NICE-SLAM's pinhole model
     # (u = fx X / Z + cx, pixel u centred at u) puts at the centre of column 23, row 5.
     column, row, depth = 23, 5, 2.0
-    in_camera = np.array([(column - CAMERA["cx"]) / CAMERA["fx"] * depth,
-                          (row - CAMERA["cy"]) / CAMERA["fy"] * depth, depth])
+    in_camera = np.array(
+        [(column - CAMERA["cx"]) / CAMERA["fx"] * depth, (row - CAMERA["cy"]) / CAMERA["fy"] * depth, depth]
+    )
     world = POSES[3, :3, :3] @ in_camera + POSES[3, :3, 3]
     point = to_dataparser_frame(world[None], frame.transform, frame.scale)[0]
 

@@ -72,7 +72,9 @@ def _log_writes_and_reads(events: list[list]) -> None:
         return load(path, parse)
 
     builder.save_image_targets, builder.save_dense_targets, builder.load_entry = (
-        logged_save_image, logged_save_dense, logged_load,
+        logged_save_image,
+        logged_save_dense,
+        logged_load,
     )
 
 
@@ -177,8 +179,9 @@ def test_no_rank_reads_an_entry_of_another_rank_before_every_rank_has_written(tw
 def test_two_rank_entries_are_byte_identical_to_a_one_process_build(two_rank_build, tmp_path):
     images, cache, _ = two_rank_build
     reference = tmp_path / "one_process"
-    build_training_targets(images, RecordingSegmenter(), MeanColourEncoder(), SubsampleExtractor(), reference,
-                           progress=False)
+    build_training_targets(
+        images, RecordingSegmenter(), MeanColourEncoder(), SubsampleExtractor(), reference, progress=False
+    )
     sharded, single = _files(cache), _files(reference)
     assert len(single) == 2 * len(images)
     assert sharded.keys() == single.keys()
@@ -188,16 +191,26 @@ def test_two_rank_entries_are_byte_identical_to_a_one_process_build(two_rank_bui
 def test_one_process_builds_everything_as_the_reference_does(tmp_path):
     images = _image_folder(tmp_path, SIZES[:3])
     segmenter = RecordingSegmenter()
-    built = build_targets_across_ranks(images, segmenter, MeanColourEncoder(), SubsampleExtractor(), tmp_path / "a",
-                                       RankGroup(), progress=False)
+    built = build_targets_across_ranks(
+        images, segmenter, MeanColourEncoder(), SubsampleExtractor(), tmp_path / "a", RankGroup(), progress=False
+    )
     _check_targets(images, built.image_targets, built.dense_targets)
     assert segmenter.segmented == [p.name for p in images]
     assert [(r.shard, r.cached, r.built, r.verified, r.rebuilt) for r in built.reports] == [(3, 0, 3, 0, 0)] * 2
-    build_training_targets(images, RecordingSegmenter(), MeanColourEncoder(), SubsampleExtractor(), tmp_path / "b",
-                           progress=False)
+    build_training_targets(
+        images, RecordingSegmenter(), MeanColourEncoder(), SubsampleExtractor(), tmp_path / "b", progress=False
+    )
     assert _files(tmp_path / "a") == _files(tmp_path / "b")
-    verified = build_targets_across_ranks(images, RecordingSegmenter(), MeanColourEncoder(), None, tmp_path / "a",
-                                          RankGroup(), progress=False, keep_entries=False)
+    verified = build_targets_across_ranks(
+        images,
+        RecordingSegmenter(),
+        MeanColourEncoder(),
+        None,
+        tmp_path / "a",
+        RankGroup(),
+        progress=False,
+        keep_entries=False,
+    )
     assert verified.image_targets == [] and [(r.cached, r.built) for r in verified.reports] == [(3, 0)]
 
 
@@ -254,8 +267,9 @@ def unshared_cache_rank(rank: int, world_size: int, images: list[Path], caches: 
     _warnings_into(warnings)
     segmenter = RecordingSegmenter()
     with ranks_of_process_group() as ranks:
-        built = build_targets_across_ranks(images, segmenter, MeanColourEncoder(), None, caches[rank], ranks,
-                                           progress=False)
+        built = build_targets_across_ranks(
+            images, segmenter, MeanColourEncoder(), None, caches[rank], ranks, progress=False
+        )
     _check_targets(images, built.image_targets)
     (out / f"rank{rank}.json").write_text(json.dumps({"segmented": segmenter.segmented, "warnings": warnings}))
 
@@ -280,6 +294,7 @@ def failing_rank(rank: int, world_size: int, images: list[Path], cache: Path, ou
     segmenter = RecordingSegmenter()
     lazy = LazyBackend.loaded(segmenter)
     if rank == 1:
+
         def missing_weights():
             raise FileNotFoundError("FakeSAM weights not found at '/nowhere/sam.pth'")
 
@@ -323,8 +338,9 @@ def stalling_rank(rank: int, world_size: int, images: list[Path], cache: Path, s
 
         os.fsync = stalling_fsync
     with ranks_of_process_group() as ranks:
-        build_targets_across_ranks(images, RecordingSegmenter(), MeanColourEncoder(), None, cache, ranks,
-                                   progress=False)
+        build_targets_across_ranks(
+            images, RecordingSegmenter(), MeanColourEncoder(), None, cache, ranks, progress=False
+        )
 
 
 def resuming_rank(rank: int, world_size: int, images: list[Path], cache: Path, out: Path) -> None:
@@ -347,8 +363,9 @@ def test_a_rank_killed_mid_write_leaves_only_whole_entries_and_a_rerun_completes
     images = _image_folder(tmp_path, SIZES[:6])  # shards: 0 2 4 | 1 3 5
     alone = []  # the entry each image gets when built on its own: {relative path: bytes}
     for index, image in enumerate(images):
-        build_image_targets([image], RecordingSegmenter(), MeanColourEncoder(), tmp_path / f"alone{index}",
-                            progress=False)
+        build_image_targets(
+            [image], RecordingSegmenter(), MeanColourEncoder(), tmp_path / f"alone{index}", progress=False
+        )
         alone.append(_files(tmp_path / f"alone{index}"))
     cache = tmp_path / "cache"
     folder = cache / LANGUAGE_KIND

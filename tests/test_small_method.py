@@ -24,14 +24,34 @@ DOCUMENTED_DIFFERENCES = {
     "max_num_iterations",
     "pipeline.datamanager.train_num_rays_per_batch",
     "pipeline.datamanager.eval_num_rays_per_batch",
-    *(f"pipeline.model.{name}" for name in (
-        "implementation", "num_proposal_samples_per_ray", "num_nerf_samples_per_ray", "num_levels",
-        "log2_hashmap_size", "hidden_dim", "hidden_dim_color", "max_res", "proposal_net_args_list",
-        "language_num_levels", "language_max_res", "language_log2_hashmap_size", "language_features_per_level",
-        "language_hidden_dim", "language_num_layers", "num_language_samples", "eval_num_rays_per_chunk",
-        "proposal_warmup", "proposal_weights_anneal_max_num_iters",
-    )),
-    *(f"optimizers.{group}.scheduler.max_steps" for group in ("proposal_networks", "fields", "language_field", "camera_opt")),
+    *(
+        f"pipeline.model.{name}"
+        for name in (
+            "implementation",
+            "num_proposal_samples_per_ray",
+            "num_nerf_samples_per_ray",
+            "num_levels",
+            "log2_hashmap_size",
+            "hidden_dim",
+            "hidden_dim_color",
+            "max_res",
+            "proposal_net_args_list",
+            "language_num_levels",
+            "language_max_res",
+            "language_log2_hashmap_size",
+            "language_features_per_level",
+            "language_hidden_dim",
+            "language_num_layers",
+            "num_language_samples",
+            "eval_num_rays_per_chunk",
+            "proposal_warmup",
+            "proposal_weights_anneal_max_num_iters",
+        )
+    ),
+    *(
+        f"optimizers.{group}.scheduler.max_steps"
+        for group in ("proposal_networks", "fields", "language_field", "camera_opt")
+    ),
 }
 
 
@@ -74,10 +94,20 @@ def test_pyproject_registers_the_variant_under_its_method_name() -> None:
 def test_ns_train_help_of_the_variant() -> None:
     # The entry point as a fresh install registers it; NERFSTUDIO_METHOD_CONFIGS registers the same object in a
     # development environment installed before the variant existed.
-    env = {"COLUMNS": "250", "PATH": "/usr/bin:/bin", "HOME": str(Path.home()), "PYTHONPATH": str(ROOT),
-           "NERFSTUDIO_METHOD_CONFIGS": f"o3drf-nerf-small={ENTRY_POINT}"}
-    result = subprocess.run([sys.executable, "-m", "nerfstudio.scripts.train", "o3drf-nerf-small", "--help"],
-                            capture_output=True, text=True, timeout=300, env=env)
+    env = {
+        "COLUMNS": "250",
+        "PATH": "/usr/bin:/bin",
+        "HOME": str(Path.home()),
+        "PYTHONPATH": str(ROOT),
+        "NERFSTUDIO_METHOD_CONFIGS": f"o3drf-nerf-small={ENTRY_POINT}",
+    }
+    result = subprocess.run(
+        [sys.executable, "-m", "nerfstudio.scripts.train", "o3drf-nerf-small", "--help"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     for flag in ("--pipeline.model.num-levels", "--pipeline.backends.segmenter", "--max-num-iterations"):
         assert flag in result.stdout

@@ -33,7 +33,9 @@ def nerf_config(tmp_path_factory):
 @pytest.fixture(scope="module")
 def baked_exact(nerf_config, tmp_path_factory):
     """An exact-mode splat baked in float32, built the way ns-train builds it."""
-    config = tiny_splat_config(nerf_config, tmp_path_factory.mktemp("modes_out"), baked_dtype="float32", feature_render_mode="exact")
+    config = tiny_splat_config(
+        nerf_config, tmp_path_factory.mktemp("modes_out"), baked_dtype="float32", feature_render_mode="exact"
+    )
     torch.manual_seed(0)
     pipeline = config.pipeline.setup(device="cpu", test_mode="val")
     pipeline.eval()

@@ -237,8 +237,12 @@ def test_initial_centres_are_the_nerfs_surface_points_after_outlier_removal(came
 
     offsets = found.means - found.origins
     distances = offsets.norm(dim=-1, keepdim=True)
-    bundle = RayBundle(origins=found.origins, directions=offsets / distances,
-                       pixel_area=torch.full_like(distances, 1e-4), camera_indices=torch.zeros_like(distances).long())
+    bundle = RayBundle(
+        origins=found.origins,
+        directions=offsets / distances,
+        pixel_area=torch.full_like(distances, 1e-4),
+        camera_indices=torch.zeros_like(distances).long(),
+    )
     with torch.no_grad():
         outputs = nerf_model.get_outputs(nerf_model.collider(bundle))
     torch.testing.assert_close(outputs["depth"], distances, atol=1e-4, rtol=1e-4)
@@ -370,7 +374,9 @@ def test_loaded_splat_answers_3d_queries(loaded, splat_state):
     # the segmented centres at the paper threshold, worked out from the stored features directly
     positives, negatives = model.texts.encode_now(["floor", "red box"], "cpu")
     scores = relevancy(F.normalize(splat_state["baked_language"].float(), dim=-1), positives, negatives)
-    found = loaded.model.segment_queries(loaded.model.query_pool(), ["floor", "red box"], threshold=0.6, num_points=10_000)
+    found = loaded.model.segment_queries(
+        loaded.model.query_pool(), ["floor", "red box"], threshold=0.6, num_points=10_000
+    )
     for i, query in enumerate(["floor", "red box"]):
         expected = torch.nonzero(opaque & (scores[i] > 0.6))[:, 0]
         assert sorted(found[query].indices.tolist()) == expected.tolist()
@@ -416,8 +422,10 @@ def test_mesh_input_samples_each_segmented_gaussian_by_opacity_at_the_mahalanobi
     assert int(counts.sum()) == 5000 and bool(((counts - 5000 * opacity / opacity.sum()).abs() < 1).all())
     # Every sample lies at Mahalanobis distance 1 of its Gaussian, and carries that Gaussian's camera centre.
     means = splat_state["gauss_params.means"].double()[samples.indices]
-    covariance = quat_scale_to_covar(splat_state["gauss_params.quats"].double()[samples.indices],
-                                     torch.exp(splat_state["gauss_params.scales"].double()[samples.indices]))
+    covariance = quat_scale_to_covar(
+        splat_state["gauss_params.quats"].double()[samples.indices],
+        torch.exp(splat_state["gauss_params.scales"].double()[samples.indices]),
+    )
     offsets = samples.points.double() - means
     distance = torch.einsum("mi,mij,mj->m", offsets, torch.linalg.inv(covariance), offsets).sqrt()
     assert model.config.mesh_sample_radius == 1.0
@@ -434,8 +442,9 @@ def test_export_meshes_the_ellipsoid_samples_and_writes_the_centres(loaded):
     centres = to_original_frame(found.points.numpy(), loaded.frame.transform, loaded.frame.scale)
     np.testing.assert_allclose(segmented.points, centres, atol=1e-5)
     samples = loaded.model.mesh_input(found, num_points=2000, seed=0)
-    np.testing.assert_allclose(segmented.mesh_points,
-                               to_original_frame(samples.points.numpy(), loaded.frame.transform, loaded.frame.scale))
+    np.testing.assert_allclose(
+        segmented.mesh_points, to_original_frame(samples.points.numpy(), loaded.frame.transform, loaded.frame.scale)
+    )
     assert len(segmented.mesh_points) == 2000 != len(segmented.points) and segmented.mesh is not None
 
 

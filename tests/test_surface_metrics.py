@@ -22,14 +22,16 @@ UNIT_SQUARE = trimesh.Trimesh(
 
 
 def test_distances_to_a_unit_square_at_known_offsets() -> None:
-    points = np.array([
-        [0.5, 0.5, 0.0],    # on it
-        [0.3, 0.7, 0.25],   # above the inside: the height
-        [0.9, 0.1, -0.04],  # below the inside: the depth
-        [1.5, 0.5, 0.0],    # beside an edge, in its plane: 0.5
-        [2.0, 2.0, 0.0],    # beyond a corner: sqrt(2)
-        [-0.3, 0.5, 0.4],   # beside and above an edge: 0.5 (3-4-5)
-    ])
+    points = np.array(
+        [
+            [0.5, 0.5, 0.0],  # on it
+            [0.3, 0.7, 0.25],  # above the inside: the height
+            [0.9, 0.1, -0.04],  # below the inside: the depth
+            [1.5, 0.5, 0.0],  # beside an edge, in its plane: 0.5
+            [2.0, 2.0, 0.0],  # beyond a corner: sqrt(2)
+            [-0.3, 0.5, 0.4],  # beside and above an edge: 0.5 (3-4-5)
+        ]
+    )
     expected = [0.0, 0.25, 0.04, 0.5, np.sqrt(2.0), 0.5]
     np.testing.assert_allclose(distances_to_surface(points, UNIT_SQUARE), expected, atol=1e-12)
 
@@ -91,6 +93,11 @@ def test_seen_by_a_camera_above_the_square() -> None:
 
 def test_distance_summary_by_hand() -> None:
     summary = distance_summary(np.array([0.01, 0.03, 0.04, 0.10]))
-    assert summary == {"num_points": 4, "median": pytest.approx(0.035), "mean": pytest.approx(0.045),
-                       "within_2cm": 0.25, "within_5cm": 0.75}
+    assert summary == {
+        "num_points": 4,
+        "median": pytest.approx(0.035),
+        "mean": pytest.approx(0.045),
+        "within_2cm": 0.25,
+        "within_5cm": 0.75,
+    }
     assert distance_summary(np.zeros(0))["median"] is None

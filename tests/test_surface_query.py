@@ -43,15 +43,22 @@ class _Model:
 
 def _camera_at_origin_looking_down_minus_z() -> Cameras:
     return Cameras(
-        camera_to_worlds=torch.eye(4)[None, :3, :], fx=20.0, fy=20.0, cx=16.0, cy=12.0, width=32, height=24,
+        camera_to_worlds=torch.eye(4)[None, :3, :],
+        fx=20.0,
+        fy=20.0,
+        cx=16.0,
+        cy=12.0,
+        width=32,
+        height=24,
         camera_type=CameraType.PERSPECTIVE,
     )
 
 
 def test_pool_points_sit_at_the_median_depth_of_opaque_rays_without_a_scene_box_crop():
     model = _Model()
-    pool = surface_points(model, _camera_at_origin_looking_down_minus_z(), num_rays=2000, rays_per_batch=512,
-                          progress=False)
+    pool = surface_points(
+        model, _camera_at_origin_looking_down_minus_z(), num_rays=2000, rays_per_batch=512, progress=False
+    )
     assert model.training  # restored
     distances = pool.points.norm(dim=-1)  # the camera sits at the origin, directions are unit
     torch.testing.assert_close(distances, torch.full_like(distances, MEDIAN_DEPTH))
@@ -64,8 +71,7 @@ def test_pool_points_sit_at_the_median_depth_of_opaque_rays_without_a_scene_box_
 
 def test_pool_keeps_only_points_inside_the_optional_box():
     box = OrientedBox(R=torch.eye(3), T=torch.tensor([0.0, 0.0, -4.0]), S=torch.tensor([4.0, 1.0, 4.0]))
-    pool = surface_points(_Model(), _camera_at_origin_looking_down_minus_z(), num_rays=2000, progress=False,
-                          crop=box)
+    pool = surface_points(_Model(), _camera_at_origin_looking_down_minus_z(), num_rays=2000, progress=False, crop=box)
     assert len(pool) > 0
     assert (pool.points[:, 1].abs() < 0.5).all()  # the box's 1 m side along y
     unbounded = surface_points(_Model(), _camera_at_origin_looking_down_minus_z(), num_rays=2000, progress=False)

@@ -37,7 +37,9 @@ def test_overwrite_refuses_a_folder_it_did_not_write_and_keeps_every_file(tmp_pa
         with pytest.raises(SceneFolderError) as error:
             generate_scene(folder, overwrite=overwrite, **SMALL)
         message = str(error.value)
-        assert "not written by o3drf-synth" in message and "--overwrite" not in message and "overwrite=True" not in message
+        assert (
+            "not written by o3drf-synth" in message and "--overwrite" not in message and "overwrite=True" not in message
+        )
     assert _snapshot(folder) == before
 
 
@@ -45,9 +47,24 @@ def test_the_command_line_refuses_with_a_message_and_touches_nothing(tmp_path: P
     folder = _user_dataset(tmp_path / "capture")
     before = _snapshot(folder)
     result = subprocess.run(
-        [sys.executable, "-m", "o3drf_eval.synthetic.cli", "--out", str(folder), "--overwrite", "--num-views", "2",
-         "--width", "24", "--height", "16"],
-        capture_output=True, text=True, timeout=300, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"},
+        [
+            sys.executable,
+            "-m",
+            "o3drf_eval.synthetic.cli",
+            "--out",
+            str(folder),
+            "--overwrite",
+            "--num-views",
+            "2",
+            "--width",
+            "24",
+            "--height",
+            "16",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"},
     )
     assert result.returncode != 0
     assert "o3drf-synth:" in result.stderr and "--overwrite" not in result.stderr
@@ -104,9 +121,11 @@ def test_a_marker_of_another_tool_or_a_path_outside_is_refused(tmp_path: Path) -
     outside.write_text("do not delete")
     forged = tmp_path / "forged"
     forged.mkdir()
-    (forged / "scene.json").write_text(json.dumps(
-        {"generator": "o3drf-synth", "complete": True, "parameters": {"seed": 9}, "files": ["../precious.txt"]}
-    ))
+    (forged / "scene.json").write_text(
+        json.dumps(
+            {"generator": "o3drf-synth", "complete": True, "parameters": {"seed": 9}, "files": ["../precious.txt"]}
+        )
+    )
     with pytest.raises(SceneFolderError, match="not a file inside the folder"):
         generate_scene(forged, overwrite=True, **SMALL)
     assert outside.read_text() == "do not delete"

@@ -138,7 +138,10 @@ def test_the_room_is_deterministic_per_seed() -> None:
     for a, b, c in zip(first.objects, again.objects, other.objects, strict=True):
         assert np.array_equal(a.mesh.vertices, b.mesh.vertices) and a.albedo == b.albedo
         assert a.name == c.name
-    moved = [np.abs(a.mesh.vertices.mean(0) - c.mesh.vertices.mean(0)).max() for a, c in zip(first.objects, other.objects, strict=True)]
+    moved = [
+        np.abs(a.mesh.vertices.mean(0) - c.mesh.vertices.mean(0)).max()
+        for a, c in zip(first.objects, other.objects, strict=True)
+    ]
     assert min(moved[3:]) > 0.005, "every piece of furniture moves with the seed"
 
 
@@ -151,7 +154,9 @@ def test_cameras_fly_inside_the_room_clear_of_the_furniture() -> None:
         assert np.all(eyes[:, :2] > 0.5) and np.all(eyes[:, :2] < np.array(layout.size[:2]) - 0.5)
         for obj in scene.objects:
             if obj.closed:
-                squared, _, _ = igl.point_mesh_squared_distance(eyes, obj.mesh.vertices, obj.mesh.faces.astype(np.int64))
+                squared, _, _ = igl.point_mesh_squared_distance(
+                    eyes, obj.mesh.vertices, obj.mesh.faces.astype(np.int64)
+                )
                 assert np.sqrt(squared).min() >= 0.3 - 1e-9, (seed, obj.name)
         # Every sixth view looks at (near) the table top's centre: it lies ahead, within 0.3 m of the axis.
         table = np.asarray(layout.table_top_centre)
@@ -170,15 +175,23 @@ def test_every_class_is_seen_from_many_views_and_most_of_each_surface(room_dir: 
     labels = _read_json(room_dir / "labels.json")["classes"]
     assert len(transforms["frames"]) == 120 and (transforms["w"], transforms["h"]) == (WIDTH, HEIGHT)
     assert transforms["fl_x"] == pytest.approx(WIDTH / 2)  # Replica's 90 degree horizontal field of view
-    instances = np.stack([cv2.imread(str(room_dir / f["instance_file_path"]), cv2.IMREAD_UNCHANGED)
-                          for f in transforms["frames"]])
+    instances = np.stack(
+        [cv2.imread(str(room_dir / f["instance_file_path"]), cv2.IMREAD_UNCHANGED) for f in transforms["frames"]]
+    )
     for entry in labels:
         assert (instances == entry["id"]).any(axis=(1, 2)).sum() >= 15, entry["name"]
-    depth = np.stack([cv2.imread(str(room_dir / f["depth_file_path"]), cv2.IMREAD_UNCHANGED) / 1000.0
-                      for f in transforms["frames"]])
+    depth = np.stack(
+        [cv2.imread(str(room_dir / f["depth_file_path"]), cv2.IMREAD_UNCHANGED) / 1000.0 for f in transforms["frames"]]
+    )
     assert np.all(depth > 0), "the room is closed: every ray hits a surface"
-    views = DepthViews(np.array([f["transform_matrix"] for f in transforms["frames"]]), depth,
-                       transforms["fl_x"], transforms["fl_y"], transforms["cx"], transforms["cy"])
+    views = DepthViews(
+        np.array([f["transform_matrix"] for f in transforms["frames"]]),
+        depth,
+        transforms["fl_x"],
+        transforms["fl_y"],
+        transforms["cx"],
+        transforms["cy"],
+    )
     for name, least in (("wall", 0.9), ("floor", 0.85), ("ceiling", 0.95), ("table", 0.8), ("chair", 0.9)):
         mesh = trimesh.load(room_dir / "meshes" / f"{name}.ply", process=False)
         assert seen_by_views(surface_samples(mesh, 3000), views).mean() >= least, name
@@ -209,7 +222,10 @@ def test_replica_frames_camera_and_trajectory(room_dir: Path) -> None:
     index, row, col = 10, 20, 41
     z = cv2.imread(str(room_dir / f"results/depth{index:06d}.png"), cv2.IMREAD_UNCHANGED)[row, col] / 6553.5
     pose = trajectory[index]
-    point = pose[:3, :3] @ np.array([(col - camera["cx"]) / camera["fx"] * z, (row - camera["cy"]) / camera["fy"] * z, z]) + pose[:3, 3]
+    point = (
+        pose[:3, :3] @ np.array([(col - camera["cx"]) / camera["fx"] * z, (row - camera["cy"]) / camera["fy"] * z, z])
+        + pose[:3, 3]
+    )
     local = pose[:3, :3].T @ (point - pose[:3, 3])
     assert local[0] / local[2] * camera["fx"] + camera["cx"] == pytest.approx(col)
     ray_caster_depth = cv2.imread(str(room_dir / transforms["frames"][index]["depth_file_path"]), cv2.IMREAD_UNCHANGED)
@@ -227,7 +243,9 @@ def test_the_habitat_mesh_is_quads_and_reads_back_to_the_ground_truth(room_dir: 
     assert len(chairs) == 2 and chairs[0]["class_id"] == chairs[1]["class_id"] and chairs[0]["id"] != chairs[1]["id"]
     assert set(np.unique(faces["object_id"])) == {o["id"] for o in info["objects"]}
 
-    read = class_meshes_from_habitat(room_dir / "habitat" / "mesh_semantic.ply", room_dir / "habitat" / "info_semantic.json")
+    read = class_meshes_from_habitat(
+        room_dir / "habitat" / "mesh_semantic.ply", room_dir / "habitat" / "info_semantic.json"
+    )
     assert sorted(read) == sorted(CLASS_NAMES)
     for name, mesh in read.items():
         reference = trimesh.load(room_dir / "meshes" / f"{name}.ply", process=False)
@@ -240,14 +258,19 @@ def test_the_habitat_mesh_is_quads_and_reads_back_to_the_ground_truth(room_dir: 
         assert read[name].volume == pytest.approx(np.prod(np.diff(read[name].bounds, axis=0)), rel=1e-6)
     transforms = _read_json(room_dir / "transforms.json")
     w, d, h = _read_json(room_dir / "scene.json")["room_size"]
-    assert read["floor"].area == pytest.approx(w * d, rel=1e-6) and read["wall"].area == pytest.approx(2 * (w + d) * h, rel=1e-6)
+    assert read["floor"].area == pytest.approx(w * d, rel=1e-6) and read["wall"].area == pytest.approx(
+        2 * (w + d) * h, rel=1e-6
+    )
     assert transforms["frames"][0]["file_path"] == "images/frame000000.png"
 
 
 def test_same_seed_gives_identical_bytes(tmp_path: Path) -> None:
     def digests(root: Path) -> dict:
-        return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-                for p in sorted(root.rglob("*")) if p.is_file()}
+        return {
+            str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*"))
+            if p.is_file()
+        }
 
     first = digests(generate_scene(tmp_path / "a", layout="room", seed=2, num_views=3, width=32, height=18))
     second = digests(generate_scene(tmp_path / "b", layout="room", seed=2, num_views=3, width=32, height=18))
@@ -262,7 +285,9 @@ def test_the_label_backends_read_the_replica_layout(room_dir: Path) -> None:
     from o3drf_nerfstudio.encoders.labels import LabelEncoderConfig, LabelSegmenterConfig
 
     segmenter = LabelSegmenterConfig(scene_root=room_dir).setup()
-    instances = {i: cv2.imread(str(room_dir / "instances" / f"frame{i:06d}.png"), cv2.IMREAD_UNCHANGED) for i in range(120)}
+    instances = {
+        i: cv2.imread(str(room_dir / "instances" / f"frame{i:06d}.png"), cv2.IMREAD_UNCHANGED) for i in range(120)
+    }
     chairs = [e["id"] for e in _read_json(room_dir / "labels.json")["classes"] if e["name"] == "chair"]
     both = next(i for i, m in instances.items() if all((m == c).any() for c in chairs))
     image_path = room_dir / "results" / f"frame{both:06d}.jpg"
@@ -286,7 +311,10 @@ def test_replica_data_reads_the_room_and_fits_it_into_the_unit_box(room_dir: Pat
     train, evaluation = parser.get_dataparser_outputs("train"), parser.get_dataparser_outputs("val")
     assert len(train.image_filenames) == 105 and len(evaluation.image_filenames) == 15  # every 8th held out
     assert train.image_filenames[0].name == "frame000001.jpg"  # frame 0 is held out
-    corners = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)]) * _read_json(room_dir / "scene.json")["room_size"]
+    corners = (
+        np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)])
+        * _read_json(room_dir / "scene.json")["room_size"]
+    )
     inside = to_dataparser_frame(corners, train.dataparser_transform.numpy(), train.dataparser_scale)
     box = train.scene_box.aabb.numpy()
     # The whole room, corners included, lies in the scene box, which lies in [-1, 1] and spans it along x.
@@ -294,8 +322,12 @@ def test_replica_data_reads_the_room_and_fits_it_into_the_unit_box(room_dir: Pat
     assert np.all(np.abs(box) <= 1 + 1e-6) and box[1, 0] == pytest.approx(1.0)
     assert np.allclose(train.dataparser_transform.numpy(), evaluation.dataparser_transform.numpy())
     by_cameras = ReplicaDataParserConfig(data=room_dir, scene_bounds="cameras").setup()
-    centres = np.concatenate([by_cameras.get_dataparser_outputs(split).cameras.camera_to_worlds[:, :3, 3].numpy()
-                              for split in ("train", "val")])
+    centres = np.concatenate(
+        [
+            by_cameras.get_dataparser_outputs(split).cameras.camera_to_worlds[:, :3, 3].numpy()
+            for split in ("train", "val")
+        ]
+    )
     assert np.abs(centres).max() == pytest.approx(1.0, abs=1e-6)  # nerfstudio's fit of the camera centres
 
 

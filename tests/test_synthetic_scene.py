@@ -178,9 +178,7 @@ def test_depth_matches_the_analytic_floor_plane(scene_dir: Path) -> None:
         with np.errstate(divide="ignore"):
             t = -origins[:, 2] / directions[:, 2]
         hits = origins + t[:, None] * directions
-        on_floor_top = (
-            (instance == 1) & (t > 0) & np.all(np.abs(hits[:, :2]) < half_extent - 0.01, axis=1)
-        )
+        on_floor_top = (instance == 1) & (t > 0) & np.all(np.abs(hits[:, :2]) < half_extent - 0.01, axis=1)
         expected = t * (directions @ forward)
         assert np.abs(depth[on_floor_top] - expected[on_floor_top]).max() <= 0.5e-3 + 1e-6
         checked += int(on_floor_top.sum())
@@ -259,6 +257,11 @@ def test_cli_parses_the_documented_flags(tmp_path: Path) -> None:
     )
     out = main(args)
     assert _read_json(out / "scene.json")["parameters"] == {
-        "format_version": 2, "layout": "tabletop", "seed": 4, "num_views": 3, "width": 24, "height": 16,
+        "format_version": 2,
+        "layout": "tabletop",
+        "seed": 4,
+        "num_views": 3,
+        "width": 24,
+        "height": 16,
     }
     assert cv2.imread(str(out / "images" / "frame_00002.png")).shape == (16, 24, 3)

@@ -208,8 +208,11 @@ def _damage(path: Path, how: str, other: Path) -> None:
         write_entry(path, key, {"mask_ids": ids[:, :-1], "table": table})
     elif how == "wrong_embedding_width":
         narrow = table.astype(np.float32)[:, :3]
-        write_entry(path, key, {"mask_ids": ids, "table": (narrow / np.linalg.norm(narrow, axis=1, keepdims=True))
-                                .astype(np.float16)})
+        write_entry(
+            path,
+            key,
+            {"mask_ids": ids, "table": (narrow / np.linalg.norm(narrow, axis=1, keepdims=True)).astype(np.float16)},
+        )
     elif how == "truncated":
         path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     elif how == "garbage":
@@ -232,8 +235,20 @@ def _damage(path: Path, how: str, other: Path) -> None:
 
 @pytest.mark.parametrize(
     "how",
-    ["truncated", "garbage", "empty", "another_images", "wrong_shape", "wrong_map_width", "wrong_embedding_width",
-     "id_out_of_range", "wrong_dtype", "not_unit_norm", "missing_table", "stale_key"],
+    [
+        "truncated",
+        "garbage",
+        "empty",
+        "another_images",
+        "wrong_shape",
+        "wrong_map_width",
+        "wrong_embedding_width",
+        "id_out_of_range",
+        "wrong_dtype",
+        "not_unit_norm",
+        "missing_table",
+        "stale_key",
+    ],
 )
 def test_a_bad_entry_is_warned_about_once_deleted_and_recomputed(images, tmp_path, caplog, how):
     cache = tmp_path / "cache"
@@ -431,8 +446,11 @@ def test_stale_temp_files_go_when_the_cache_is_opened_and_live_writers_keep_thei
     cache = tmp_path / "cache"
     build_image_targets(images, HalvesSegmenter(), MeanColourEncoder(), cache, progress=False)
     folder = cache / LANGUAGE_KIND
-    dead_pid = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
-                                  text=True, check=True).stdout)
+    dead_pid = int(
+        subprocess.run(
+            [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True, check=True
+        ).stdout
+    )
     name = entries(folder)[0].name
     hour_ago = cache_module.time.time() - cache_module.STALE_TEMP_AGE_S - 60
     temps = {

@@ -73,8 +73,9 @@ def test_cache_keys_follow_the_weights_content_not_their_path(tmp_path, which):
     moved.parent.mkdir()
     shutil.move(first, moved)
     other = write_bytes(tmp_path / "c" / "weights.pth", 2 * MIB + 3, seed=4)
-    assert key(moved) == backend_cache_key(configs[which](moved).backend_name, configs[which](moved).cache_settings(),
-                                           weights_fingerprint(moved))
+    assert key(moved) == backend_cache_key(
+        configs[which](moved).backend_name, configs[which](moved).cache_settings(), weights_fingerprint(moved)
+    )
     assert key(moved) != key(other)
     assert str(tmp_path) not in key(moved) and "renamed" not in key(moved)
     first.parent.joinpath("weights.pth").write_bytes(moved.read_bytes())  # a copy back at the first path
@@ -168,8 +169,13 @@ def test_weights_of_unknown_origin_are_asked_for(tmp_path):
     checkpoint = tmp_path / "sam.pth"
     for seed in (7, 8):
         write_bytes(checkpoint, 4096, seed=seed)
-        build_image_targets(images, lazy_sam(SAMSegmenterConfig(checkpoint=checkpoint), cache)[0],
-                            MeanColourEncoder(), cache, progress=False)
+        build_image_targets(
+            images,
+            lazy_sam(SAMSegmenterConfig(checkpoint=checkpoint), cache)[0],
+            MeanColourEncoder(),
+            cache,
+            progress=False,
+        )
     checkpoint.unlink()
     segmenter, loader = lazy_sam(SAMSegmenterConfig(checkpoint=checkpoint), cache)
     assert segmenter.cache_key is None
@@ -191,11 +197,15 @@ def test_every_backends_weights_are_checked_before_the_first_image(tmp_path):
     # With the dense targets all cached, the same missing weights are no obstacle.
     build_training_targets(images, segmenter, encoder, SubsampleExtractor(), tmp_path / "cache", progress=False)
     cached_dense = LazyBackend(
-        "SubsampleExtractor", SubsampleExtractor().cache_key(), load=_forbidden, check_weights=dino.check_weights,
+        "SubsampleExtractor",
+        SubsampleExtractor().cache_key(),
+        load=_forbidden,
+        check_weights=dino.check_weights,
         output_dim=3,
     )
-    language, dense = build_training_targets(images, segmenter, encoder, cached_dense, tmp_path / "cache",
-                                             progress=False)
+    language, dense = build_training_targets(
+        images, segmenter, encoder, cached_dense, tmp_path / "cache", progress=False
+    )
     assert len(language) == len(dense) == 2 and dense[0].features.shape == (3, 4, 3)
 
 

@@ -17,15 +17,21 @@ from o3drf_nerfstudio.targets.cli import TargetsCommand, entrypoint, main, rank_
 ROOT = Path(__file__).resolve().parents[1]
 EMBEDDING_DIM = 16
 LABEL_FLAGS = [
-    "--pipeline.backends.segmenter", "labels", "--pipeline.backends.image-text-encoder", "labels",
-    "--pipeline.backends.dense-features", "none", "--pipeline.backends.label-encoder.embedding-dim",
+    "--pipeline.backends.segmenter",
+    "labels",
+    "--pipeline.backends.image-text-encoder",
+    "labels",
+    "--pipeline.backends.dense-features",
+    "none",
+    "--pipeline.backends.label-encoder.embedding-dim",
     str(EMBEDDING_DIM),
 ]
 
 
 def _label_backends(cache_dir: Path) -> BackendsConfig:
-    backends = BackendsConfig(segmenter="labels", image_text_encoder="labels", dense_features="none",
-                              cache_dir=cache_dir)
+    backends = BackendsConfig(
+        segmenter="labels", image_text_encoder="labels", dense_features="none", cache_dir=cache_dir
+    )
     backends.label_encoder.embedding_dim = EMBEDDING_DIM
     return backends
 
@@ -46,13 +52,28 @@ def test_torchrun_with_two_ranks_writes_what_one_process_writes_and_training_fin
     scene, tmp_path, monkeypatch
 ):
     torchrun_cache = tmp_path / "torchrun_cache"
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
-           "COLUMNS": "200"}
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]), "COLUMNS": "200"}
     result = subprocess.run(
-        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-         "-m", "o3drf_nerfstudio.targets.cli", "--data", str(scene), *LABEL_FLAGS,
-         "--pipeline.backends.cache-dir", str(torchrun_cache)],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=500,
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nproc-per-node",
+            "2",
+            "-m",
+            "o3drf_nerfstudio.targets.cli",
+            "--data",
+            str(scene),
+            *LABEL_FLAGS,
+            "--pipeline.backends.cache-dir",
+            str(torchrun_cache),
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=500,
     )
     assert result.returncode == 0, result.stderr[-3000:]
     assert "2 rank(s)" in result.stdout and "language targets: 9 built, 0 found cached" in result.stdout

@@ -74,8 +74,14 @@ def test_ns_train_refuses_a_bad_data_folder_before_writing_a_run_folder(tmp_path
 
 def test_the_dataparser_subcommand_data_is_checked_when_the_command_line_is_parsed(tmp_path):
     with pytest.raises(TrainingDataError, match="does not exist"):
-        parse_ns_train("o3drf-nerf", "--output-dir", str(tmp_path / "outputs"), "nerfstudio-data", "--data",
-                       str(tmp_path / "nowhere"))
+        parse_ns_train(
+            "o3drf-nerf",
+            "--output-dir",
+            str(tmp_path / "outputs"),
+            "nerfstudio-data",
+            "--data",
+            str(tmp_path / "nowhere"),
+        )
     assert not (tmp_path / "outputs").exists()
 
 

@@ -85,8 +85,16 @@ def test_o3drf_export_writes_points_and_mesh(trained, tmp_path):
     _, config_path = trained
     # Relevancy of unit embeddings is at least sigmoid(-20) = 2e-9: a threshold of 1e-9 keeps every surface
     # point, so the files cannot be empty whatever the tiny model learned.
-    results = main(ExportArgs(load_config=config_path, query="floor; red box", output_dir=tmp_path, threshold=1e-9,
-                              num_points=500, num_rays=4096))
+    results = main(
+        ExportArgs(
+            load_config=config_path,
+            query="floor; red box",
+            output_dir=tmp_path,
+            threshold=1e-9,
+            num_points=500,
+            num_rays=4096,
+        )
+    )
     assert [r["query"] for r in results] == ["floor", "red box"]
     points = read_points_ply(points_path(tmp_path, "floor"))
     assert points.points.shape == (500, 3) and points.colors is not None

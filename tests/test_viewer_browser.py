@@ -46,8 +46,10 @@ def test_query_switches_the_view_and_the_3d_segment_appears(nerf_run, tmp_path):
     if reason:
         pytest.fail(f"the browser test needs Chromium: {reason}")
     if not any(e.name == "segment" for e in entry_points(group=PANEL_EXTENSIONS_GROUP)):
-        pytest.fail(f"the '{PANEL_EXTENSIONS_GROUP}' entry point is not installed: reinstall the package "
-                    "(./setup.sh, or pip install -e '.[test]')")
+        pytest.fail(
+            f"the '{PANEL_EXTENSIONS_GROUP}' entry point is not installed: reinstall the package "
+            "(./setup.sh, or pip install -e '.[test]')"
+        )
     with running_viewer(nerf_run, tmp_path / "ns-viewer.log") as url, chromium() as driver:
         driver.get(url)
         page = ViserPage(driver)
@@ -60,22 +62,34 @@ def test_query_switches_the_view_and_the_3d_segment_appears(nerf_run, tmp_path):
         driver.save_screenshot(str(tmp_path / "1_rgb.png"))
 
         page.type_into("Query", QUERY)
-        wait_for(lambda: page.input("Output type").get_attribute("value") == f"relevancy: {QUERY}", FRAME_TIMEOUT,
-                 f"'Output type' to switch to 'relevancy: {QUERY}'")
+        wait_for(
+            lambda: page.input("Output type").get_attribute("value") == f"relevancy: {QUERY}",
+            FRAME_TIMEOUT,
+            f"'Output type' to switch to 'relevancy: {QUERY}'",
+        )
         wait_for(lambda: page.text_shown("in view"), FRAME_TIMEOUT, "the legend's largest relevancy in view")
         # The tiny run's relevancy is far below 1: on the fixed 0-1 turbo scale the map is blue, not the image.
-        wait_for(lambda: _mean_difference(page.canvas_png(), rgb) > 30, FRAME_TIMEOUT,
-                 "the canvas to show the relevancy map instead of the image")
+        wait_for(
+            lambda: _mean_difference(page.canvas_png(), rgb) > 30,
+            FRAME_TIMEOUT,
+            "the canvas to show the relevancy map instead of the image",
+        )
         driver.save_screenshot(str(tmp_path / "2_relevancy.png"))
 
         page.type_into("Rays (NeRF)", "4096")
         page.slide_to_minimum("Threshold")  # an untrained field: every surface point is "the red box" at 0
-        wait_for(lambda: page.input("Threshold") is not None
-                 and float(page.input("Threshold").get_attribute("value")) == 0.0, 30, "the threshold at 0")
+        wait_for(
+            lambda: (
+                page.input("Threshold") is not None and float(page.input("Threshold").get_attribute("value")) == 0.0
+            ),
+            30,
+            "the threshold at 0",
+        )
         page.button("Show 3D segment").click()
         page.open_scene_tree()
-        wait_for(lambda: page.expand_scene_node("o3drf_segment"), FRAME_TIMEOUT,
-                 "'/o3drf_segment' in viser's scene tree")
+        wait_for(
+            lambda: page.expand_scene_node("o3drf_segment"), FRAME_TIMEOUT, "'/o3drf_segment' in viser's scene tree"
+        )
         node = export_stem("red box")  # the segment's node is named as its exported files are
         wait_for(lambda: page.expand_scene_node(node), 30, f"'/o3drf_segment/{node}' in the scene tree")
         wait_for(lambda: page.text_shown("points"), 30, f"'/o3drf_segment/{node}/points' in the scene tree")
@@ -83,6 +97,7 @@ def test_query_switches_the_view_and_the_3d_segment_appears(nerf_run, tmp_path):
         driver.save_screenshot(str(tmp_path / "3_segment.png"))
 
         page.close_scene_tree()
+
         def enabled_export_button():
             button = page.button("Export .ply")
             return button if button is not None and button.is_enabled() else None

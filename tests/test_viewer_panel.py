@@ -60,9 +60,11 @@ def test_the_view_follows_the_number_of_queries():
 
 def test_legend_names_colours_and_largest_relevancy():
     text = legend_markdown(["mug", "spoon"], 0.55, {"mug": 0.812, "spoon": 0.3})
-    assert text == ("**composited** colours relevancy > 0.55:  \n"
-                    "`#e6194b` **mug**: max 0.81 in view  \n"
-                    "`#3cb44b` **spoon**: max 0.30 in view, nothing above the threshold")
+    assert text == (
+        "**composited** colours relevancy > 0.55:  \n"
+        "`#e6194b` **mug**: max 0.81 in view  \n"
+        "`#3cb44b` **spoon**: max 0.30 in view, nothing above the threshold"
+    )
 
 
 def test_query_texts_reject_empty_canonical_phrases_and_bad_thresholds():

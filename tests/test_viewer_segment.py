@@ -20,6 +20,7 @@ from tests.viewer_stub import StubViewer
 QUERIES = "floor; red box"
 RAYS = 4096
 
+
 def _attached_controls(scene: LoadedScene, config):
     viewer = StubViewer(scene.pipeline, log_filename=config.parent / "viewer_log_filename.txt")
     panel = scene.model.viewer_panel
@@ -30,9 +31,11 @@ def _attached_controls(scene: LoadedScene, config):
     panel.on_threshold(0.0)  # a few-step field: keep every candidate so there is something to compare
     return viewer, segment
 
+
 @pytest.fixture(scope="module")
 def nerf_config(tmp_path_factory):
     return train_tiny_nerf(tmp_path_factory.mktemp("viewer_segment"))
+
 
 @pytest.fixture(scope="module")
 def controls(nerf_config):
@@ -42,6 +45,7 @@ def controls(nerf_config):
     segment.rays.value = RAYS
     yield config, scene, segment
     viewer.stop()
+
 
 def test_viewer_export_writes_the_files_of_o3drf_export(controls, tmp_path):
     config, _, segment = controls
@@ -60,6 +64,7 @@ def test_viewer_export_writes_the_files_of_o3drf_export(controls, tmp_path):
         extent = float(np.ptp(their_mesh.vertices, axis=0).max())
         assert np.abs(ours_mesh.bounds - their_mesh.bounds).max() < 0.05 * extent, ours["query"]
 
+
 def test_shown_points_sit_on_the_models_surface_points(controls, monkeypatch):
     config, scene, segment = controls
     drawn = {}
@@ -71,7 +76,10 @@ def test_shown_points_sit_on_the_models_surface_points(controls, monkeypatch):
 
     monkeypatch.setattr(segment.panel.viewer.viser_server.scene, "add_point_cloud", recording)
     segment.show()
-    assert set(drawn) == {f"{SCENE_ROOT}/{export_stem('floor')}/points", f"{SCENE_ROOT}/{export_stem('red box')}/points"}
+    assert set(drawn) == {
+        f"{SCENE_ROOT}/{export_stem('floor')}/points",
+        f"{SCENE_ROOT}/{export_stem('red box')}/points",
+    }
     # The model's own pool is in the frame the viewer shows (dataparser frame); viser's scene is 10x it.
     pool = scene.model.query_pool(scene.pipeline.datamanager.train_dataset.cameras, num_rays=RAYS).points.numpy()
     shown = drawn[f"{SCENE_ROOT}/{export_stem('floor')}/points"] / VISER_SCALE
@@ -79,10 +87,12 @@ def test_shown_points_sit_on_the_models_surface_points(controls, monkeypatch):
     assert len(shown) > 0 and distance.max() < 1e-4
     assert segment.panel.texts.queries == ["floor", "red box"]  # the viewer's queries survive the 3D query
 
+
 def test_no_query_is_a_clear_message(controls):
     _, _, segment = controls
     with segment.panel.texts.without_queries(), pytest.raises(ValueError, match="Type a query first"):
         segment.segment(mesh=False)
+
 
 def test_a_splat_shows_its_segmented_gaussian_centres(nerf_config, tmp_path, monkeypatch):
     from nerfstudio.scripts.train import main as train_main

@@ -319,7 +319,6 @@ def test_backends_settings_are_known_before_their_models_are_built(clip_encoder,
         assert lazy.cache_key == backend.cache_key()
 
 
-
 def test_check_weights_reports_missing_weights_without_building_a_model(tmp_path, monkeypatch):
     monkeypatch.setenv("TORCH_HOME", str(tmp_path))
     monkeypatch.setattr(openclip_module, "HF_CACHE_DIR", tmp_path / "hf")

@@ -118,8 +118,12 @@ def _tilted_triangle() -> trimesh.Trimesh:
 
 @pytest.mark.parametrize(
     "mesh",
-    [trimesh.creation.icosphere(subdivisions=2, radius=0.07), _tilted_triangle(), square(0.13, z=0.0037),
-     trimesh.creation.cylinder(radius=0.004, height=0.12, sections=7)],  # a pencil thinner than a pitch
+    [
+        trimesh.creation.icosphere(subdivisions=2, radius=0.07),
+        _tilted_triangle(),
+        square(0.13, z=0.0037),
+        trimesh.creation.cylinder(radius=0.004, height=0.12, sections=7),
+    ],  # a pencil thinner than a pitch
     ids=["sphere", "oblique triangle", "plane", "thin cylinder"],
 )
 def test_fast_shell_equals_testing_every_grid_point(mesh):

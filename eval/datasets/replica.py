@@ -191,7 +191,10 @@ def class_meshes_from_habitat(
     if unknown:
         logger.warning(
             "%s: %d faces carry object ids missing from %s (%s); they belong to no class",
-            mesh_path, sum(unknown.values()), info_path, sorted(unknown)[:10],
+            mesh_path,
+            sum(unknown.values()),
+            info_path,
+            sorted(unknown)[:10],
         )
     names = [object_classes.get(int(i)) for i in object_ids]
     return meshes_by_class(apply_transform(vertices, transform), triangles, names, exclude)
@@ -212,8 +215,11 @@ def class_meshes_from_vertex_labels(
     label, agreed = majority_vertex_label(labels[triangles])
     unknown = sorted({int(i) for i in np.unique(label[agreed])} - set(class_names))
     if unknown:
-        logger.warning("class ids %s of %s are not in the class-id table; their faces belong to no class",
-                       unknown[:10], labels_path)
+        logger.warning(
+            "class ids %s of %s are not in the class-id table; their faces belong to no class",
+            unknown[:10],
+            labels_path,
+        )
     names = [class_names.get(int(i)) if ok else None for i, ok in zip(label, agreed, strict=True)]
     return meshes_by_class(apply_transform(vertices, transform), triangles, names, exclude)
 

@@ -164,9 +164,7 @@ class DINOExtractor(DenseFeatureExtractor):
             try:
                 model.load_state_dict(state_dict)
             except RuntimeError as error:
-                raise ValueError(
-                    f"'{self.checkpoint}' does not hold {config.model_type} weights: {error}"
-                ) from error
+                raise ValueError(f"'{self.checkpoint}' does not hold {config.model_type} weights: {error}") from error
         self.model = model.eval().to(self.device)
         self.patch_size = int(model.patch_embed.patch_size[0])
 

@@ -128,9 +128,7 @@ def object_region_embedding(
     return vector / np.linalg.norm(vector)
 
 
-def mixed_embedding(
-    embeddings: Sequence[Float[np.ndarray, " D"]], shares: Sequence[float]
-) -> Float[np.ndarray, " D"]:
+def mixed_embedding(embeddings: Sequence[Float[np.ndarray, " D"]], shares: Sequence[float]) -> Float[np.ndarray, " D"]:
     """``normalize(sum_i a_i e_i)``: a crop holding several objects, each weighted by its share of the area."""
     vector = np.sum([share * embedding for share, embedding in zip(shares, embeddings, strict=True)], axis=0)
     return vector / np.linalg.norm(vector)

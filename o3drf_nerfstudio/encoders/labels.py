@@ -72,8 +72,10 @@ def read_class_names(labels_path: Path) -> dict[int, str]:
         ) from error
     reserved = [name for name in names.values() if name.startswith(REGION_PREFIX)]
     if reserved:
-        raise ValueError(f"class names {reserved} in '{labels_path}' start with {REGION_PREFIX!r}, which marks "
-                         "merged and part masks; rename those classes")
+        raise ValueError(
+            f"class names {reserved} in '{labels_path}' start with {REGION_PREFIX!r}, which marks "
+            "merged and part masks; rename those classes"
+        )
     return names
 
 

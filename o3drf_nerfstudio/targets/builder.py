@@ -172,7 +172,11 @@ class TargetPlan(Generic[EntryT]):
                 backend.release()
         LOGGER.info(
             "%s%s targets: %d read from %s, %d computed",
-            self.label, self.kind, self.num_cached, self.folder, len(self.pending),
+            self.label,
+            self.kind,
+            self.num_cached,
+            self.folder,
+            len(self.pending),
         )
         return [entry for entry in self.entries if entry is not None]
 

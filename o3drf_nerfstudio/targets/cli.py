@@ -35,9 +35,7 @@ class TargetsCommand:
     data: Path
     """The dataset, as for ns-train --data: a nerfstudio dataset folder (with transforms.json) or what the
     dataparser subcommand reads."""
-    backends: Annotated[BackendsConfig, tyro.conf.arg(name="pipeline.backends")] = field(
-        default_factory=BackendsConfig
-    )
+    backends: Annotated[BackendsConfig, tyro.conf.arg(name="pipeline.backends")] = field(default_factory=BackendsConfig)
     """The target backends and cache, the same flags as ns-train o3drf-nerf's --pipeline.backends.*."""
     dataparser: AnnotatedDataParserUnion = field(default_factory=NerfstudioDataParserConfig)
     """The dataparser training will use (its train split's images are built), as for ns-train."""

@@ -59,6 +59,13 @@ def build_dataset_targets(
     cache_root = backends.cache_root(data)
     segmenter, encoder, extractor = lazy_target_backends(backends, device, data, cache_root)
     return build_targets_across_ranks(
-        image_paths, segmenter, encoder, extractor, cache_root, ranks,
-        overlap_policy=backends.overlap_policy, progress=progress, keep_entries=keep_entries,
+        image_paths,
+        segmenter,
+        encoder,
+        extractor,
+        cache_root,
+        ranks,
+        overlap_policy=backends.overlap_policy,
+        progress=progress,
+        keep_entries=keep_entries,
     )

@@ -51,8 +51,12 @@ def record_fingerprint(
     path = _record_folder(cache_root, backend_name, settings) / f"{fingerprint}.json"
     if path.is_file():
         return
-    description = {"backend": backend_name, "settings": dict(settings), "fingerprint": fingerprint,
-                   "file_name": weights.name}
+    description = {
+        "backend": backend_name,
+        "settings": dict(settings),
+        "fingerprint": fingerprint,
+        "file_name": weights.name,
+    }
     with atomic_file(path) as file:
         file.write(json.dumps(description, indent=1, sort_keys=True, default=str).encode())
 
@@ -130,8 +134,9 @@ def lazy_weights_backend(
         known = len(recorded) == 1
         fingerprint = recorded[0] if known else None
         if known:
-            LOGGER.info("%s weights '%s' are absent; looking up the cached targets made with %s", name, weights,
-                        fingerprint)
+            LOGGER.info(
+                "%s weights '%s' are absent; looking up the cached targets made with %s", name, weights, fingerprint
+            )
 
     def record(backend: Backend) -> None:
         loaded: dict[str, Any] = backend.settings()

@@ -128,7 +128,10 @@ def _warn_missing_after_barrier(ranks: RankGroup, plans: list[TargetPlan]) -> No
                 "%s%d %s targets that other ranks built are missing or invalid after the barrier (%s); building "
                 "them here. If the ranks run on several machines, put --pipeline.backends.cache-dir on a "
                 "filesystem they all share.",
-                ranks.label, len(names), plan.kind, listed,
+                ranks.label,
+                len(names),
+                plan.kind,
+                listed,
             )
 
 
@@ -161,11 +164,15 @@ def build_targets_across_ranks(
         return _plans(chosen, segmenter, encoder, extractor, cache_dir, overlap_policy, shown, label, keep)
 
     own_plans, _ = agreed_step(
-        ranks, "reading its shard's cached targets and checking weights", lambda: _checked(plans(own, True)),
+        ranks,
+        "reading its shard's cached targets and checking weights",
+        lambda: _checked(plans(own, True)),
         share=lambda result: None,
     )
     own_entries, without_masks = agreed_step(
-        ranks, "building its shard", lambda: [plan.complete() for plan in own_plans],
+        ranks,
+        "building its shard",
+        lambda: [plan.complete() for plan in own_plans],
         share=lambda entries: images_without_masks([paths[index] for index in own], entries[0]),
     )
 
@@ -177,10 +184,19 @@ def build_targets_across_ranks(
         return other_plans
 
     other_plans, reports = agreed_step(
-        ranks, "reading the other ranks' targets", read_others,
+        ranks,
+        "reading the other ranks' targets",
+        read_others,
         share=lambda other_plans: [
-            ShardReport(ranks.rank, mine.kind, len(own), mine.num_cached, len(mine.pending), len(theirs.image_paths),
-                        len(theirs.pending))
+            ShardReport(
+                ranks.rank,
+                mine.kind,
+                len(own),
+                mine.num_cached,
+                len(mine.pending),
+                len(theirs.image_paths),
+                len(theirs.pending),
+            )
             for mine, theirs in zip(own_plans, other_plans, strict=True)
         ],
     )
@@ -206,6 +222,13 @@ def reports_table(reports: Sequence[ShardReport]) -> Table:
     for column in ("rank", "kind", "own images", "found cached", "built", "others' read back", "rebuilt"):
         table.add_column(column, justify="right" if column not in ("kind",) else "left")
     for report in sorted(reports, key=lambda report: (report.kind != "language", report.kind, report.rank)):
-        table.add_row(str(report.rank), report.kind, str(report.shard), str(report.cached), str(report.built),
-                      str(report.verified), str(report.rebuilt))
+        table.add_row(
+            str(report.rank),
+            report.kind,
+            str(report.shard),
+            str(report.cached),
+            str(report.built),
+            str(report.verified),
+            str(report.rebuilt),
+        )
     return table
