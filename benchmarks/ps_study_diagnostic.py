@@ -115,8 +115,17 @@ def off_surface_relevancy(
     device = model.device
     ray_generator = RayGenerator(cameras.to(device)).to(device)
     forward = -cameras.camera_to_worlds[:, :3, 2].to(device)  # OpenGL cameras look along -z
-    values: dict[str, list] = {key: [] for key in ("surface", "front_low_weight", "front_weighted", "median_depth",
-                                                   "median_depth_off_surface", *(f"behind_{d:g}m" for d in behind_m))}  # fmt: skip
+    values: dict[str, list] = {
+        key: []
+        for key in (
+            "surface",
+            "front_low_weight",
+            "front_weighted",
+            "median_depth",
+            "median_depth_off_surface",
+            *(f"behind_{d:g}m" for d in behind_m),
+        )
+    }
     errors, front_mass = [], []
     was_training = model.training
     model.eval()
@@ -162,6 +171,12 @@ def off_surface_relevancy(
          "share_off_surface": float((error > margin_m).mean())} if error.size else {}
     )  # fmt: skip
     result["front_weight_mass"] = {"mean": float(mass.mean())} if mass.size else {}
-    result["settings"] = {"num_rays": int(num_rays), "rays_on_objects": int(len(indices)), "margin_m": margin_m,
-                          "behind_m": list(behind_m), "weight_epsilon": weight_epsilon, "threshold": threshold}  # fmt: skip
+    result["settings"] = {
+        "num_rays": int(num_rays),
+        "rays_on_objects": int(len(indices)),
+        "margin_m": margin_m,
+        "behind_m": list(behind_m),
+        "weight_epsilon": weight_epsilon,
+        "threshold": threshold,
+    }
     return result

@@ -250,8 +250,10 @@ def _relevancy_cell(entry: dict[str, dict[str, object]]) -> str:
 
 
 def markdown(rows: list[dict], diagnostics: list[dict], skipped: list[str], failed: list[str]) -> str:
-    lines = ["| condition | point-wise F1 | rendered F1 | ratio | paired ratios | point-wise 2D mIoU | rendered 2D mIoU |",
-             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = [
+        "| condition | point-wise F1 | rendered F1 | ratio | paired ratios | point-wise 2D mIoU | rendered 2D mIoU |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for row in rows:
         pw, rd = row["losses"]["pointwise"], row["losses"]["rendered"]
         ratio = row["ratio_pointwise_over_rendered"]

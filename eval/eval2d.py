@@ -1,13 +1,13 @@
 """``o3drf-eval lerf`` / ``3dovs``: the paper's 2D protocol (mIoU and mAP of rendered relevancy maps).
 
 At every labelled view the model renders the relevancy of each query the view has a mask for
-(``LoadedScene.render_relevancy_at_image``; the query is the normalised class name, as in the 3D protocol).
-A pixel belongs to the query where its relevancy exceeds the threshold (the paper's appendix table as
-default); IoU compares that mask with the ground truth, AP ranks the pixels by relevancy. Each (view, query)
-pair is one sample and mIoU / mAP are their plain means, in percent as the paper reports them. A relevancy map rendered at another size than the ground truth is resized to it
-(bilinear) so that every score counts annotation pixels. Pixels where the rendering is not finite (an empty
-embedding, e.g. where nothing was reconstructed) count as relevancy 0, with a note. The report is rewritten
-(atomically) after every view, so a stopped evaluation keeps the views already scored.
+(``LoadedScene.render_relevancy_at_image``; the query is the normalised class name, as in the 3D protocol). A pixel
+belongs to the query where its relevancy exceeds the threshold (the paper's appendix table as default); IoU compares
+that mask with the ground truth, AP ranks the pixels by relevancy. Each (view, query) pair is one sample and mIoU /
+mAP are their plain means, in percent as the paper reports them. A relevancy map rendered at another size than the
+ground truth is resized to it (bilinear) so that every score counts annotation pixels. Pixels where the rendering is
+not finite (an empty embedding, e.g. where nothing was reconstructed) count as relevancy 0, with a note. The report
+is rewritten (atomically) after every view, so a stopped evaluation keeps the views already scored.
 """
 
 from __future__ import annotations

@@ -10,8 +10,8 @@ inside-out) surface and drive a class's volume F1 to ~0 (docs/DESIGN.md, "Segmen
    it against open3d's result point for point.
 2. **Negligible clusters**: points closer than ``cluster_radius_factor`` times the set's median distance to its
    ``cluster_neighbours``-th neighbour are linked (through a voxel grid of that side, see ``cluster_labels``);
-   connected components holding less than ``min_cluster_share`` of the points are dropped. Clumps of strays go, while several instances of one
-   class (two chairs) each keep their large share.
+   connected components holding less than ``min_cluster_share`` of the points are dropped. Clumps of strays go,
+   while several instances of one class (two chairs) each keep their large share.
 
 The parameters are scale-free (distances are relative to the set's own spacing), so one default serves a 5 cm
 marble and a 5 m wall.

@@ -33,7 +33,8 @@ def resolve_backend(requested: RasterBackend, device: torch.device | str) -> Lit
         return "gsplat" if device.type == "cuda" else "reference"
     if requested == "gsplat" and device.type != "cuda":
         raise ValueError(
-            f"gsplat renders on CUDA only, the model is on {device}: use --pipeline.model.rasterizer reference (or auto)"
+            f"gsplat renders on CUDA only, the model is on {device}: "
+            "use --pipeline.model.rasterizer reference (or auto)"
         )
     if requested not in ("gsplat", "reference"):
         raise ValueError(f"unknown rasterizer {requested!r}: choose auto, gsplat or reference")

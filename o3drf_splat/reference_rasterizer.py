@@ -322,8 +322,9 @@ def rasterize_reference(
     ``opacities`` are post-activation in [0, 1] and ``colors`` post-activation features of any width. All inputs
     are cast to ``means.dtype``. ``tile_size`` is gsplat's (it decides which Gaussians a pixel sees).
     ``chunk_elements`` caps the ``pixels x Gaussians`` matrices composited at once and does not change the result;
-    it bounds memory without autograd, while a graph being recorded keeps every chunk's intermediates. Returns ``(render_colors, render_alphas, meta)`` with ``meta`` holding gsplat's
-    ``radii, means2d, depths, conics`` (``[C, N, ...]``) and the tile grid.
+    it bounds memory without autograd, while a graph being recorded keeps every chunk's intermediates. Returns
+    ``(render_colors, render_alphas, meta)`` with ``meta`` holding gsplat's ``radii, means2d, depths, conics``
+    (``[C, N, ...]``) and the tile grid.
     """
     _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds)
     dtype = means.dtype

@@ -221,8 +221,14 @@ def test_clip_like_texts_correlate_through_shared_words_and_sit_near_the_generic
 
 def test_word_concepts_correlate_words_by_the_configured_weight() -> None:
     dim, c = 8192, 1.0
-    config = LabelEncoderConfig(embedding_dim=dim, supervision="realistic", word_concepts=("sphere=round", "marble=round"),
-                                clip_concept_weight=c, clip_shared_weight=0.0, clip_own_weight=0.0)  # fmt: skip
+    config = LabelEncoderConfig(
+        embedding_dim=dim,
+        supervision="realistic",
+        word_concepts=("sphere=round", "marble=round"),
+        clip_concept_weight=c,
+        clip_shared_weight=0.0,
+        clip_own_weight=0.0,
+    )
     vectors = config.setup().encode_text(["sphere", "marble", "box"]).double()
     # u = normalize(r_word + c r_round): u . u' = c^2 / (1 + c^2)
     assert float(vectors[0] @ vectors[1]) == pytest.approx(c**2 / (1 + c**2), abs=0.04)

@@ -52,8 +52,12 @@ def scene(tmp_path_factory) -> Path:
 def test_jobs_come_in_priority_order_with_paired_losses() -> None:
     jobs = study_jobs()
     assert len(jobs) == 2 * 2 * 2 * 3
-    assert [j.name for j in jobs[:4]] == ["tabletop-clean-pointwise-seed0", "tabletop-clean-rendered-seed0",
-                                          "tabletop-clean-pointwise-seed1", "tabletop-clean-rendered-seed1"]  # fmt: skip
+    assert [j.name for j in jobs[:4]] == [
+        "tabletop-clean-pointwise-seed0",
+        "tabletop-clean-rendered-seed0",
+        "tabletop-clean-pointwise-seed1",
+        "tabletop-clean-rendered-seed1",
+    ]
     blocks = [(j.supervision, j.layout) for j in jobs[::6]]
     assert blocks == [("clean", "tabletop"), ("clean", "room"), ("realistic", "tabletop"), ("realistic", "room")]
     assert [j.name for j in select_jobs(jobs, "22-")] == [
@@ -161,9 +165,14 @@ def _surface_samples(mesh: trimesh.Trimesh, count: int, seed: int) -> tuple[np.n
 
 
 def _fake_record(scene: Path, loss: str, seed: int, miou: float) -> dict:
-    return {"name": f"tabletop-clean-{loss}-seed{seed}", "status": "done", "scene": jobs_module.scene_fingerprint(scene),
-            "job": {"layout": "tabletop", "supervision": "clean", "loss": loss, "seed": seed},
-            "settings": {"threshold": 0.55}, "heldout_2d": {"miou": miou}}  # fmt: skip
+    return {
+        "name": f"tabletop-clean-{loss}-seed{seed}",
+        "status": "done",
+        "scene": jobs_module.scene_fingerprint(scene),
+        "job": {"layout": "tabletop", "supervision": "clean", "loss": loss, "seed": seed},
+        "settings": {"threshold": 0.55},
+        "heldout_2d": {"miou": miou},
+    }
 
 
 def test_scoring_finds_exact_points_and_the_cleanup_hook_removes_strays(scene: Path, monkeypatch) -> None:
@@ -256,9 +265,35 @@ def test_every_stage_runs_on_the_cpu(scene: Path, tmp_path: Path) -> None:
     work = scene.parent.parent
     out = tmp_path / "out"
     # One job keeps this test near a minute; the losses differ only in the model's loss term (test_model_losses).
-    argv = ["train", "--work-dir", str(work), "--out", str(out), "--layouts", "tabletop", "--seeds", "0",
-            "--supervisions", "realistic", "--losses", "rendered", "--device", "cpu", "--model", "small",
-            "--steps", "3", "--num-rays", "1024", "--num-points", "500", "--diagnostic-rays", "128", "--workers", "0"]  # fmt: skip
+    argv = [
+        "train",
+        "--work-dir",
+        str(work),
+        "--out",
+        str(out),
+        "--layouts",
+        "tabletop",
+        "--seeds",
+        "0",
+        "--supervisions",
+        "realistic",
+        "--losses",
+        "rendered",
+        "--device",
+        "cpu",
+        "--model",
+        "small",
+        "--steps",
+        "3",
+        "--num-rays",
+        "1024",
+        "--num-points",
+        "500",
+        "--diagnostic-rays",
+        "128",
+        "--workers",
+        "0",
+    ]
     trained = ablation_ps_loss.main(argv)
     assert trained["counts"] == {"done": 1, "skipped": 0, "failed": 0}
     assert sorted(p.name for p in out.iterdir()) == ["study_bundle_0.npz", "study_jobs.json"]
@@ -277,8 +312,21 @@ def test_every_stage_runs_on_the_cpu(scene: Path, tmp_path: Path) -> None:
     assert record["diagnostic"]["settings"]["num_rays"] == 128
     assert set(record["num_points"]) == set(jobs_module.evaluated_classes(scene))
 
-    result = ablation_ps_loss.main(["score", "--work-dir", str(work), "--results", str(out), "--cleanup", "off",
-                                    "--out", str(tmp_path / "study.json"), "--markdown", str(tmp_path / "study.md")])  # fmt: skip
+    result = ablation_ps_loss.main(
+        [
+            "score",
+            "--work-dir",
+            str(work),
+            "--results",
+            str(out),
+            "--cleanup",
+            "off",
+            "--out",
+            str(tmp_path / "study.json"),
+            "--markdown",
+            str(tmp_path / "study.md"),
+        ]
+    )
     (row,) = result["conditions"]
     assert row["label"] == "tabletop / realistic / cleanup off"
     assert row["losses"]["rendered"]["mean_f1"]["n"] == 1 and row["losses"]["pointwise"]["mean_f1"]["n"] == 0

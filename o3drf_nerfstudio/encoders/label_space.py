@@ -52,7 +52,10 @@ def image_rng(seed: int, image: UInt8[np.ndarray, "H W 3"], stream: str) -> np.r
 
 
 def parse_word_concepts(entries: Sequence[str]) -> dict[str, tuple[str, ...]]:
-    """``("sphere=round", "marble=round", "marble=glass")`` -> ``{"sphere": ("round",), "marble": ("round", "glass")}``."""
+    """Word concepts from ``word=concept`` entries.
+
+    ``("sphere=round", "marble=round", "marble=glass")`` -> ``{"sphere": ("round",), "marble": ("round", "glass")}``.
+    """
     concepts: dict[str, list] = {}
     for entry in entries:
         word, separator, concept = entry.partition("=")

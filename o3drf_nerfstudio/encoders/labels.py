@@ -1,9 +1,9 @@
 """Ground-truth label backends for the synthetic scene: stand-ins for SAM and CLIP that need no weights.
 
 These are NOT vision models. ``LabelSegmenter`` reads the instance masks that ``o3drf-synth`` rendered, and
-``LabelEncoder`` gives every class name a fixed unit vector (see ``label_vector``), so a region's "image embedding" is exactly the
-embedding of its class name's text. With them the whole pipeline (targets, language field, point-wise loss,
-relevancy, 3D query, evaluation) runs offline on the synthetic scene, with supervision that is correct by
+``LabelEncoder`` gives every class name a fixed unit vector (see ``label_vector``), so a region's "image embedding"
+is exactly the embedding of its class name's text. With them the whole pipeline (targets, language field, point-wise
+loss, relevancy, 3D query, evaluation) runs offline on the synthetic scene, with supervision that is correct by
 construction: a failure there is a failure of the pipeline, not of a vision model.
 
 Both backends have a second, ``realistic`` supervision mode (``--pipeline.backends.label-supervision
