@@ -41,7 +41,7 @@ NUM_QUERIES, NUM_CANONICAL = 10, 4
 BAKE_TARGET_MS, QUERY_TARGET_MS = 20.0, 1.0
 QUERY_TOLERANCE = 1e-3
 BAKE_RELEVANCY_TOLERANCE = 1e-2
-"""A bake variant agrees when no relevancy moves by more than this (issue 5's bound on a render's error)."""
+"""A bake variant agrees when no relevancy moves by more than this (the real-time render modes' error target)."""
 THRESHOLD_3D = 0.6
 SMOKE_FIELD = dict(num_levels=4, max_res=64, log2_hashmap_size=12, features_per_level=2, hidden_dim=32, num_layers=2)
 

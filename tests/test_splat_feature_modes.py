@@ -109,7 +109,7 @@ def test_pca_error_decreases_with_k(baked_exact, cameras, exact_maps):
     assert errors[-1] <= 1e-6
 
 
-def test_fp16_storage_stays_within_the_issue_target(baked_exact, cameras, exact_maps):
+def test_fp16_storage_stays_within_the_error_target(baked_exact, cameras, exact_maps):
     model = model_with_mode(baked_exact, feature_render_mode="subspace", baked_dtype="float16")
     assert model.baked_language.dtype == torch.float16 and model.feature_coefficients.dtype == torch.float16
     assert float((relevancy_maps(model, cameras) - exact_maps).abs().max()) <= 1e-2

@@ -21,7 +21,7 @@ def _snapshot(folder: Path) -> dict:
 
 
 def _user_dataset(folder: Path) -> Path:
-    """The issue's repro: someone's capture with a photo, a scan and a transforms.json."""
+    """The reported case: someone's capture with a photo, a scan and a transforms.json."""
     (folder / "images").mkdir(parents=True)
     (folder / "meshes").mkdir()
     (folder / "images" / "IMG_1234.png").write_bytes(b"\x89PNG a user's photo")
