@@ -17,6 +17,8 @@ import numpy as np
 import trimesh
 
 from o3drf_eval import replica_eval
+from o3drf_eval.export import Segmented
+from o3drf_eval.replica_ground_truth import load_ground_truth, resolve_ground_truth
 from o3drf_eval.surface_metrics import DepthViews, class_coverage, distance_summary, distances_to_surface
 
 RELEVANCY_CLASSES = ("wall", "floor", "table")
@@ -25,29 +27,40 @@ MAX_POOL_POINTS = 200_000
 """The surface pool's distance to the true surfaces is measured on at most this many of its points."""
 
 
-class RecordingScene:
+class RecordingScene(replica_eval.SegmentingScene):
     """What ``replica_eval.score_scene`` queries (a ``SegmentingScene``), with the demo's pool size, keeping each
     query's segmented points for the surface metrics."""
 
-    def __init__(self, scene, num_rays: int, seed: int) -> None:
+    def __init__(self, scene: replica_eval.SegmentingScene, num_rays: int, seed: int) -> None:
         self.scene = scene
         self.method = scene.method
         self.num_rays = num_rays
         self.seed = seed
-        self.segmented: dict[str, object] = {}
+        self.segmented: dict[str, Segmented] = {}
 
-    def segment(self, query: str, threshold: float | None = None, num_points: int = replica_eval.PAPER_NUM_POINTS):
-        part = self.scene.segment(query, threshold, num_points, num_rays=self.num_rays, seed=self.seed)
-        self.segmented[query] = part
-        if part.mesh is None:  # too few points for Poisson: scored as an empty prediction
-            part = dataclasses.replace(part, mesh=trimesh.Trimesh())
-        return part
+    def segment_many(
+        self,
+        queries,
+        threshold: float | None = None,
+        num_points: int = replica_eval.PAPER_NUM_POINTS,
+        num_rays: int = replica_eval.DEFAULT_NUM_RAYS,
+        seed: int = 0,
+        mesh: bool = True,
+        cleanup: bool = True,
+    ) -> dict[str, Segmented]:
+        """The wrapped scene's ``segment_many`` at the demo's ray count and seed (the caller's are the
+        evaluation's defaults), recorded per query."""
+        found = self.scene.segment_many(
+            queries, threshold, num_points, num_rays=self.num_rays, seed=self.seed, mesh=mesh, cleanup=cleanup
+        )
+        self.segmented.update(found)
+        return found
 
 
 def ground_truth(scene_dir: Path) -> dict[str, trimesh.Trimesh]:
     """The room's per-class meshes, read from ``habitat/`` as for any Replica scene."""
-    files = replica_eval.resolve_ground_truth(scene_dir.parent, scene_dir.name, "habitat")
-    return replica_eval.load_ground_truth(files)
+    files = resolve_ground_truth(scene_dir.parent, scene_dir.name, "habitat")
+    return load_ground_truth(files)
 
 
 def dataset_views(scene_dir: Path) -> DepthViews:

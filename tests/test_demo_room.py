@@ -72,7 +72,7 @@ def test_room_demo_from_a_relative_folder_and_export_from_another(tmp_path, monk
             load_config=config_path,
             query="wall",
             output_dir=Path("exports"),
-            threshold=0.0,
+            threshold=1e-6,  # keeps (nearly) every point of a three-iteration field
             num_points=100,
             num_rays=1024,
         )
