@@ -32,7 +32,8 @@ from nerfstudio.utils.rich_utils import CONSOLE
 
 from o3drf_nerfstudio.language_field import LanguageField
 from o3drf_nerfstudio.model import O3DRFModelConfig
-from o3drf_nerfstudio.relevancy import LERF_TEMPERATURE, relevancy, relevancy_by_margins
+from o3drf_nerfstudio.paper_constants import LERF_TEMPERATURE, PAPER_SPLAT_THRESHOLD
+from o3drf_nerfstudio.relevancy import relevancy, relevancy_by_margins
 from o3drf_splat.language_features import bake_language
 from o3drf_splat.model import O3DRFSplatModelConfig
 
@@ -42,7 +43,7 @@ BAKE_TARGET_MS, QUERY_TARGET_MS = 20.0, 1.0
 QUERY_TOLERANCE = 1e-3
 BAKE_RELEVANCY_TOLERANCE = 1e-2
 """A bake variant agrees when no relevancy moves by more than this (the real-time render modes' error target)."""
-THRESHOLD_3D = 0.6
+THRESHOLD_3D = PAPER_SPLAT_THRESHOLD
 SMOKE_FIELD = dict(num_levels=4, max_res=64, log2_hashmap_size=12, features_per_level=2, hidden_dim=32, num_layers=2)
 
 

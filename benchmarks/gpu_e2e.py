@@ -26,8 +26,10 @@ import torch
 from _segmented_points import ClassPoints, read_points_file, write_points_file
 from _timing import environment, print_table, resolve_device, time_call, write_json
 
+from o3drf_nerfstudio.paper_constants import PAPER_NERF_THRESHOLD, PAPER_NUM_POINTS, PAPER_SPLAT_THRESHOLD
+
 INITS = ("surface", "density")
-PAPER_THRESHOLDS = {"nerf": 0.55, "splat": 0.6}
+PAPER_THRESHOLDS = {"nerf": PAPER_NERF_THRESHOLD, "splat": PAPER_SPLAT_THRESHOLD}
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -43,7 +45,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="o3drf-splat initialisation(s), each trained from the same NeRF")  # fmt: skip
     parser.add_argument("--init-max-rays", type=int, default=1 << 23)
     parser.add_argument("--num-rays", type=int, default=1 << 20, help="rays of the NeRF's 3D-query pool")
-    parser.add_argument("--num-points", type=int, default=30000, help="at most this many points per class (paper)")
+    parser.add_argument("--num-points", type=int, default=PAPER_NUM_POINTS, help="at most this many points per class")
     parser.add_argument("--embedding-dim", type=int, default=512, help="label embedding width (CLIP's: 512)")
     parser.add_argument("--bottleneck", type=int, default=31,
                         help="language_bottleneck_dim of the NeRF (31: the exact subspace is 32-d, one gsplat pass; "

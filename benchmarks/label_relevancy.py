@@ -35,10 +35,11 @@ from o3drf_nerfstudio.backends import BackendsConfig
 from o3drf_nerfstudio.encoders.label_masks import RegionLabel
 from o3drf_nerfstudio.encoders.label_space import parse_word_concepts
 from o3drf_nerfstudio.encoders.labels import read_class_names
-from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES, relevancy
+from o3drf_nerfstudio.paper_constants import DEFAULT_CANONICAL_PHRASES, PAPER_NERF_THRESHOLD
+from o3drf_nerfstudio.relevancy import relevancy
 from o3drf_nerfstudio.targets.builder import compute_image_targets
 
-THRESHOLD = 0.55
+THRESHOLD = PAPER_NERF_THRESHOLD
 MODES = ("clean", "realistic")
 
 

@@ -36,6 +36,7 @@ from ps_study_jobs import (
 from ps_study_storage import JobPoints, bundle_of, bundle_path, pack, write_bundle
 
 from o3drf_eval.atomic import write_text_atomic
+from o3drf_nerfstudio.paper_constants import PAPER_NERF_THRESHOLD, PAPER_NUM_POINTS
 
 LOGGER = logging.getLogger(__name__)
 SUMMARY_FILE = "study_jobs.json"
@@ -55,8 +56,8 @@ class TrainSettings:
     device: str = "cuda"
     num_rays: int = 1 << 19
     """Rays of the surface pool the 3D query scores."""
-    num_points: int = 30000
-    threshold: float = 0.55
+    num_points: int = PAPER_NUM_POINTS
+    threshold: float = PAPER_NERF_THRESHOLD
     diagnostic_rays: int = 4096
     max_heldout_views: int = 16
     keep_runs: bool = False

@@ -20,6 +20,7 @@ from o3drf_eval import replica_eval
 from o3drf_eval.export import Segmented
 from o3drf_eval.replica_ground_truth import load_ground_truth, resolve_ground_truth
 from o3drf_eval.surface_metrics import DepthViews, class_coverage, distance_summary, distances_to_surface
+from o3drf_nerfstudio.paper_constants import PAPER_NUM_POINTS
 
 RELEVANCY_CLASSES = ("wall", "floor", "table")
 """The classes whose relevancy maps the report shows."""
@@ -42,7 +43,7 @@ class RecordingScene(replica_eval.SegmentingScene):
         self,
         queries,
         threshold: float | None = None,
-        num_points: int = replica_eval.PAPER_NUM_POINTS,
+        num_points: int = PAPER_NUM_POINTS,
         num_rays: int = replica_eval.DEFAULT_NUM_RAYS,
         seed: int = 0,
         mesh: bool = True,

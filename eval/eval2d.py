@@ -41,7 +41,7 @@ from o3drf_eval.reports import (
     rich_table,
     write_report,
 )
-from o3drf_eval.thresholds import paper_threshold
+from o3drf_nerfstudio.paper_constants import paper_threshold
 
 
 class RenderingScene(Protocol):

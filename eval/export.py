@@ -26,10 +26,9 @@ from o3drf_eval.export_files import mesh_path, points_path, write_manifest
 from o3drf_eval.frames import DataparserTransform, to_original_frame
 from o3drf_eval.meshing import poisson_mesh, write_points_ply
 from o3drf_eval.reports import MissingInputError, check_output_dir, check_segmentation_numbers
-from o3drf_eval.thresholds import paper_threshold
+from o3drf_nerfstudio.paper_constants import PAPER_NUM_POINTS, paper_threshold
 from o3drf_nerfstudio.point_cleanup import CleanupConfig
 
-PAPER_NUM_POINTS = 30000
 DEFAULT_NUM_RAYS = 1 << 20
 """Rays cast over the training cameras for the NeRF's surface-point pool."""
 MIN_MESH_POINTS = 16

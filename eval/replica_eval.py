@@ -39,7 +39,6 @@ from o3drf_eval.reports import (
     rich_table,
     write_report,
 )
-from o3drf_eval.thresholds import paper_threshold
 from o3drf_eval.volume import (
     DEFAULT_MAX_GRID_POINTS,
     DEFAULT_PITCH,
@@ -53,8 +52,8 @@ from o3drf_eval.volume import (
     coarsest_resolving_pitch,
     volume_f1,
 )
+from o3drf_nerfstudio.paper_constants import PAPER_NUM_POINTS, paper_threshold
 
-PAPER_NUM_POINTS = 30000
 """Points the paper exports per query for the NeRF meshes."""
 
 

@@ -13,6 +13,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from o3drf_eval.atomic import write_text_atomic
+from o3drf_nerfstudio.paper_constants import PAPER_NERF_THRESHOLD, PAPER_SPLAT_THRESHOLD
 
 EXIT_BAD_INPUT = 2
 
@@ -47,7 +48,8 @@ def check_segmentation_numbers(threshold: float | None, num_points: int, num_ray
         consequence = "every point" if threshold <= 0 else "no point" if threshold >= 1 else "nothing meaningful"
         raise MissingInputError(
             f"--threshold must lie strictly between 0 and 1 (relevancy is a score in [0, 1]; {threshold} keeps "
-            f"{consequence}); the paper's are 0.55 for the NeRF and 0.6 for 3DGS, the default"
+            f"{consequence}); the paper's are {PAPER_NERF_THRESHOLD} for the NeRF and {PAPER_SPLAT_THRESHOLD} "
+            "for 3DGS, the default"
         )
     if num_points < 1:
         raise MissingInputError(f"--num-points must be >= 1 (segmented points kept per query), got {num_points}")

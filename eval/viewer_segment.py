@@ -19,12 +19,12 @@ import numpy as np
 from o3drf_eval.export import (
     DEFAULT_NUM_RAYS,
     MIN_MESH_POINTS,
-    PAPER_NUM_POINTS,
     LoadedScene,
     Segmented,
     write_segmented,
 )
 from o3drf_eval.export_files import export_stem
+from o3drf_nerfstudio.paper_constants import PAPER_NUM_POINTS
 from o3drf_nerfstudio.queries import query_colour
 from o3drf_nerfstudio.viewer_bridge import VISER_SCALE
 

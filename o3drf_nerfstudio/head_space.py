@@ -19,7 +19,8 @@ import torch
 import torch.nn.functional as F
 from jaxtyping import Float
 
-from o3drf_nerfstudio.relevancy import LERF_TEMPERATURE, relevancy
+from o3drf_nerfstudio.paper_constants import LERF_TEMPERATURE
+from o3drf_nerfstudio.relevancy import relevancy
 
 NORM_EPS = 1e-12
 """``F.normalize``'s eps, as the field and the reference use it."""

@@ -24,9 +24,9 @@ from o3drf_nerfstudio.losses import (
     rendered_language_loss,
 )
 from o3drf_nerfstudio.offline import deferred_lpips
+from o3drf_nerfstudio.paper_constants import DEFAULT_CANONICAL_PHRASES, PAPER_NERF_THRESHOLD
 from o3drf_nerfstudio.queries import QueryTexts, relevancy_images, relevancy_outputs
-from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES, relevancy
-from o3drf_nerfstudio.surface_query import PAPER_NERF_THRESHOLD
+from o3drf_nerfstudio.relevancy import relevancy
 from o3drf_nerfstudio.viewer_panel import QueryPanel, QueryViewMixin
 from o3drf_nerfstudio.widths import read_widths
 

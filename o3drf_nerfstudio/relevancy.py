@@ -11,8 +11,7 @@ from __future__ import annotations
 import torch
 from jaxtyping import Float
 
-DEFAULT_CANONICAL_PHRASES = ("object", "things", "stuff", "texture")
-LERF_TEMPERATURE = 10.0
+from o3drf_nerfstudio.paper_constants import LERF_TEMPERATURE
 
 
 def relevancy(

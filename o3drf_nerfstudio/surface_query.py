@@ -24,9 +24,8 @@ from nerfstudio.data.scene_box import OrientedBox
 from nerfstudio.model_components.ray_generators import RayGenerator
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+from o3drf_nerfstudio.paper_constants import PAPER_NERF_THRESHOLD, PAPER_NUM_POINTS
 from o3drf_nerfstudio.point_cleanup import CleanupConfig, clean_points
-
-PAPER_NERF_THRESHOLD = 0.55
 
 
 @dataclass
@@ -135,7 +134,7 @@ def segment_queries(
     pool: SurfacePoints,
     queries: Sequence[str],
     threshold: float = PAPER_NERF_THRESHOLD,
-    num_points: int = 30000,
+    num_points: int = PAPER_NUM_POINTS,
     seed: int = 0,
     cleanup: CleanupConfig | None = None,
 ) -> dict[str, SurfacePoints]:

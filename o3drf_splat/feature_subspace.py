@@ -24,7 +24,8 @@ import torch
 import torch.nn.functional as F
 from jaxtyping import Float
 
-from o3drf_nerfstudio.relevancy import LERF_TEMPERATURE, relevancy
+from o3drf_nerfstudio.paper_constants import LERF_TEMPERATURE
+from o3drf_nerfstudio.relevancy import relevancy
 
 GRAM_CHUNK_ROWS = 1 << 16
 """Rows per chunk when accumulating ``F^T F`` (1M x 512 fp16 features never need a float64 copy)."""

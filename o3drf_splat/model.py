@@ -35,9 +35,10 @@ from pytorch_msssim import SSIM
 from torch.nn import Parameter
 
 from o3drf_nerfstudio.offline import deferred_lpips
+from o3drf_nerfstudio.paper_constants import DEFAULT_CANONICAL_PHRASES, PAPER_NUM_POINTS, PAPER_SPLAT_THRESHOLD
 from o3drf_nerfstudio.point_cleanup import CleanupConfig
 from o3drf_nerfstudio.queries import QueryTexts, relevancy_images, relevancy_outputs
-from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES, relevancy
+from o3drf_nerfstudio.relevancy import relevancy
 from o3drf_nerfstudio.surface_query import SurfacePoints, segment_queries
 from o3drf_nerfstudio.viewer_panel import QueryPanel, QueryViewMixin
 from o3drf_splat.init_points import InitialGaussians, nearest_neighbour_scales
@@ -58,7 +59,6 @@ from o3drf_splat.nerf_source import NeRFSource
 from o3drf_splat.rasterizer import RasterBackend, render_colour_and_channels, resolve_backend, world_to_camera_opencv
 from o3drf_splat.surface_samples import gaussian_surface_samples
 
-PAPER_SPLAT_THRESHOLD = 0.6
 TRAINED_GAUSSIAN_PARAMS = ("scales", "quats", "features_dc", "features_rest", "opacities")
 """Everything but the means (frozen)."""
 INITIAL_OPACITY = 0.1
@@ -468,7 +468,7 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
         pool: SurfacePoints,
         queries: Sequence[str],
         threshold: float = PAPER_SPLAT_THRESHOLD,
-        num_points: int = 30000,
+        num_points: int = PAPER_NUM_POINTS,
         seed: int = 0,
         cleanup: CleanupConfig | None = None,
     ) -> dict[str, SurfacePoints]:

@@ -35,7 +35,8 @@ from dataclasses import dataclass
 import torch
 from jaxtyping import Float
 
-from o3drf_nerfstudio.relevancy import LERF_TEMPERATURE, relevancy
+from o3drf_nerfstudio.paper_constants import LERF_TEMPERATURE
+from o3drf_nerfstudio.relevancy import relevancy
 
 LOG_NORM_SENSITIVITY = 0.22388
 """``max_y y sigmoid(y) (1 - sigmoid(y))`` = 0.223872 (at ``y = 1.5434``), rounded up: d relevancy / d ln(norm

@@ -10,7 +10,8 @@ import torch
 from o3drf_eval.replica_eval import class_query
 from o3drf_nerfstudio.encoders.base import Segmentation
 from o3drf_nerfstudio.encoders.labels import LabelEncoderConfig, label_vector, normalise_class_name
-from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES, relevancy
+from o3drf_nerfstudio.paper_constants import DEFAULT_CANONICAL_PHRASES
+from o3drf_nerfstudio.relevancy import relevancy
 
 
 @pytest.mark.parametrize(

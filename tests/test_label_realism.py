@@ -21,7 +21,8 @@ from o3drf_nerfstudio.backends import BackendsConfig
 from o3drf_nerfstudio.encoders.base import Segmentation
 from o3drf_nerfstudio.encoders.label_masks import REGION_PREFIX, RegionLabel
 from o3drf_nerfstudio.encoders.labels import LabelEncoderConfig, LabelSegmenterConfig
-from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES, relevancy
+from o3drf_nerfstudio.paper_constants import DEFAULT_CANONICAL_PHRASES
+from o3drf_nerfstudio.relevancy import relevancy
 from o3drf_nerfstudio.targets.builder import build_image_targets, compute_image_targets
 
 NO_ERRORS = dict(miss_probability=0.0, boundary_shift_px=(0, 0), merge_probability=0.0, part_probability=0.0)

@@ -6,9 +6,9 @@ import pytest
 import torch
 
 import o3drf_nerfstudio.viewer_panel as viewer_panel
-from o3drf_eval.thresholds import paper_threshold
 from o3drf_nerfstudio import viewer_bridge as bridge
 from o3drf_nerfstudio.model import O3DRFModelConfig
+from o3drf_nerfstudio.paper_constants import paper_threshold
 from o3drf_nerfstudio.queries import (
     COMPOSITED,
     QueryTexts,

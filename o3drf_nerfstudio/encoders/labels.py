@@ -44,7 +44,7 @@ from o3drf_nerfstudio.encoders.label_space import (
     part_embedding,
     seeded_unit,
 )
-from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES
+from o3drf_nerfstudio.paper_constants import DEFAULT_CANONICAL_PHRASES
 
 LABELS_FILE = "labels.json"
 SCENE_FILE = "scene.json"
