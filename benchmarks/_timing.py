@@ -12,11 +12,9 @@ import argparse
 import datetime
 import json
 import math
-import os
 import platform
 import statistics
 import subprocess
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -24,6 +22,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
+
+from o3drf_nerfstudio.atomic import write_text_atomic
 
 MIN_REPEATS_UNDER_BUDGET = 3
 """A time budget never cuts a measurement below this many timed calls."""
@@ -150,15 +150,8 @@ def print_table(title: str, headers: Sequence[str], rows: Sequence[Sequence[Any]
 
 
 def write_json(path: Path | None, payload: dict[str, Any]) -> None:
-    """Atomically (temp file in the same folder, then ``os.replace``); nothing when ``path`` is None."""
+    """Atomically (``o3drf_nerfstudio.atomic``); nothing when ``path`` is None."""
     if path is None:
         return
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", dir=path.parent, suffix=".tmp", delete=False) as handle:
-        json.dump(payload, handle, indent=2, allow_nan=True)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(handle.name, 0o666 & ~umask)  # NamedTemporaryFile creates 0600
-    os.replace(handle.name, path)
+    write_text_atomic(path, json.dumps(payload, indent=2, allow_nan=True))
     print(f"wrote {path}")

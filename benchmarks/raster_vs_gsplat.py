@@ -24,15 +24,14 @@ import dataclasses
 import functools
 import json
 import math
-import os
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 
+from o3drf_nerfstudio.atomic import write_text_atomic
 from o3drf_splat.reference_rasterizer import rasterize_reference
 
 GSPLAT_SETTINGS = {
@@ -259,14 +258,6 @@ def invariant_checks(device: str) -> list[tuple[str, float, float]]:
     return checks
 
 
-def write_json_atomically(path: str, payload: dict) -> None:
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", dir=directory, suffix=".tmp", delete=False) as handle:
-        json.dump(payload, handle, indent=2)
-    os.replace(handle.name, path)
-
-
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--device", default="cuda", help="cuda (compare with gsplat) or cpu (needs --check)")
@@ -287,7 +278,7 @@ def main() -> int:
                 "device": args.device,
                 "checks": [dict(zip(("name", "error", "tolerance"), c, strict=True)) for c in checks],
             }
-            write_json_atomically(args.out, payload)
+            write_text_atomic(args.out, json.dumps(payload, indent=2))
         return 1 if failed else 0
 
     if args.device != "cuda" or not torch.cuda.is_available():
@@ -308,7 +299,7 @@ def main() -> int:
             "pixel_tolerance": PIXEL_TOLERANCE,
             "results": results,
         }
-        write_json_atomically(args.out, payload)
+        write_text_atomic(args.out, json.dumps(payload, indent=2))
     return 0
 
 

@@ -1,29 +1,5 @@
-"""Atomic file writes: a reader (or a killed run) never sees a partial file.
+"""Atomic file writes for ``o3drf_eval``: the project's one writer, ``o3drf_nerfstudio.atomic`` (fsynced)."""
 
-The data go to a temporary file in the destination's folder, which is then renamed over the destination
-(``os.replace`` is atomic on one file system); on any error the temporary file is removed.
-"""
+from o3drf_nerfstudio.atomic import atomic_file, write_bytes_atomic, write_text_atomic
 
-from __future__ import annotations
-
-import os
-import tempfile
-from pathlib import Path
-
-
-def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            stream.write(data)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-    return path
-
-
-def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
-    return write_bytes_atomic(path, text.encode("utf-8"))
+__all__ = ["atomic_file", "write_bytes_atomic", "write_text_atomic"]

@@ -1,14 +1,14 @@
 """Per-image target cache entries: what is stored, how it is keyed, read back and validated.
 
-One ``.npz`` file per image and kind (``language/`` for mask ids + embedding table, ``dense/`` for DINO
-features) in a folder the caller picks (by default ``<dataset>/.o3drf_cache``). The file name is a sha256 over
-the image's BYTES, the backends' ``cache_key()``s, the overlap policy and ``FORMAT_VERSION``: moving or renaming
-the dataset keeps its cache, and changing any setting that changes the targets gives new entries instead of
-stale ones. Entries are written atomically (temp file in the same folder, then ``os.replace``), so a killed
-build loses at most the image it was working on; the temp file a kill leaves behind names its writer (host and
-PID) and is removed the next time the folder is opened, once that writer is gone. An entry's bytes depend on its
-arrays only, so ranks sharing the folder write exactly what one process would. Reading checks everything a
-later stage relies on; an entry that fails is reported once, deleted and recomputed by the caller.
+One ``.npz`` file per image and kind (``language/`` for mask ids + embedding table, ``dense/`` for DINO features) in
+a folder the caller picks (by default ``<dataset>/.o3drf_cache``). The file name is a sha256 over the image's BYTES,
+the backends' ``cache_key()``s, the overlap policy and ``FORMAT_VERSION``: moving or renaming the dataset keeps its
+cache, and changing any setting that changes the targets gives new entries instead of stale ones. Entries are
+written atomically (``o3drf_nerfstudio.atomic``: temp file in the same folder, fsync, ``os.replace``), so a killed
+build loses at most the image it was working on; the temp file a kill leaves behind names its writer (host and PID)
+and is removed the next time the folder is opened, once that writer is gone. An entry's bytes depend on its arrays
+only, so ranks sharing the folder write exactly what one process would. Reading checks everything a later stage
+relies on; an entry that fails is reported once, deleted and recomputed by the caller.
 """
 
 from __future__ import annotations
@@ -18,18 +18,17 @@ import hashlib
 import json
 import logging
 import os
-import re
-import socket
-import tempfile
 import time
 import zipfile
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
 from jaxtyping import Float16, Int32
+
+from o3drf_nerfstudio.atomic import HOST, TEMP_NAME, atomic_file
 
 LOGGER = logging.getLogger(__name__)
 
@@ -41,9 +40,6 @@ UNIT_NORM_TOLERANCE = 1e-2
 """fp16 rounding moves a unit vector's norm by ~1e-3 at most; anything further off was not normalised."""
 STALE_TEMP_AGE_S = 3600.0
 """A temp file untouched this long is abandoned whoever wrote it: one entry is written in well under a second."""
-HOST = re.sub(r"[^A-Za-z0-9_]", "_", socket.gethostname()) or "host"
-TEMP_NAME = re.compile(r"^\.(?P<target>.+)\.(?P<host>[A-Za-z0-9_]+)-(?P<pid>\d+)\.[^.]+\.tmp$")
-"""``.<target name>.<host>-<pid>.<random>.tmp``, as ``atomic_file`` names its temp files."""
 ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
 """The timestamp of every member of an entry's zip (the earliest a zip can hold)."""
 
@@ -85,28 +81,6 @@ def entry_key(kind: str, image_sha256: str, settings: Mapping[str, Any]) -> str:
 
 def entry_path(folder: Path, key: str) -> Path:
     return Path(folder) / f"{key}.npz"
-
-
-@contextlib.contextmanager
-def atomic_file(path: Path) -> Iterator[Any]:
-    """A binary file that appears at ``path`` complete or not at all (temp file beside it, fsync, ``os.replace``).
-
-    The temp file's name carries this host and PID so that ``remove_stale_temp_files`` can tell a dead writer's
-    leftovers from a live writer's work in progress.
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    prefix = f".{path.name}.{HOST}-{os.getpid()}."
-    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=prefix, suffix=".tmp")
-    try:
-        with os.fdopen(descriptor, "wb") as file:
-            yield file
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(temporary)
-        raise
 
 
 def write_entry(path: Path, key: str, arrays: Mapping[str, np.ndarray]) -> None:

@@ -20,8 +20,9 @@ from typing import Any, Generic, TypeVar
 
 from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
+from o3drf_nerfstudio.atomic import atomic_file
 from o3drf_nerfstudio.encoders.base import Backend, WeightsBackendConfig, weights_fingerprint
-from o3drf_nerfstudio.targets.cache import atomic_file, sha256_hex
+from o3drf_nerfstudio.targets.cache import sha256_hex
 
 LOGGER = logging.getLogger(__name__)
 WEIGHTS_RECORD_FOLDER = "weights"
