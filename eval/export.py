@@ -35,7 +35,6 @@ MIN_MESH_POINTS = 16
 EXIT_BAD_INPUT = 2
 EXIT_INCOMPLETE = 3
 """``o3drf-export``'s status when some query got too few points for a mesh (the manifest says which)."""
-O3DRF_PACKAGES = ("o3drf_nerfstudio", "o3drf_splat")
 
 
 class RunConfigError(MissingInputError, ValueError):
@@ -95,6 +94,8 @@ def read_run_config(load_config: Path):
     import yaml
     from nerfstudio.engine.trainer import TrainerConfig
 
+    from o3drf_nerfstudio.query_model import QueryModel
+
     load_config = Path(load_config)
     if not load_config.is_file():
         raise RunConfigError(f"{load_config} not found: pass the config.yml of a trained run (outputs/.../config.yml)")
@@ -111,7 +112,8 @@ def read_run_config(load_config: Path):
             f"{load_config} holds a {type(config).__name__}, not a nerfstudio training config; pass the config.yml "
             "that ns-train wrote in the run folder (outputs/<experiment>/<method>/<timestamp>/config.yml)"
         )
-    if type(config.pipeline.model).__module__.split(".")[0] not in O3DRF_PACKAGES:
+    model_class = getattr(config.pipeline.model, "_target", None)
+    if not (isinstance(model_class, type) and issubclass(model_class, QueryModel)):
         raise RunConfigError(
             f"{load_config} is a {config.method_name} run, not o3drf-nerf or o3drf-splat: train one with "
             "ns-train o3drf-nerf (or o3drf-splat --load-nerf ...) to query it in 3D"
@@ -134,7 +136,7 @@ class LoadedScene:
         self.model = pipeline.model
         self.checkpoint_path = None if checkpoint_path is None else Path(checkpoint_path)
         """The checkpoint the weights came from; keys the on-disk pool cache (None: no cache)."""
-        self.method = getattr(self.model, "o3drf_method", "nerf")
+        self.method = self.model.o3drf_method
         self.default_threshold = paper_threshold(self.method, "replica")
         self.dataparser_transforms = self.config_path.parent / "dataparser_transforms.json"
         self.frame = DataparserTransform.load(self.dataparser_transforms)
@@ -146,9 +148,11 @@ class LoadedScene:
         ``RunConfigError`` before any model is built."""
         from nerfstudio.utils.eval_utils import eval_setup
 
+        from o3drf_nerfstudio.query_model import QueryModel
+
         read_run_config(load_config)
         _, pipeline, checkpoint_path, _ = eval_setup(Path(load_config), test_mode="inference")
-        if not hasattr(pipeline.model, "relevancy_at_points"):
+        if not isinstance(pipeline.model, QueryModel):
             raise RunConfigError(
                 f"{load_config} is a {type(pipeline.model).__name__} run, not o3drf-nerf or o3drf-splat"
             )
@@ -194,7 +198,7 @@ class LoadedScene:
             mesh_points = mesh_view_points = surface = None
             if len(points) >= MIN_MESH_POINTS:
                 # The 3DGS export protocol meshes samples on the segmented Gaussians, not their centres (README).
-                source = self.model.mesh_input(part, num_points, seed) if self.method == "splat" else part
+                source = self.model.mesh_input(part, num_points, seed)
                 mesh_points = self._to_original(source.points.numpy())
                 mesh_view_points = self._to_original(source.origins.numpy())
                 surface = poisson_mesh(mesh_points, view_points=mesh_view_points) if mesh else None
@@ -222,7 +226,7 @@ class LoadedScene:
         key = (num_rays, seed, crop)
         if key not in self._pools:
             cameras = self.pipeline.datamanager.train_dataset.cameras
-            if self.method != "nerf" or self.checkpoint_path is None:
+            if not self.model.pool_is_costly or self.checkpoint_path is None:
                 # A splat's pool is its Gaussians, read in milliseconds: nothing to cache.
                 box = None if crop is None else crop.oriented_box()
                 self._pools[key] = self.model.query_pool(cameras, num_rays=num_rays, seed=seed, crop=box)

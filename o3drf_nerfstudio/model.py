@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -14,7 +14,6 @@ from nerfstudio.model_components.losses import scale_gradients_by_distance_squar
 from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
 from torch.nn import Parameter
 
-from o3drf_nerfstudio.encoders.base import ImageTextEncoder
 from o3drf_nerfstudio.head_space import head_space_relevancy
 from o3drf_nerfstudio.language_field import LanguageField
 from o3drf_nerfstudio.losses import (
@@ -24,10 +23,12 @@ from o3drf_nerfstudio.losses import (
     rendered_language_loss,
 )
 from o3drf_nerfstudio.offline import deferred_lpips
-from o3drf_nerfstudio.paper_constants import DEFAULT_CANONICAL_PHRASES, PAPER_NERF_THRESHOLD
-from o3drf_nerfstudio.queries import QueryTexts, relevancy_images, relevancy_outputs
+from o3drf_nerfstudio.paper_constants import DEFAULT_CANONICAL_PHRASES, PAPER_NERF_THRESHOLD, PAPER_NUM_POINTS
+from o3drf_nerfstudio.point_cleanup import CleanupConfig
+from o3drf_nerfstudio.queries import relevancy_images, relevancy_outputs
+from o3drf_nerfstudio.query_model import QueryModel
+from o3drf_nerfstudio.query_types import SurfacePoints
 from o3drf_nerfstudio.relevancy import relevancy
-from o3drf_nerfstudio.viewer_panel import QueryPanel, QueryViewMixin
 from o3drf_nerfstudio.widths import read_widths
 
 
@@ -65,9 +66,10 @@ class O3DRFModelConfig(NerfactoModelConfig):
     """Points per field evaluation in 3D queries."""
 
 
-class O3DRFModel(QueryViewMixin, NerfactoModel):
+class O3DRFModel(QueryModel, NerfactoModel):
     config: O3DRFModelConfig
     o3drf_method = "nerf"
+    pool_is_costly = True
 
     def populate_modules(self):
         if self.config.predict_normals:
@@ -90,16 +92,7 @@ class O3DRFModel(QueryViewMixin, NerfactoModel):
             bottleneck_dim=self.config.language_bottleneck_dim,
             implementation=self.config.implementation,
         )
-        self.texts = QueryTexts(canonical=self.config.canonical_phrases, threshold=self.config.composite_threshold)
-        self.viewer_panel = QueryPanel(self.texts, method="o3drf-nerf")
-
-    # ----------------------------------------------------------------------------------------------- texts
-    def set_text_encoder_factory(self, factory: Callable[[], ImageTextEncoder]) -> None:
-        """How to build the text encoder when a query first needs it (never at construction)."""
-        self.texts.encoder_factory = factory
-
-    def set_queries(self, queries: Sequence[str] | str) -> None:
-        self.texts.set_queries(queries)
+        self.setup_queries(self.config.canonical_phrases, self.config.composite_threshold)
 
     # ---------------------------------------------------------------------------------------------- params
     def get_param_groups(self) -> dict[str, list[Parameter]]:
@@ -241,16 +234,35 @@ class O3DRFModel(QueryViewMixin, NerfactoModel):
         positives, negatives = self.texts.encode_now(queries, self.device)
         return relevancy(self.language_at_points(points), positives, negatives)
 
-    def query_pool(self, cameras, num_rays: int = 1 << 20, seed: int = 0, crop=None):
+    def query_pool(self, cameras, num_rays: int = 1 << 20, seed: int = 0, crop=None) -> SurfacePoints:
         """The query-independent candidates of a 3D query: median-depth surface points over ``cameras``, inside
         the optional oriented box ``crop`` (dataparser frame)."""
         from o3drf_nerfstudio.surface_query import surface_points
 
         return surface_points(self, cameras, num_rays=num_rays, seed=seed, crop=crop)
 
-    def segment_queries(self, pool, queries: Sequence[str], **kwargs):
-        """Each query's segmented surface points from a ``query_pool`` (see ``surface_query.segment_queries``
-        for ``threshold``, ``num_points``, ``seed`` and ``cleanup``)."""
+    def segment_queries(
+        self,
+        pool: SurfacePoints,
+        queries: Sequence[str],
+        threshold: float = PAPER_NERF_THRESHOLD,
+        num_points: int = PAPER_NUM_POINTS,
+        seed: int = 0,
+        cleanup: CleanupConfig | None = None,
+    ) -> dict[str, SurfacePoints]:
+        """Each query's segmented surface points from a ``query_pool`` (``surface_query.segment_queries``)."""
         from o3drf_nerfstudio.surface_query import segment_queries
 
-        return segment_queries(lambda texts: self.relevancy_at_points(pool.points, texts), pool, queries, **kwargs)
+        return segment_queries(
+            lambda texts: self.relevancy_at_points(pool.points, texts),
+            pool,
+            queries,
+            threshold=threshold,
+            num_points=num_points,
+            seed=seed,
+            cleanup=cleanup,
+        )
+
+    def mesh_input(self, segmented: SurfacePoints, num_points: int, seed: int = 0) -> SurfacePoints:
+        """A NeRF's segmented surface points are what the export protocol meshes, as they are."""
+        return segmented

@@ -15,10 +15,9 @@ batched call.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 
 import torch
-from jaxtyping import Float, Int
+from jaxtyping import Float
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.data.scene_box import OrientedBox
 from nerfstudio.model_components.ray_generators import RayGenerator
@@ -26,24 +25,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from o3drf_nerfstudio.paper_constants import PAPER_NERF_THRESHOLD, PAPER_NUM_POINTS
 from o3drf_nerfstudio.point_cleanup import CleanupConfig, clean_points
-
-
-@dataclass
-class SurfacePoints:
-    points: Float[torch.Tensor, "N 3"]
-    """Dataparser-frame positions."""
-    colors: Float[torch.Tensor, "N 3"]
-    origins: Float[torch.Tensor, "N 3"]
-    """The camera centre each point was seen from (orients normals for meshing)."""
-    indices: Int[torch.Tensor, " N"] | None = None
-    """o3drf-splat: the Gaussian each point is the centre of (None for NeRF surface points)."""
-
-    def __len__(self) -> int:
-        return int(self.points.shape[0])
-
-    def select(self, keep: torch.Tensor) -> "SurfacePoints":
-        indices = None if self.indices is None else self.indices[keep]
-        return SurfacePoints(self.points[keep], self.colors[keep], self.origins[keep], indices)
+from o3drf_nerfstudio.query_types import SurfacePoints
 
 
 def sample_pixel_indices(cameras: Cameras, count: int, generator: torch.Generator) -> torch.Tensor:

@@ -21,7 +21,8 @@ from jaxtyping import Float
 from nerfstudio.cameras.cameras import Cameras
 
 from o3drf_nerfstudio.point_cleanup import statistical_inliers
-from o3drf_nerfstudio.surface_query import SurfacePoints, surface_points
+from o3drf_nerfstudio.query_types import SurfacePoints
+from o3drf_nerfstudio.surface_query import surface_points
 
 LOGGER = logging.getLogger(__name__)
 

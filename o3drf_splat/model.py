@@ -37,10 +37,11 @@ from torch.nn import Parameter
 from o3drf_nerfstudio.offline import deferred_lpips
 from o3drf_nerfstudio.paper_constants import DEFAULT_CANONICAL_PHRASES, PAPER_NUM_POINTS, PAPER_SPLAT_THRESHOLD
 from o3drf_nerfstudio.point_cleanup import CleanupConfig
-from o3drf_nerfstudio.queries import QueryTexts, relevancy_images, relevancy_outputs
+from o3drf_nerfstudio.queries import relevancy_images, relevancy_outputs
+from o3drf_nerfstudio.query_model import QueryModel
+from o3drf_nerfstudio.query_types import SurfacePoints
 from o3drf_nerfstudio.relevancy import relevancy
-from o3drf_nerfstudio.surface_query import SurfacePoints, segment_queries
-from o3drf_nerfstudio.viewer_panel import QueryPanel, QueryViewMixin
+from o3drf_nerfstudio.surface_query import segment_queries
 from o3drf_splat.init_points import InitialGaussians, nearest_neighbour_scales
 from o3drf_splat.language_features import (
     MODE_CODES,
@@ -104,9 +105,10 @@ class O3DRFSplatModelConfig(SplatfactoModelConfig):
     that training never touched keeps exactly that, and splatfacto's cull threshold of 0.1 put it on the cut."""
 
 
-class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
+class O3DRFSplatModel(QueryModel, SplatfactoModel):
     config: O3DRFSplatModelConfig
     o3drf_method = "splat"
+    pool_is_costly = False
 
     def __init__(
         self,
@@ -179,8 +181,7 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
                 grid_W=self.config.grid_shape[2],
             )
 
-        self.texts = QueryTexts(canonical=self.config.canonical_phrases, threshold=self.config.composite_threshold)
-        self.viewer_panel = QueryPanel(self.texts, method="o3drf-splat")
+        self.setup_queries(self.config.canonical_phrases, self.config.composite_threshold)
         if initial is not None:
             self._set_language_buffers(self._bake(means))
 
@@ -260,14 +261,6 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
 
     def update_to_step(self, step: int) -> None:
         self.step = step
-
-    # ----------------------------------------------------------------------------------------------- texts
-    def set_text_encoder_factory(self, factory) -> None:
-        """How to build the text encoder when a query first needs it (never at construction)."""
-        self.texts.encoder_factory = factory
-
-    def set_queries(self, queries: Sequence[str] | str) -> None:
-        self.texts.set_queries(queries)
 
     # ---------------------------------------------------------------------------------------------- training
     def get_gaussian_param_groups(self) -> dict[str, list[Parameter]]:

@@ -13,7 +13,7 @@ import torch
 from jaxtyping import Float, Int
 from scipy.spatial.transform import Rotation
 
-from o3drf_nerfstudio.surface_query import SurfacePoints
+from o3drf_nerfstudio.query_types import SurfacePoints
 
 
 def opacity_weighted_counts(opacities: Float[np.ndarray, " N"], total: int) -> Int[np.ndarray, " N"]:

@@ -15,8 +15,9 @@ import tyro
 
 from o3drf_eval import eval2d, replica_eval
 from o3drf_eval.cli import COMMANDS
-from o3drf_eval.export import Segmented
+from o3drf_eval.export import LoadedScene, Segmented
 from o3drf_eval.volume import volume_f1
+from tests.fakes import assert_same_parameters
 from tests.test_datasets_2d import write_lerf_fixture, write_ovs3d_fixture
 from tests.test_datasets_replica import write_semantic_ply
 
@@ -45,7 +46,7 @@ class FakeScene:
     calls: list = field(default_factory=list)
 
     def segment_many(
-        self, queries, threshold=None, num_points=30000, num_rays=1 << 20, seed=0, mesh=True, cleanup=True
+        self, queries, threshold=None, num_points=30000, num_rays=1 << 20, seed=0, mesh=True, cleanup=True, crop=None
     ):
         self.calls.append((list(queries), threshold, num_points, num_rays, seed, cleanup))
         return {query: segmented(query, self.meshes[query], threshold, num_points=5) for query in queries}
@@ -53,6 +54,10 @@ class FakeScene:
     def render_relevancy_at_image(self, image_name, queries):
         self.calls.append((image_name, list(queries)))
         return np.stack([self.relevancy[image_name][query] for query in queries]).astype(np.float32)
+
+
+def test_the_fake_scene_takes_the_real_scenes_parameters():
+    assert_same_parameters(FakeScene, LoadedScene, "segment_many", "render_relevancy_at_image")
 
 
 def cube(low, side=0.2) -> trimesh.Trimesh:

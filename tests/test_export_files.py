@@ -18,6 +18,7 @@ from o3drf_eval.export import ExportArgs, Segmented, read_run_config, write_segm
 from o3drf_eval.export_files import export_stem
 from o3drf_eval.meshing import read_points_ply
 from o3drf_eval.reports import MissingInputError
+from tests.fakes import assert_same_parameters
 
 
 def segmented(query: str, num_points: int, with_mesh: bool = True, threshold: float = 0.55) -> Segmented:
@@ -42,6 +43,10 @@ class FakeScene:
         self.calls.append((list(queries), threshold, num_points, num_rays, seed, cleanup))
         self.crop = crop
         return {query: self.results[query] for query in queries}
+
+
+def test_the_fake_scene_takes_the_real_scenes_parameters():
+    assert_same_parameters(FakeScene, export.LoadedScene, "segment_many")
 
 
 def run_export(monkeypatch, scene, *args: str) -> int:

@@ -8,7 +8,8 @@ from nerfstudio.cameras.cameras import Cameras, CameraType
 from nerfstudio.data.scene_box import OrientedBox
 
 from o3drf_nerfstudio.point_cleanup import CleanupConfig
-from o3drf_nerfstudio.surface_query import SurfacePoints, segment_queries, select_relevant, surface_points
+from o3drf_nerfstudio.query_types import SurfacePoints
+from o3drf_nerfstudio.surface_query import segment_queries, select_relevant, surface_points
 
 MEDIAN_DEPTH = 4.0
 EXPECTED_DEPTH = 2.5

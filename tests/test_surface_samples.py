@@ -65,7 +65,7 @@ def test_bad_opacities_and_shapes_are_named():
 
 
 def test_a_non_positive_mesh_sample_radius_is_named():
-    from o3drf_nerfstudio.surface_query import SurfacePoints
+    from o3drf_nerfstudio.query_types import SurfacePoints
 
     segmented = SurfacePoints(torch.zeros(1, 3), torch.zeros(1, 3), torch.zeros(1, 3), torch.zeros(1, dtype=torch.long))
     params = {"means": torch.zeros(1, 3), "quats": torch.tensor([[1.0, 0, 0, 0]]), "scales": torch.zeros(1, 3),

@@ -1,0 +1,72 @@
+"""What both o3drf models offer the viewer, the exporter and the evaluators: one query protocol, one mixin.
+
+``O3DRFModel`` (NeRF) and ``O3DRFSplatModel`` (3DGS) both inherit ``QueryModel``: the texts and the viewer panel
+are set up the same way, and everything that queries a trained run (``o3drf_eval.export.LoadedScene``, the viewer's
+3D segment, the evaluators) goes through the methods below, so no caller asks which method a model is except for
+the paper's threshold (``o3drf_method``).
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable, Sequence
+from typing import ClassVar, Literal
+
+import torch
+from jaxtyping import Float
+
+from o3drf_nerfstudio.encoders.base import ImageTextEncoder
+from o3drf_nerfstudio.point_cleanup import CleanupConfig
+from o3drf_nerfstudio.queries import QueryTexts
+from o3drf_nerfstudio.query_types import SurfacePoints
+from o3drf_nerfstudio.viewer_panel import QueryPanel, QueryViewMixin
+
+
+class QueryModel(QueryViewMixin, abc.ABC):
+    """The query protocol; a model calls ``setup_queries`` in ``populate_modules`` and implements the rest."""
+
+    o3drf_method: ClassVar[Literal["nerf", "splat"]]
+    """The method's key in the paper's tables (``paper_constants.paper_threshold``)."""
+    pool_is_costly: ClassVar[bool]
+    """Whether ``query_pool`` is worth caching on disk (a NeRF casts rays; a splat's pool is its Gaussians)."""
+    texts: QueryTexts
+    viewer_panel: QueryPanel
+
+    def setup_queries(self, canonical_phrases: Sequence[str], composite_threshold: float) -> None:
+        """The model's query texts and its viewer panel (query box, threshold slider, canonical phrases)."""
+        self.texts = QueryTexts(canonical=tuple(canonical_phrases), threshold=composite_threshold)
+        self.viewer_panel = QueryPanel(self.texts, method=f"o3drf-{self.o3drf_method}")
+
+    def set_text_encoder_factory(self, factory: Callable[[], ImageTextEncoder]) -> None:
+        """How to build the text encoder when a query first needs it (never at construction)."""
+        self.texts.encoder_factory = factory
+
+    def set_queries(self, queries: Sequence[str] | str) -> None:
+        """The texts the next renders show relevancy maps for (``;``-separated in a string)."""
+        self.texts.set_queries(queries)
+
+    @abc.abstractmethod
+    def relevancy_at_points(
+        self, points: Float[torch.Tensor, "N 3"], queries: Sequence[str]
+    ) -> Float[torch.Tensor, "Q N"]:
+        """Paper eq. 3 at world points (dataparser frame), for a batch of query texts at once."""
+
+    @abc.abstractmethod
+    def query_pool(self, cameras, num_rays: int, seed: int = 0, crop=None) -> SurfacePoints:
+        """The query-independent candidates of a 3D query inside the optional oriented box ``crop``."""
+
+    @abc.abstractmethod
+    def segment_queries(
+        self,
+        pool: SurfacePoints,
+        queries: Sequence[str],
+        threshold: float,
+        num_points: int,
+        seed: int = 0,
+        cleanup: CleanupConfig | None = None,
+    ) -> dict[str, SurfacePoints]:
+        """Each query's segmented points from a ``query_pool``, all queries scored in one batched call."""
+
+    @abc.abstractmethod
+    def mesh_input(self, segmented: SurfacePoints, num_points: int, seed: int = 0) -> SurfacePoints:
+        """The points the export protocol meshes for a query's segmented points."""
