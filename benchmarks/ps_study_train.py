@@ -36,6 +36,7 @@ from ps_study_jobs import (
 from ps_study_storage import JobPoints, bundle_of, bundle_path, pack, write_bundle
 
 from o3drf_eval.atomic import write_text_atomic
+from o3drf_eval.metrics2d import mean_of_defined
 from o3drf_nerfstudio.paper_constants import PAPER_NERF_THRESHOLD, PAPER_NUM_POINTS
 
 LOGGER = logging.getLogger(__name__)
@@ -101,14 +102,14 @@ def _two_d_scores(samples) -> dict[str, object]:
         entry = by_class.setdefault(sample.query, {"iou": [], "ap": []})
         entry["iou"].append(sample.iou)
         entry["ap"].append(sample.ap)
-    mean = lambda values: float(np.nanmean(values)) if np.isfinite(values).any() else float("nan")  # noqa: E731
     return {
-        "miou": mean([s.iou for s in samples]),
-        "map": mean([s.ap for s in samples]),
+        "miou": mean_of_defined([s.iou for s in samples]),
+        "map": mean_of_defined([s.ap for s in samples]),
         "samples": len(samples),
         "per_class": {
-            name: {"iou": mean(v["iou"]), "ap": mean(v["ap"]), "views": len(v["iou"])} for name, v in by_class.items()
-        },  # fmt: skip
+            name: {"iou": mean_of_defined(v["iou"]), "ap": mean_of_defined(v["ap"]), "views": len(v["iou"])}
+            for name, v in by_class.items()
+        },
     }
 
 

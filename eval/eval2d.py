@@ -27,7 +27,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from o3drf_eval.datasets.lerf_ovs import read_lerf_labels
 from o3drf_eval.datasets.ovs3d import read_ovs3d_views
-from o3drf_eval.metrics2d import EmptyMaskWarning, average_precision, relevancy_iou
+from o3drf_eval.metrics2d import EmptyMaskWarning, average_precision, mean_of_defined, relevancy_iou
 from o3drf_eval.paper_results import LERF_MIOU_MAP, METHOD_NAMES, OVS3D_MIOU_MAP
 from o3drf_eval.reports import (
     MissingInputError,
@@ -88,8 +88,7 @@ class Scene2DScore:
 
     def mean(self, metric: Literal["iou", "ap"]) -> float:
         """Mean over the samples where the metric is defined (NaN when none is)."""
-        values = [getattr(sample, metric) for sample in self.samples if not math.isnan(getattr(sample, metric))]
-        return float(np.mean(values)) if values else math.nan
+        return mean_of_defined([getattr(sample, metric) for sample in self.samples])
 
     @property
     def num_undefined(self) -> int:

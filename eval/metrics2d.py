@@ -8,6 +8,7 @@ Undefined samples (IoU with an empty prediction and an empty mask, AP with an em
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Sequence
 
@@ -41,14 +42,6 @@ def relevancy_iou(relevancy: Float[np.ndarray, "H W"], gt_mask: Bool[np.ndarray,
     return mask_iou(threshold_relevancy(relevancy, threshold), gt_mask)
 
 
-def mean_iou(
-    relevancies: Sequence[Float[np.ndarray, "H W"]], gt_masks: Sequence[Bool[np.ndarray, "H W"]], threshold: float
-) -> float:
-    """Mean of :func:`relevancy_iou` over (query, view) samples, NaN samples left out."""
-    _check_paired(relevancies, gt_masks)
-    return _mean_of_defined([relevancy_iou(r, m, threshold) for r, m in zip(relevancies, gt_masks, strict=True)])
-
-
 def average_precision(scores: Float[np.ndarray, "H W"], gt_mask: Bool[np.ndarray, "H W"]) -> float:
     """Non-interpolated average precision of per-pixel scores ranking the ground-truth pixels first.
 
@@ -80,27 +73,14 @@ def average_precision(scores: Float[np.ndarray, "H W"], gt_mask: Bool[np.ndarray
     return float(precision_at_group_end[sorted_positives].sum() / num_positives)
 
 
-def mean_average_precision(
-    scores: Sequence[Float[np.ndarray, "H W"]], gt_masks: Sequence[Bool[np.ndarray, "H W"]]
-) -> float:
-    """Mean of :func:`average_precision` over (query, view) samples, NaN samples left out."""
-    _check_paired(scores, gt_masks)
-    return _mean_of_defined([average_precision(s, m) for s, m in zip(scores, gt_masks, strict=True)])
+def mean_of_defined(values: Sequence[float]) -> float:
+    """The mean of a metric over (query, view) samples, the undefined (NaN) ones left out; NaN when none is defined.
 
-
-def _mean_of_defined(values: list[float]) -> float:
-    defined = [v for v in values if not np.isnan(v)]
-    if not defined:
-        warnings.warn(f"all {len(values)} samples are undefined (NaN): the mean is NaN", EmptyMaskWarning, stacklevel=3)
-        return float("nan")
-    return float(np.mean(defined))
-
-
-def _check_paired(maps: Sequence, masks: Sequence) -> None:
-    if len(maps) != len(masks):
-        raise ValueError(f"got {len(maps)} score maps but {len(masks)} ground-truth masks; they must pair up")
-    if len(maps) == 0:
-        raise ValueError("no (query, view) samples to average")
+    The paper's mIoU and mAP are this mean of :func:`relevancy_iou` and :func:`average_precision`; the evaluators
+    keep the per-sample values (their reports list them and count the undefined ones).
+    """
+    defined = [v for v in values if not math.isnan(v)]
+    return float(np.mean(defined)) if defined else math.nan
 
 
 def _as_scores(scores: np.ndarray, name: str) -> np.ndarray:

@@ -10,8 +10,7 @@ from o3drf_eval.metrics2d import (
     EmptyMaskWarning,
     average_precision,
     mask_iou,
-    mean_average_precision,
-    mean_iou,
+    mean_of_defined,
     relevancy_iou,
     threshold_relevancy,
 )
@@ -50,10 +49,11 @@ def test_mean_iou_over_samples_skips_undefined_ones():
     everything = np.ones((2, 2))  # all 4 pixels predicted, 1 true: IoU 0.25
     one_pixel = np.array([[True, False], [False, False]])
     nothing = np.zeros((2, 2))  # nothing predicted, nothing true: undefined
-    assert mean_iou([first, everything], [GT, one_pixel], threshold=0.55) == pytest.approx(0.375)
+    defined = [relevancy_iou(first, GT, 0.55), relevancy_iou(everything, one_pixel, 0.55)]
+    assert mean_of_defined(defined) == pytest.approx(0.375)
     with pytest.warns(EmptyMaskWarning, match="empty"):
-        value = mean_iou([first, everything, nothing], [GT, one_pixel, np.zeros((2, 2), bool)], threshold=0.55)
-    assert value == pytest.approx(0.375)
+        undefined = relevancy_iou(nothing, np.zeros((2, 2), bool), 0.55)
+    assert mean_of_defined([*defined, undefined]) == pytest.approx(0.375)
 
 
 def test_average_precision_by_hand():
@@ -101,13 +101,12 @@ def test_mean_average_precision_skips_empty_masks():
     scores_b = np.array([[0.9, 0.5], [0.5, 0.1]])
     gt_b = np.array([[0, 1], [0, 1]], dtype=bool)  # AP 5/12
     expected = (34 / 45 + 5 / 12) / 2
-    assert mean_average_precision([scores_a, scores_b], [gt_a, gt_b]) == pytest.approx(expected, abs=1e-15)
+    defined = [average_precision(scores_a, gt_a), average_precision(scores_b, gt_b)]
+    assert mean_of_defined(defined) == pytest.approx(expected, abs=1e-15)
     with pytest.warns(EmptyMaskWarning):
-        value = mean_average_precision([scores_a, scores_b, scores_b], [gt_a, gt_b, np.zeros((2, 2), bool)])
-    assert value == pytest.approx(expected, abs=1e-15)
-    with pytest.warns(EmptyMaskWarning) as caught:
-        assert np.isnan(mean_average_precision([scores_b], [np.zeros((2, 2), bool)]))
-    assert any("all 1 samples" in str(warning.message) for warning in caught)
+        undefined = average_precision(scores_b, np.zeros((2, 2), bool))
+    assert mean_of_defined([*defined, undefined]) == pytest.approx(expected, abs=1e-15)
+    assert np.isnan(mean_of_defined([undefined])) and np.isnan(mean_of_defined([]))
 
 
 def test_bad_inputs_raise():
@@ -119,7 +118,3 @@ def test_bad_inputs_raise():
         average_precision(np.array([[np.nan, 1.0]]), np.array([[True, False]]))
     with pytest.raises(ValueError, match="0/1"):
         mask_iou(np.array([[0.5, 1.0]]), np.array([[True, False]]))
-    with pytest.raises(ValueError, match="pair up"):
-        mean_iou([np.zeros((2, 2))], [], threshold=0.5)
-    with pytest.raises(ValueError, match="no \\(query, view\\) samples"):
-        mean_average_precision([], [])
