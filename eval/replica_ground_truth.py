@@ -137,6 +137,7 @@ class ReplicaGroundTruthCommand(ReplicaGroundTruthOptions):
     score a mesh with ``o3drf-eval f1``."""
 
     scene: str = "office0"
+    """The Replica scene (its folder under the Replica root)."""
     out: Path = Path("replica_gt")
     """Output folder (the meshes go to <out>/<scene>/)."""
 

@@ -37,10 +37,15 @@ class BackendsConfig:
     """Where targets are cached; default ``<dataset>/.o3drf_cache``. Entries are keyed by image bytes and
     backend settings, so one folder serves several configurations."""
     sam: SAMSegmenterConfig = field(default_factory=SAMSegmenterConfig)
+    """SAM's settings (``segmenter sam``)."""
     openclip: OpenCLIPEncoderConfig = field(default_factory=OpenCLIPEncoderConfig)
+    """OpenCLIP's settings (``image-text-encoder openclip``)."""
     dino: DINOExtractorConfig = field(default_factory=DINOExtractorConfig)
+    """DINO's settings (``dense-features dino``)."""
     label_segmenter: LabelSegmenterConfig = field(default_factory=LabelSegmenterConfig)
+    """The synthetic scene's segmenter (``segmenter labels``)."""
     label_encoder: LabelEncoderConfig = field(default_factory=LabelEncoderConfig)
+    """The synthetic scene's encoder (``image-text-encoder labels``)."""
     label_supervision: Supervision = "clean"
     """The label backends' supervision: ``clean`` (exact masks, one exact vector per class) or ``realistic``
     (SAM-like mask errors and CLIP-like embeddings, tuned by the ``label-segmenter.*`` / ``label-encoder.*``

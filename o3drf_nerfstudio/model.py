@@ -41,14 +41,25 @@ class O3DRFModelConfig(NerfactoModelConfig):
     num_language_samples: int = 24
     """The top-k samples by weight on which the language field is evaluated (LERF's choice)."""
     language_loss_mult: float = 0.1
+    """Weight of the language loss (point-wise or rendered, per ``language_loss``) in the total loss."""
     dino_loss_mult: float = 1.0
+    """Weight of the DINO regulariser in the total loss (no effect with ``--pipeline.backends.dense-features
+    none``)."""
     language_num_levels: int = 16
+    """Levels of the language field's multiresolution hash grid."""
     language_base_res: int = 16
+    """Coarsest resolution of the language field's hash grid."""
     language_max_res: int = 512
+    """Finest resolution of the language field's hash grid."""
     language_log2_hashmap_size: int = 19
+    """log2 of the language field's hash table size per level."""
     language_features_per_level: int = 4
+    """Features per level of the language field's hash grid."""
     language_hidden_dim: int = 256
+    """Width of the language field's hidden layers (the input of its final linear layer unless
+    ``language_bottleneck_dim`` is set)."""
     language_num_layers: int = 3
+    """Layers of the language field's MLP."""
     language_bottleneck_dim: int = 0
     """Width of the input of the field's final linear layer (0: the hidden width, the paper's head). 31 makes every
     embedding lie in a 32-d subspace (o3drf-splat's ``subspace`` mode then renders it exactly in one gsplat pass),

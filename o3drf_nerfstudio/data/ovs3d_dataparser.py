@@ -36,6 +36,7 @@ class OVS3DDataParserConfig(DataParserConfig):
 
     _target: type = field(default_factory=lambda: OVS3DDataParser)
     data: Path = Path("data/3dovs/bed")
+    """The scene folder."""
     images_folder: str = "images"
     """Image folder inside the scene (e.g. images_4 for LLFF's downscaled copies); intrinsics follow its size."""
     eval_mode: Literal["segmentations", "interval", "all"] = "segmentations"
@@ -46,9 +47,13 @@ class OVS3DDataParserConfig(DataParserConfig):
     orientation_method: OrientationMethod = "up"
     """nerfstudio's orientation methods (COLMAP's world has no particular up)."""
     center_method: CenterMethod = "poses"
+    """nerfstudio's centring methods."""
     auto_scale_poses: bool = True
+    """Scale the poses to fit in the unit cube (as nerfstudio's dataparser)."""
     scale_factor: float = 1.0
+    """A further scale applied to the poses."""
     scene_scale: float = 1.0
+    """Half the side of the scene box, in the scaled frame."""
 
 
 @dataclass

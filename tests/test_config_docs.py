@@ -1,0 +1,77 @@
+"""Every field of every o3drf config (what ``ns-train ... --help`` and the o3drf commands' ``--help`` show) has a
+docstring: a field without one is a blank line in the help."""
+
+import ast
+import dataclasses
+import importlib
+import inspect
+import textwrap
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE_DIRS = {"o3drf_nerfstudio": "o3drf_nerfstudio", "o3drf_splat": "o3drf_splat", "o3drf_eval": "eval"}
+CONFIG_SUFFIXES = ("Config", "Args", "Command")
+
+UNDOCUMENTED_YET = {
+    "o3drf_eval.demo.DemoArgs.language_loss",
+    "o3drf_eval.demo.DemoArgs.pitch",
+    "o3drf_eval.demo.DemoArgs.radius",
+}
+"""Fields of ``eval/demo.py`` that still lack a docstring: document them and empty this set."""
+
+
+def _modules() -> list[str]:
+    names = []
+    for package, folder in PACKAGE_DIRS.items():
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            parts = path.relative_to(ROOT / folder).with_suffix("").parts
+            names.append(".".join((package, *parts[:-1])) if parts[-1] == "__init__" else ".".join((package, *parts)))
+    return names
+
+
+def _config_classes() -> list[type]:
+    classes = []
+    for name in _modules():
+        for cls in vars(importlib.import_module(name)).values():
+            if inspect.isclass(cls) and cls.__module__ == name and dataclasses.is_dataclass(cls):
+                if cls.__name__.endswith(CONFIG_SUFFIXES):
+                    classes.append(cls)
+    return classes
+
+
+def undocumented_fields(cls: type) -> list[str]:
+    """Fields declared in ``cls``'s own body (not inherited) with no string literal right after them."""
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    missing = []
+    for statement, following in zip(body, [*body[1:], None], strict=True):
+        if not (isinstance(statement, ast.AnnAssign) and isinstance(statement.target, ast.Name)):
+            continue
+        name = statement.target.id
+        documented = isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant)
+        if not name.startswith("_") and not (documented and isinstance(following.value.value, str)):
+            missing.append(f"{cls.__module__}.{cls.__qualname__}.{name}")
+    return missing
+
+
+def test_the_scan_finds_an_undocumented_field_and_passes_a_documented_one():
+    @dataclasses.dataclass
+    class ExampleConfig:
+        documented: int = 1
+        """Says what it is."""
+        bare: int = 2
+        _private: int = 3
+
+    assert undocumented_fields(ExampleConfig) == [f"{__name__}.{ExampleConfig.__qualname__}.bare"]
+
+
+def test_the_scan_sees_the_configs_that_ns_train_shows():
+    names = {cls.__name__ for cls in _config_classes()}
+    assert {"O3DRFModelConfig", "O3DRFSplatModelConfig", "BackendsConfig", "O3DRFDataManagerConfig"} <= names
+    assert {"ExportArgs", "CleanupConfig", "LabelEncoderConfig", "SAMSegmenterConfig"} <= names
+
+
+@pytest.mark.parametrize("cls", _config_classes(), ids=lambda cls: cls.__qualname__)
+def test_every_config_field_has_a_docstring(cls):
+    assert set(undocumented_fields(cls)) <= UNDOCUMENTED_YET
