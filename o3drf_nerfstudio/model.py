@@ -113,6 +113,8 @@ class O3DRFModel(QueryModel, NerfactoModel):
 
     # --------------------------------------------------------------------------------------------- forward
     def get_outputs(self, ray_bundle: RayBundle):
+        # Adapted from nerfstudio 1.1.5's NerfactoModel.get_outputs (proposal sampling, renders, training-only
+        # outputs), plus the language outputs on the same samples.
         if self.training:
             self.camera_optimizer.apply_to_raybundle(ray_bundle)
         ray_samples: RaySamples

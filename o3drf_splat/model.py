@@ -300,6 +300,8 @@ class O3DRFSplatModel(QueryModel, SplatfactoModel):
         return self._float_channels[1]
 
     def get_outputs(self, camera: Cameras) -> dict[str, torch.Tensor | list]:
+        # Adapted from nerfstudio 1.1.5's SplatfactoModel.get_outputs (camera optimiser, crop box, downscale, SH
+        # degree schedule, RGB+ED), with the language channels rendered in the same rasterization.
         if not isinstance(camera, Cameras):
             raise TypeError(f"o3drf-splat renders Cameras, got {type(camera).__name__}")
         if self.training:

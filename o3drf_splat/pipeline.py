@@ -65,7 +65,9 @@ class O3DRFSplatPipeline(VanillaPipeline):
         local_rank: int = 0,
         grad_scaler: GradScaler | None = None,
     ):
-        Pipeline.__init__(self)  # VanillaPipeline's own __init__ would pass SfM seed points instead of ours
+        # Adapted from nerfstudio 1.1.5's VanillaPipeline.__init__ (same steps), except that the model gets the
+        # Gaussians initialised from the NeRF where VanillaPipeline would pass SfM seed points.
+        Pipeline.__init__(self)
         if test_mode == "val" and config.load_nerf is None:
             raise ValueError("o3drf-splat starts from a trained NeRF: ns-train o3drf-splat --load-nerf PATH/config.yml")
         self.config = config
