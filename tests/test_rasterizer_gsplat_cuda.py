@@ -1,0 +1,158 @@
+"""The pure-torch reference rasterizer against gsplat 1.4.0 on CUDA, forward and backward (gsplat's own test
+pattern: random Gaussians, a few cameras, colours + alpha + depth, the gradients of every input).
+
+gsplat has no CPU kernels, so these tests need a CUDA device: the ``skipif`` below is a hardware gate, not a
+missing feature (on a CPU machine pytest reports them as skipped, not applicable). Both backends go through
+``o3drf_splat.rasterizer.rasterize``, the function the splat model renders with. The tolerances are a few times
+what ``benchmarks/raster_vs_gsplat.py`` measured on an H200 (BENCHMARKS.md, "Reference rasterizer against
+gsplat"): colours max abs / max 2.5e-4 (RGB) to 6.6e-4 (512 channels), alpha max abs 1.9e-4, 2.6e-5 of the
+pixels off by more than 1e-4, no radius differing, gradients' max relative difference 1.9e-5 at most. Depth
+(``RGB+ED``) and the view matrices' gradients were not in that benchmark; their tolerances are this file's first
+guess, to be replaced by what the first GPU run of this file measures.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from o3drf_splat.rasterizer import rasterize
+
+pytestmark = pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="gsplat rasterizes on CUDA only (hardware gate, not a missing feature)"
+)
+
+NUM_GAUSSIANS, WIDTH, HEIGHT, NUM_CAMERAS = 2000, 160, 120, 3
+COLOUR_MAX_REL = 2e-3
+ALPHA_MAX_ABS = 1e-3
+PIXEL_TOLERANCE = 1e-4
+"""Relative difference above which a pixel counts as differing (an alpha-skip or stop flip, not rounding)."""
+MAX_PIXEL_SHARE = 1e-3
+DEPTH_MAX_REL = 1e-3
+"""Depth is compared where both alphas exceed ``DEPTH_MIN_ALPHA`` (it is divided by alpha)."""
+DEPTH_MIN_ALPHA = 0.5
+GRADIENT_MAX_REL = 1e-4
+DEPTH_GRADIENT_MAX_REL = 1e-3
+GEOMETRY = ("means", "quats", "scales", "opacities")
+
+
+def random_gaussians(width: int, channels: int, seed: int) -> dict[str, torch.Tensor]:
+    """Gaussians filling the first camera's frustum at depth 2..10, plus some behind it and off-image (culling),
+    footprints from sub-pixel to tens of pixels; unit-norm features when ``channels`` is wide, RGB when it is 3."""
+    generator = torch.Generator().manual_seed(seed)
+    focal = 0.8 * width
+    depth = torch.empty(NUM_GAUSSIANS).uniform_(-1.0, 10.0, generator=generator)
+    half_extent = torch.tensor([0.75 * WIDTH / focal, 0.75 * HEIGHT / focal])
+    xy = (torch.rand(NUM_GAUSSIANS, 2, generator=generator) * 2 - 1) * half_extent * depth.abs().clamp(min=1.0)[:, None]
+    colors = torch.rand(NUM_GAUSSIANS, channels, generator=generator)
+    return {
+        "means": torch.cat([xy, depth[:, None]], dim=1),
+        "quats": torch.randn(NUM_GAUSSIANS, 4, generator=generator),
+        "scales": torch.exp(torch.empty(NUM_GAUSSIANS, 3).uniform_(-5.0, -2.0, generator=generator)),
+        "opacities": torch.sigmoid(torch.randn(NUM_GAUSSIANS, generator=generator) * 2),
+        "colors": colors if channels == 3 else F.normalize(colors - 0.5, dim=-1),
+    }
+
+
+def cameras(width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``[C, 4, 4]`` world-to-camera matrices (the identity, then rotated and shifted ones) and ``[C, 3, 3]`` K."""
+    viewmats = [torch.eye(4)]
+    for index in range(1, NUM_CAMERAS):
+        angle = 0.15 * index
+        pose = torch.eye(4)
+        pose[:3, :3] = torch.tensor(
+            [[math.cos(angle), 0.0, math.sin(angle)], [0.0, 1.0, 0.0], [-math.sin(angle), 0.0, math.cos(angle)]]
+        )
+        pose[:3, 3] = torch.tensor([-0.3 * index, 0.1 * index, 0.2 * index])
+        viewmats.append(pose)
+    focal = 0.8 * width
+    K = torch.tensor([[focal, 0.0, width / 2], [0.0, focal, height / 2], [0.0, 0.0, 1.0]])
+    return torch.stack(viewmats), K.expand(NUM_CAMERAS, 3, 3).contiguous()
+
+
+def render(backend: str, inputs: dict[str, torch.Tensor], render_mode: str) -> list[tuple]:
+    """``rasterize`` at every camera: ``[(render, alpha, meta)]``."""
+    return [
+        rasterize(
+            backend,
+            **{name: inputs[name] for name in GEOMETRY},
+            colors=inputs["colors"],
+            viewmat=inputs["viewmats"][c : c + 1],
+            K=inputs["Ks"][c : c + 1],
+            width=WIDTH,
+            height=HEIGHT,
+            render_mode=render_mode,
+            channel_chunk=32,
+        )
+        for c in range(NUM_CAMERAS)
+    ]
+
+
+def scene(channels: int) -> dict[str, torch.Tensor]:
+    viewmats, Ks = cameras(WIDTH, HEIGHT)
+    inputs = {**random_gaussians(WIDTH, channels, seed=channels), "viewmats": viewmats, "Ks": Ks}
+    return {name: tensor.cuda() for name, tensor in inputs.items()}
+
+
+def relative_max(reference: torch.Tensor, gsplat: torch.Tensor) -> float:
+    return float((reference - gsplat).abs().max() / gsplat.abs().max().clamp(min=1e-30))
+
+
+@pytest.mark.parametrize("channels", [3, 64])
+def test_forward_colours_alpha_depth_and_radii_match_gsplat(channels):
+    inputs = scene(channels)
+    with torch.no_grad():
+        for (g_render, g_alpha, g_meta), (r_render, r_alpha, r_meta) in zip(
+            render("gsplat", inputs, "RGB+ED"), render("reference", inputs, "RGB+ED"), strict=True
+        ):
+            assert g_render.shape == r_render.shape == (1, HEIGHT, WIDTH, channels + 1)
+            g_colours, r_colours = g_render[..., :channels], r_render[..., :channels]
+            assert relative_max(r_colours, g_colours) < COLOUR_MAX_REL
+            off = (r_colours - g_colours).abs().amax(-1) / g_colours.abs().max()
+            assert float((off > PIXEL_TOLERANCE).float().mean()) < MAX_PIXEL_SHARE
+            assert float((r_alpha - g_alpha).abs().max()) < ALPHA_MAX_ABS
+            opaque = (g_alpha[..., 0] > DEPTH_MIN_ALPHA) & (r_alpha[..., 0] > DEPTH_MIN_ALPHA)
+            assert opaque.float().mean() > 0.05  # the scene covers the image: the depth check is not empty
+            depth_off = (r_render[..., -1] - g_render[..., -1]).abs() / g_render[..., -1].abs().clamp(min=1e-6)
+            assert float((depth_off[opaque] > DEPTH_MAX_REL).float().mean()) < MAX_PIXEL_SHARE
+            assert int((g_meta["radii"] > 0).sum()) > NUM_GAUSSIANS // 4  # most are visible: culling is exercised
+            assert float((g_meta["radii"] != r_meta["radii"]).float().mean()) < MAX_PIXEL_SHARE
+
+
+def gradients(backend: str, inputs: dict[str, torch.Tensor], render_mode: str, leaves: tuple[str, ...]) -> list:
+    """Gradients of a fixed random linear function of every camera's render and alpha with respect to ``leaves``."""
+    generator = torch.Generator(device="cuda").manual_seed(7)
+    leaf = {name: inputs[name].clone().requires_grad_(True) for name in leaves}
+    loss = torch.zeros((), device="cuda")
+    for rendered, alpha, _ in render(backend, {**inputs, **leaf}, render_mode):
+        weights = torch.randn(rendered.shape, device="cuda", generator=generator)
+        alpha_weights = torch.randn(alpha.shape, device="cuda", generator=generator)
+        loss = loss + (rendered * weights).sum() + (alpha * alpha_weights).sum()
+    return list(torch.autograd.grad(loss, [leaf[name] for name in leaves]))
+
+
+def test_backward_of_colours_and_alpha_matches_gsplat():
+    """The benchmark's loss (colours and alpha): gradients of the Gaussians' every input."""
+    inputs = scene(3)
+    leaves = (*GEOMETRY, "colors")
+    for name, g_grad, r_grad in zip(
+        leaves, gradients("gsplat", inputs, "RGB", leaves), gradients("reference", inputs, "RGB", leaves), strict=True
+    ):
+        assert g_grad.abs().max() > 0, name  # a gradient that reached the input
+        assert relative_max(r_grad, g_grad) < GRADIENT_MAX_REL, name
+
+
+def test_backward_through_depth_and_the_view_matrices_matches_gsplat():
+    inputs = scene(3)
+    leaves = (*GEOMETRY, "colors", "viewmats")
+    for name, g_grad, r_grad in zip(
+        leaves,
+        gradients("gsplat", inputs, "RGB+ED", leaves),
+        gradients("reference", inputs, "RGB+ED", leaves),
+        strict=True,
+    ):
+        assert g_grad.abs().max() > 0, name
+        assert relative_max(r_grad, g_grad) < DEPTH_GRADIENT_MAX_REL, name
