@@ -145,16 +145,11 @@ def train_rank(rank: int, world_size: int, config, out: Path) -> None:
 @pytest.fixture(scope="module")
 def ddp_run(tmp_path_factory):
     from o3drf_eval.synthetic.dataset import generate_scene
-    from o3drf_nerfstudio.training import synthetic_config
-    from tests.tiny import tiny_model_config
+    from tests.tiny import tiny_synthetic_config
 
     root = tmp_path_factory.mktemp("ddp")
     data = generate_scene(root / "scene", seed=1, num_views=10, width=32, height=24)
-    config = synthetic_config(data, root / "outputs", steps=STEPS, small=True, embedding_dim=16, rays_per_batch=128)
-    tiny = tiny_model_config()
-    for name in tiny.__dataclass_fields__:
-        if name not in ("language_loss", "_target"):
-            setattr(config.pipeline.model, name, getattr(tiny, name))
+    config = tiny_synthetic_config(data, root / "outputs", steps=STEPS, embedding_dim=16, rays_per_batch=128)
     config.machine.num_devices = WORLD_SIZE
     # what nerfstudio's main() does before it launches the workers
     config.set_timestamp()

@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from o3drf_eval.synthetic.dataset import generate_scene
-from o3drf_nerfstudio.training import synthetic_config, train
-from tests.tiny import tiny_model_config
+from o3drf_nerfstudio.training import train
+from tests.tiny import tiny_synthetic_config
 
 STEPS = 4
 
@@ -18,11 +18,7 @@ STEPS = 4
 def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("smoke")
     data = generate_scene(root / "scene", seed=1, num_views=10, width=32, height=24)
-    config = synthetic_config(data, root / "outputs", steps=STEPS, small=True, embedding_dim=16, rays_per_batch=256)
-    tiny = tiny_model_config()
-    for name in tiny.__dataclass_fields__:
-        if name not in ("language_loss", "_target"):
-            setattr(config.pipeline.model, name, getattr(tiny, name))
+    config = tiny_synthetic_config(data, root / "outputs", steps=STEPS, embedding_dim=16, rays_per_batch=256)
     config_path = train(config)
     return data, config_path
 

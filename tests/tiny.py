@@ -1,35 +1,60 @@
-"""Tiny configurations shared by the CPU tests (the full defaults take ~22 s per iteration here)."""
+"""Tiny configurations shared by the CPU tests, built on the product's recipes (the full defaults take ~22 s per
+iteration here): o3drf-nerf-small's with smaller grids, MLPs and sample counts, applied by ``dataclasses.replace``
+so that a misspelt field is an error."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+from pathlib import Path
+
 from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
+from nerfstudio.engine.trainer import TrainerConfig
 
 from o3drf_nerfstudio.model import O3DRFModelConfig
+from o3drf_nerfstudio.o3drf_config import o3drf_nerf_small_config
+from o3drf_nerfstudio.training import synthetic_config
+
+TINY_MODEL = dict(
+    implementation="torch",
+    num_levels=4,
+    max_res=64,
+    log2_hashmap_size=12,
+    hidden_dim=16,
+    hidden_dim_color=16,
+    num_proposal_samples_per_ray=(16, 8),
+    num_nerf_samples_per_ray=8,
+    proposal_net_args_list=[
+        {"hidden_dim": 8, "log2_hashmap_size": 10, "num_levels": 2, "max_res": 32, "use_linear": False},
+        {"hidden_dim": 8, "log2_hashmap_size": 10, "num_levels": 2, "max_res": 64, "use_linear": False},
+    ],
+    language_num_levels=4,
+    language_max_res=64,
+    language_log2_hashmap_size=12,
+    language_features_per_level=2,
+    language_hidden_dim=16,
+    language_num_layers=2,
+    num_language_samples=4,
+    eval_num_rays_per_chunk=1024,
+    # A run of a few steps must see opaque geometry from the start: nerfacto's initial density and proposal
+    # schedule (o3drf-nerf's 0.01 initial density leaves a 4-step field transparent).
+    average_init_density=1.0,
+    proposal_warmup=5000,
+    proposal_weights_anneal_max_num_iters=1000,
+)
+"""The model fields the tests change from o3drf-nerf-small's."""
 
 
 def tiny_model_config(**overrides) -> O3DRFModelConfig:
-    settings = dict(
-        implementation="torch",
-        num_levels=4,
-        max_res=64,
-        log2_hashmap_size=12,
-        hidden_dim=16,
-        hidden_dim_color=16,
-        num_proposal_samples_per_ray=(16, 8),
-        num_nerf_samples_per_ray=8,
-        proposal_net_args_list=[
-            {"hidden_dim": 8, "log2_hashmap_size": 10, "num_levels": 2, "max_res": 32, "use_linear": False},
-            {"hidden_dim": 8, "log2_hashmap_size": 10, "num_levels": 2, "max_res": 64, "use_linear": False},
-        ],
-        language_num_levels=4,
-        language_max_res=64,
-        language_log2_hashmap_size=12,
-        language_features_per_level=2,
-        language_hidden_dim=16,
-        language_num_layers=2,
-        num_language_samples=4,
-        eval_num_rays_per_chunk=1024,
-        camera_optimizer=CameraOptimizerConfig(mode="off"),
+    """o3drf-nerf-small's model at test size, with fixed cameras (the synthetic poses are exact)."""
+    small = o3drf_nerf_small_config().pipeline.model
+    return replace(small, **{**TINY_MODEL, "camera_optimizer": CameraOptimizerConfig(mode="off"), **overrides})
+
+
+def tiny_synthetic_config(
+    data: Path, output_dir: Path, steps: int, embedding_dim: int, rays_per_batch: int
+) -> TrainerConfig:
+    """``training.synthetic_config`` (o3drf-nerf-small on a synthetic scene) with the model at test size."""
+    config = synthetic_config(
+        data, output_dir, steps=steps, small=True, embedding_dim=embedding_dim, rays_per_batch=rays_per_batch
     )
-    settings.update(overrides)
-    return O3DRFModelConfig(**settings)
+    return replace(config, pipeline=replace(config.pipeline, model=replace(config.pipeline.model, **TINY_MODEL)))
