@@ -1,6 +1,6 @@
 """An on-disk cache of a NeRF's query pool (the surface points every 3D query scores), next to the run.
 
-Casting the default 2^20 rays takes 9-12 minutes on a CPU, and every ``o3drf-export`` / ``o3drf-eval replica``
+Casting the default 2^20 rays takes minutes on a CPU, and every ``o3drf-export`` / ``o3drf-eval replica``
 call needs the same pool. It is stored as ``<run folder>/query_pool_cache/<key digest>.npz`` and keyed by
 everything it depends on: the checkpoint file (name, size, modification time), the run's config.yml, the
 training cameras, the pool-building code, the number of rays and the seed. A file is written atomically,

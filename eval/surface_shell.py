@@ -105,7 +105,7 @@ def _candidate_indices(vertices: np.ndarray, faces: np.ndarray, grid: RegularGri
     point x lies within 0.5 pitch of a sample s. A grid point q within the half-width of x then has
     ``|q - s| <= (0.9 + 0.5) pitch`` on each axis, and s's nearest grid point n is within 0.5 of s on each
     axis: ``|q - n| <= 1.9`` steps, i.e. at most 1 step on each axis (q, n are integers). (trimesh's
-    ``subdivide_to_size`` gives the same vertices but took 80 of 140 s on a 5 x 4 x 2.6 m room at 1 cm.)
+    ``subdivide_to_size`` gives the same vertices, several times more slowly.)
     """
     pitch, origin = grid.pitch, np.asarray(grid.origin)
     shape = np.asarray(grid.shape, dtype=np.int64)

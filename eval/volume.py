@@ -45,8 +45,8 @@ INSIDE_WINDING_THRESHOLD = 0.5
 DEFAULT_CHUNK_SIZE = 1 << 20
 """Points per winding-number / distance / KD-tree batch: about 25 MB of float64 coordinates."""
 DEFAULT_MAX_GRID_POINTS = 200_000_000
-"""Grid points one volume F1 may test (about 3 minutes of winding numbers on one core; a 6 x 5 x 3 m room at
-1 cm is 9e7)."""
+"""Grid points one volume F1 may test (a 6 x 5 x 3 m room at 1 cm is 9e7; the cost: BENCHMARKS.md, "Volume F1
+with the surface shell")."""
 MIN_STEPS_ACROSS = 4
 """A ground-truth mesh must span at least this many pitches along its longest side to be resolved at all."""
 

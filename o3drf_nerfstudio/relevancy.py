@@ -51,7 +51,7 @@ def relevancy_by_margins(
 
     ``relevancy`` takes this path for half-precision CUDA embeddings (baked fp16 features): the margins are small
     numbers that fp16 keeps to ~1e-4, where raw similarities near 0.5-1 would each lose up to 2.4e-4, and the
-    1M-feature 3D query drops from 3.3 ms to 0.7 ms on an H200 (BENCHMARKS.md).
+    3D query over a million baked features is faster (BENCHMARKS.md, "Bake and 3D query").
     """
     flat = embeddings.reshape(-1, embeddings.shape[-1])
     differences = (positives.float()[:, None, :] - negatives.float()[None, :, :]).reshape(-1, positives.shape[1])

@@ -37,7 +37,7 @@ LOGGER = logging.getLogger(__name__)
 PANEL_EXTENSIONS_GROUP = "o3drf.viewer_panels"
 """Entry points ``name = "module:function"``; each function is called with the set-up ``QueryPanel``."""
 SLOW_FRAME_S = 1.0
-"""A frame still rendering after this long gets a notification (a NeRF frame on a CPU takes about a minute)."""
+"""A frame still rendering after this long gets a notification (a NeRF frame on a CPU takes far longer)."""
 PANEL_ORDER = -1.0
 """viser orders siblings by this; nerfstudio's Control-tab elements take the positive orders of its counter."""
 EXTENSION_ORDERS = (10.0, 20.0)

@@ -19,7 +19,8 @@ from typing import Any
 import torch.distributed as dist
 
 SHARD_WAIT_TIMEOUT = timedelta(hours=6)
-"""How long a rank waits for the others at a barrier (a shard of SAM ViT-H images takes ~1 s per image on a GPU)."""
+"""How long a rank waits for the others at a barrier: a shard of SAM ViT-H images takes long (its time per image:
+BENCHMARKS.md, "Preprocessing throughput")."""
 TORCHRUN_VARIABLES = ("RANK", "LOCAL_RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT")
 
 
