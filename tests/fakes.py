@@ -1,4 +1,4 @@
-"""Keeping the tests' stand-ins honest: a fake's methods must take exactly the real methods' parameters."""
+"""Keeping the tests honest: fakes that take the real methods' parameters, scores checked against their parts."""
 
 import inspect
 
@@ -9,3 +9,8 @@ def assert_same_parameters(fake: type, real: type, *methods: str) -> None:
         expected = [(p.name, p.kind, p.default) for p in inspect.signature(getattr(real, name)).parameters.values()]
         actual = [(p.name, p.kind, p.default) for p in inspect.signature(getattr(fake, name)).parameters.values()]
         assert actual == expected, f"{fake.__name__}.{name} drifted from {real.__name__}.{name}"
+
+
+def harmonic_mean(precision: float, recall: float) -> float:
+    """F1 worked from a report's own precision and recall (0 when both are 0), to check the F1 it reports."""
+    return 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)

@@ -3,11 +3,13 @@
 import json
 from pathlib import Path
 
+import pytest
 import yaml
 from PIL import Image
 
 from o3drf_eval.demo import DemoArgs, run
 from o3drf_eval.synthetic.room import CLASS_NAMES
+from tests.fakes import harmonic_mean
 
 
 def test_room_demo_from_a_relative_folder_and_export_from_another(tmp_path, monkeypatch):
@@ -38,7 +40,7 @@ def test_room_demo_from_a_relative_folder_and_export_from_another(tmp_path, monk
     nerf = on_disk["nerf"]
     assert sorted(nerf["per_class"]) == sorted(CLASS_NAMES)  # one score per Replica class, wall-plug included
     for score in nerf["per_class"].values():
-        assert 0.0 <= score["f1"] <= 1.0
+        assert score["f1"] == pytest.approx(harmonic_mean(score["precision"], score["recall"]), abs=1e-9)
     assert abs(nerf["mean_f1"] - sum(s["f1"] for s in nerf["per_class"].values()) / len(CLASS_NAMES)) < 1e-9
     pool = nerf["surface"]["pool_distance"]
     # Three iterations leave the field nearly transparent: the pool may be empty, and then says so.

@@ -2,9 +2,11 @@
 
 import json
 
+import pytest
 from PIL import Image
 
 from o3drf_eval.demo import DemoArgs, run
+from tests.fakes import harmonic_mean
 
 
 def test_short_demo_writes_a_valid_report(tmp_path):
@@ -33,7 +35,8 @@ def test_short_demo_writes_a_valid_report(tmp_path):
         per_class = on_disk[method]["per_class"]
         assert set(per_class) == evaluated
         for score in per_class.values():
-            assert 0.0 <= score["precision"] <= 1.0 and 0.0 <= score["recall"] <= 1.0 and 0.0 <= score["f1"] <= 1.0
+            assert score["f1"] == pytest.approx(harmonic_mean(score["precision"], score["recall"]), abs=1e-9)
+            assert 0.0 <= score["precision"] <= 1.0 and 0.0 <= score["recall"] <= 1.0
         assert abs(on_disk[method]["mean_f1"] - sum(s["f1"] for s in per_class.values()) / len(per_class)) < 1e-9
     assert on_disk["nerf"]["threshold"] == 0.55 and on_disk["splat"]["threshold"] == 0.6
     assert on_disk["splat"]["num_gaussians"] == 400

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tests.fakes import harmonic_mean
 from tests.test_benchmarks_smoke import load  # also puts benchmarks/ on the import path
 
 
@@ -78,7 +79,8 @@ def test_gpu_e2e_runs_both_initialisations_and_scores_their_points_on_the_cpu(tm
     for method in methods:
         per_class = scored["methods"][method]["per_class"]
         assert set(per_class) == set(result[method]["per_class"])
-        assert all(0.0 <= s["f1"] <= 1.0 for s in per_class.values())
+        for s in per_class.values():
+            assert s["f1"] == pytest.approx(harmonic_mean(s["precision"], s["recall"]), abs=1e-9)
         assert scored["methods"][method]["mean_f1"] == pytest.approx(np.mean([s["f1"] for s in per_class.values()]))
         for name, s in per_class.items():
             assert s["points"] == result[method]["per_class"][name]["kept"]

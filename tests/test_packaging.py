@@ -44,8 +44,18 @@ def test_ns_train_lists_the_method_and_its_flags():
         assert flag in method_help
 
 
-def test_console_scripts_are_declared():
+def test_every_command_is_declared_resolves_and_is_documented():
+    """Each module with an ``entrypoint`` is a console script, each script's target is a callable, and the README's
+    command table names each script."""
     scripts = _pyproject()["project"]["scripts"]
-    assert {"o3drf-demo", "o3drf-synth", "o3drf-export", "o3drf-eval", "o3drf-targets"} <= set(scripts)
-    module, function = scripts["o3drf-targets"].split(":")
-    assert callable(getattr(importlib.import_module(module), function))
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    with_entrypoint = set()
+    for name, folder in PACKAGE_DIRS.items():
+        for path in (ROOT / folder).rglob("*.py"):
+            if "\ndef entrypoint(" in path.read_text(encoding="utf-8"):
+                with_entrypoint.add(".".join((name, *path.relative_to(ROOT / folder).with_suffix("").parts)))
+    assert with_entrypoint == {target.split(":")[0] for target in scripts.values()}
+    for script, target in scripts.items():
+        module, function = target.split(":")
+        assert callable(getattr(importlib.import_module(module), function)), script
+        assert f"| `{script}` |" in readme, f"{script} is not in the README's command table"
