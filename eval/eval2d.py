@@ -240,6 +240,23 @@ def _evaluate(
     return Scene2DScore(title, scene, model.method, threshold, samples), write(samples, complete=True)
 
 
+def _evaluate_and_summarise(
+    dataset: Literal["lerf", "3dovs"],
+    title: str,
+    scene: str,
+    command: LerfCommand | OVS3DCommand,
+    views: Sequence[LabelledView],
+    paper: dict[str, dict[str, tuple[float, float]]],
+) -> int:
+    """A 2D command's scoring and printed summary; its exit status (2 with the message on bad input)."""
+    try:
+        score, report = _evaluate(dataset, title, scene, command.load_config, views, command.threshold, command.out)
+    except MissingInputError as error:
+        return fail(str(error))
+    _print_summary(score, paper, report)
+    return 0
+
+
 @dataclass(kw_only=True)
 class LerfCommand:
     """mIoU / mAP of a trained model on one LERF scene, against LERF-OVS (LangSplat format) masks."""
@@ -266,12 +283,7 @@ class LerfCommand:
         if not views:
             return fail(f"the label files in {self.labels_root} hold no objects")
         scene = self.scene or self.labels_root.name
-        try:
-            score, report = _evaluate("lerf", "LERF", scene, self.load_config, views, self.threshold, self.out)
-        except MissingInputError as error:
-            return fail(str(error))
-        _print_summary(score, LERF_MIOU_MAP, report)
-        return 0
+        return _evaluate_and_summarise("lerf", "LERF", scene, self, views, LERF_MIOU_MAP)
 
 
 @dataclass(kw_only=True)
@@ -302,9 +314,4 @@ class OVS3DCommand:
         except (MissingInputError, FileNotFoundError, ValueError) as error:
             return fail(str(error))
         scene = self.scene or self.scene_root.name
-        try:
-            score, report = _evaluate("3dovs", "3D-OVS", scene, self.load_config, views, self.threshold, self.out)
-        except MissingInputError as error:
-            return fail(str(error))
-        _print_summary(score, OVS3D_MIOU_MAP, report)
-        return 0
+        return _evaluate_and_summarise("3dovs", "3D-OVS", scene, self, views, OVS3D_MIOU_MAP)

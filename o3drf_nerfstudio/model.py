@@ -23,8 +23,7 @@ from o3drf_nerfstudio.losses import (
     rendered_language_loss,
 )
 from o3drf_nerfstudio.offline import deferred_lpips
-from o3drf_nerfstudio.paper_constants import DEFAULT_CANONICAL_PHRASES, PAPER_NERF_THRESHOLD, PAPER_NUM_POINTS
-from o3drf_nerfstudio.point_cleanup import CleanupConfig
+from o3drf_nerfstudio.paper_constants import DEFAULT_CANONICAL_PHRASES, PAPER_NERF_THRESHOLD
 from o3drf_nerfstudio.queries import relevancy_images, relevancy_outputs
 from o3drf_nerfstudio.query_model import QueryModel
 from o3drf_nerfstudio.query_types import SurfacePoints
@@ -254,27 +253,9 @@ class O3DRFModel(QueryModel, NerfactoModel):
 
         return surface_points(self, cameras, num_rays=num_rays, seed=seed, crop=crop)
 
-    def segment_queries(
-        self,
-        pool: SurfacePoints,
-        queries: Sequence[str],
-        threshold: float = PAPER_NERF_THRESHOLD,
-        num_points: int = PAPER_NUM_POINTS,
-        seed: int = 0,
-        cleanup: CleanupConfig | None = None,
-    ) -> dict[str, SurfacePoints]:
-        """Each query's segmented surface points from a ``query_pool`` (``surface_query.segment_queries``)."""
-        from o3drf_nerfstudio.surface_query import segment_queries
-
-        return segment_queries(
-            lambda texts: self.relevancy_at_points(pool.points, texts),
-            pool,
-            queries,
-            threshold=threshold,
-            num_points=num_points,
-            seed=seed,
-            cleanup=cleanup,
-        )
+    def pool_relevancy(self, pool: SurfacePoints, queries: Sequence[str]) -> Float[torch.Tensor, "Q N"]:
+        """The field's relevancy at the pool's surface points."""
+        return self.relevancy_at_points(pool.points, queries)
 
     def mesh_input(self, segmented: SurfacePoints, num_points: int, seed: int = 0) -> SurfacePoints:
         """A NeRF's segmented surface points are what the export protocol meshes, as they are."""

@@ -48,13 +48,8 @@ class O3DRFPipeline(VanillaPipeline):
             raise TypeError(f"o3drf-nerf needs an O3DRFDataManagerConfig, got {type(config.datamanager).__name__}")
         config.datamanager.backends = config.backends
         # Adapted from nerfstudio 1.1.5's VanillaPipeline.__init__ (same steps, same DDP settings), except that DDP
-        # gets device_ids only on CUDA: torch refuses them for a CPU module, which a gloo run on CPUs has.
-        Pipeline.__init__(self)
-        self.config = config
-        self.test_mode = test_mode
-        self.datamanager = config.datamanager.setup(
-            device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank
-        )
+        # gets device_ids only on CUDA (``distribute_model``).
+        start_pipeline(self, config, device, test_mode, world_size, local_rank)
         metadata = self.datamanager.train_dataparser_outputs.metadata
         seed_points = (metadata["points3D_xyz"], metadata["points3D_rgb"]) if "points3D_xyz" in metadata else None
         self.datamanager.to(device)
@@ -68,13 +63,38 @@ class O3DRFPipeline(VanillaPipeline):
             seed_points=seed_points,
         )
         self.model.to(device)
-        self.world_size = world_size
-        if world_size > 1:
-            on_cuda = str(device).startswith("cuda")
-            device_ids = [local_rank] if on_cuda else None
-            self._model = typing.cast(Model, DDP(self._model, device_ids=device_ids, find_unused_parameters=True))
-            if on_cuda:
-                dist.barrier(device_ids=device_ids)
-            else:
-                dist.barrier()
+        distribute_model(self, device, world_size, local_rank)
         self.model.set_text_encoder_factory(partial(config.backends.make_image_text_encoder, str(device)))
+
+
+def start_pipeline(
+    pipeline: VanillaPipeline,
+    config: VanillaPipelineConfig,
+    device: str,
+    test_mode: Literal["test", "val", "inference"],
+    world_size: int,
+    local_rank: int,
+) -> None:
+    """The first steps of nerfstudio 1.1.5's ``VanillaPipeline.__init__`` (both o3drf pipelines take them): the base
+    module, the config, the datamanager."""
+    Pipeline.__init__(pipeline)
+    pipeline.config = config
+    pipeline.test_mode = test_mode
+    pipeline.datamanager = config.datamanager.setup(
+        device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank
+    )
+
+
+def distribute_model(pipeline: VanillaPipeline, device: str, world_size: int, local_rank: int) -> None:
+    """The last steps of nerfstudio 1.1.5's ``VanillaPipeline.__init__``: under several ranks the model is wrapped in
+    DDP and the ranks wait for each other. DDP gets ``device_ids`` only on CUDA: torch refuses them for a CPU
+    module, which a gloo run on CPUs has."""
+    pipeline.world_size = world_size
+    if world_size > 1:
+        on_cuda = str(device).startswith("cuda")
+        device_ids = [local_rank] if on_cuda else None
+        pipeline._model = typing.cast(Model, DDP(pipeline._model, device_ids=device_ids, find_unused_parameters=True))
+        if on_cuda:
+            dist.barrier(device_ids=device_ids)
+        else:
+            dist.barrier()

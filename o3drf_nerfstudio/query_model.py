@@ -16,9 +16,11 @@ import torch
 from jaxtyping import Float
 
 from o3drf_nerfstudio.encoders.base import ImageTextEncoder
+from o3drf_nerfstudio.paper_constants import PAPER_NUM_POINTS, paper_threshold
 from o3drf_nerfstudio.point_cleanup import CleanupConfig
 from o3drf_nerfstudio.queries import QueryTexts
 from o3drf_nerfstudio.query_types import SurfacePoints
+from o3drf_nerfstudio.surface_query import segment_queries
 from o3drf_nerfstudio.viewer_panel import QueryPanel, QueryViewMixin
 
 
@@ -56,16 +58,32 @@ class QueryModel(QueryViewMixin, abc.ABC):
         """The query-independent candidates of a 3D query inside the optional oriented box ``crop``."""
 
     @abc.abstractmethod
+    def pool_relevancy(self, pool: SurfacePoints, queries: Sequence[str]) -> Float[torch.Tensor, "Q N"]:
+        """Every query's relevancy at each point of a ``query_pool``, in one batched call."""
+
+    @torch.no_grad()
     def segment_queries(
         self,
         pool: SurfacePoints,
         queries: Sequence[str],
-        threshold: float,
-        num_points: int,
+        threshold: float | None = None,
+        num_points: int = PAPER_NUM_POINTS,
         seed: int = 0,
         cleanup: CleanupConfig | None = None,
     ) -> dict[str, SurfacePoints]:
-        """Each query's segmented points from a ``query_pool``, all queries scored in one batched call."""
+        """Each query's segmented points from a ``query_pool``, all queries scored in one batched call
+        (``surface_query.segment_queries``); ``threshold`` defaults to the paper's for this method on Replica."""
+        if threshold is None:
+            threshold = paper_threshold(self.o3drf_method, "replica")
+        return segment_queries(
+            lambda texts: self.pool_relevancy(pool, texts),
+            pool,
+            queries,
+            threshold=threshold,
+            num_points=num_points,
+            seed=seed,
+            cleanup=cleanup,
+        )
 
     @abc.abstractmethod
     def mesh_input(self, segmented: SurfacePoints, num_points: int, seed: int = 0) -> SurfacePoints:

@@ -35,13 +35,11 @@ from pytorch_msssim import SSIM
 from torch.nn import Parameter
 
 from o3drf_nerfstudio.offline import deferred_lpips
-from o3drf_nerfstudio.paper_constants import DEFAULT_CANONICAL_PHRASES, PAPER_NUM_POINTS, PAPER_SPLAT_THRESHOLD
-from o3drf_nerfstudio.point_cleanup import CleanupConfig
+from o3drf_nerfstudio.paper_constants import DEFAULT_CANONICAL_PHRASES, PAPER_SPLAT_THRESHOLD
 from o3drf_nerfstudio.queries import relevancy_images, relevancy_outputs
 from o3drf_nerfstudio.query_model import QueryModel
 from o3drf_nerfstudio.query_types import SurfacePoints
 from o3drf_nerfstudio.relevancy import relevancy
-from o3drf_nerfstudio.surface_query import segment_queries
 from o3drf_splat.init_points import InitialGaussians, nearest_neighbour_scales
 from o3drf_splat.language_features import (
     MODE_CODES,
@@ -457,29 +455,11 @@ class O3DRFSplatModel(QueryModel, SplatfactoModel):
             indices=indices.cpu(),
         )
 
-    @torch.no_grad()
-    def segment_queries(
-        self,
-        pool: SurfacePoints,
-        queries: Sequence[str],
-        threshold: float = PAPER_SPLAT_THRESHOLD,
-        num_points: int = PAPER_NUM_POINTS,
-        seed: int = 0,
-        cleanup: CleanupConfig | None = None,
-    ) -> dict[str, SurfacePoints]:
-        """Each query's segmented centres from a ``query_pool``, all queries scored in one batched call (see
-        ``surface_query.segment_queries``)."""
+    def pool_relevancy(self, pool: SurfacePoints, queries: Sequence[str]) -> Float[torch.Tensor, "Q N"]:
+        """The baked features' relevancy at the pool's Gaussians (the paper's definition: at the centres)."""
         if pool.indices is None:
             raise ValueError("the pool holds no Gaussian indices: build it with this model's query_pool")
-        return segment_queries(
-            lambda texts: self.relevancy_of_gaussians(pool.indices, texts),
-            pool,
-            queries,
-            threshold=threshold,
-            num_points=num_points,
-            seed=seed,
-            cleanup=cleanup,
-        )
+        return self.relevancy_of_gaussians(pool.indices, queries)
 
     @torch.no_grad()
     def mesh_input(self, segmented: SurfacePoints, num_points: int, seed: int = 0) -> SurfacePoints:

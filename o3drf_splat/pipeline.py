@@ -8,20 +8,17 @@ sizes the Gaussians and holds the baked features, and the NeRF is touched only i
 
 from __future__ import annotations
 
-import typing
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 from typing import Literal
 
-import torch.distributed as dist
-from nerfstudio.models.base_model import Model
-from nerfstudio.pipelines.base_pipeline import Pipeline, VanillaPipeline, VanillaPipelineConfig
+from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
 from nerfstudio.utils.rich_utils import CONSOLE
 from torch.cuda.amp.grad_scaler import GradScaler
-from torch.nn.parallel import DistributedDataParallel as DDP
 
 from o3drf_nerfstudio.backends import BackendsConfig
+from o3drf_nerfstudio.pipeline import distribute_model, start_pipeline
 from o3drf_splat.density_init import densest_points
 from o3drf_splat.init_points import InitialGaussians, exported_point_cloud
 from o3drf_splat.nerf_source import NeRFSource, check_same_frame
@@ -67,14 +64,9 @@ class O3DRFSplatPipeline(VanillaPipeline):
     ):
         # Adapted from nerfstudio 1.1.5's VanillaPipeline.__init__ (same steps), except that the model gets the
         # Gaussians initialised from the NeRF where VanillaPipeline would pass SfM seed points.
-        Pipeline.__init__(self)
         if test_mode == "val" and config.load_nerf is None:
             raise ValueError("o3drf-splat starts from a trained NeRF: ns-train o3drf-splat --load-nerf PATH/config.yml")
-        self.config = config
-        self.test_mode = test_mode
-        self.datamanager = config.datamanager.setup(
-            device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank
-        )
+        start_pipeline(self, config, device, test_mode, world_size, local_rank)
         self.datamanager.to(device)
         assert self.datamanager.train_dataset is not None, "Missing input dataset"
         nerf_source = NeRFSource(config.load_nerf, device)
@@ -98,10 +90,7 @@ class O3DRFSplatPipeline(VanillaPipeline):
         nerf_source.release()  # built and baked: the NeRF is no longer needed
         self.model.to(device)
         self.model.set_text_encoder_factory(partial(config.backends.make_image_text_encoder, str(device)))
-        self.world_size = world_size
-        if world_size > 1:
-            self._model = typing.cast(Model, DDP(self._model, device_ids=[local_rank], find_unused_parameters=True))
-            dist.barrier(device_ids=[local_rank])
+        distribute_model(self, device, world_size, local_rank)
 
 
 def initial_gaussians_from_nerf(config: O3DRFSplatPipelineConfig, nerf_model, cameras) -> InitialGaussians:

@@ -2,6 +2,8 @@
 
 import inspect
 
+import torch
+
 
 def assert_same_parameters(fake: type, real: type, *methods: str) -> None:
     """Each of ``methods`` has the same parameter names, kinds and defaults on ``fake`` as on ``real``."""
@@ -14,3 +16,20 @@ def assert_same_parameters(fake: type, real: type, *methods: str) -> None:
 def harmonic_mean(precision: float, recall: float) -> float:
     """F1 worked from a report's own precision and recall (0 when both are 0), to check the F1 it reports."""
     return 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
+
+
+class FakeNerfModel:
+    """What ``surface_query.surface_points`` reads of a nerfacto model, less the renders: a subclass gives
+    ``get_outputs`` (the ``depth``, ``accumulation`` and ``rgb`` of each ray). Rays need no collider here."""
+
+    device = torch.device("cpu")
+    training = True
+
+    def eval(self):
+        self.training = False
+
+    def train(self, mode: bool = True):
+        self.training = mode
+
+    def collider(self, ray_bundle):
+        return ray_bundle

@@ -28,6 +28,11 @@ def run_cli(*args: str) -> int:
     return tyro.extras.subcommand_cli_from_dict(COMMANDS, args=list(args)).main()
 
 
+def run_replica(config: Path, root: Path, *flags: str) -> int:
+    """``o3drf-eval replica`` on ``config`` against the ground truth under ``root / "Replica"``."""
+    return run_cli("replica", "--load-config", str(config), "--replica-root", str(root / "Replica"), *flags)
+
+
 def segmented(query: str, mesh: trimesh.Trimesh | None, threshold: float, num_points: int = 0) -> Segmented:
     """A real export.Segmented: the mesh's vertices as points, or ``num_points`` points and no mesh."""
     points = np.asarray(mesh.vertices, np.float32) if mesh is not None else np.zeros((num_points, 3), np.float32)
@@ -104,12 +109,9 @@ def test_replica_command_f1_equals_volume_f1(tmp_path, monkeypatch):
     scene = FakeScene(meshes=predictions())
     monkeypatch.setattr(replica_eval, "load_scene", lambda path: scene)
 
-    status = run_cli(
-        "replica",
-        "--load-config",
-        str(config),
-        "--replica-root",
-        str(tmp_path / "Replica"),
+    status = run_replica(
+        config,
+        tmp_path,
         "--scene",
         "office0",
         "--pitch",
@@ -372,12 +374,9 @@ def test_replica_empty_and_misplaced_predictions_score_zero_with_a_note(tmp_path
     scene = FakeScene(meshes={"box": trimesh.Trimesh(), "wall plug": far_away})
     monkeypatch.setattr(replica_eval, "load_scene", lambda path: scene)
     assert (
-        run_cli(
-            "replica",
-            "--load-config",
-            str(config),
-            "--replica-root",
-            str(tmp_path / "Replica"),
+        run_replica(
+            config,
+            tmp_path,
             "--pitch",
             "0.05",
             "--radius",
@@ -402,12 +401,9 @@ def test_replica_class_with_too_few_points_scores_zero_with_a_note(tmp_path, mon
     scene = FakeScene(meshes={"box": predictions()["box"], "wall plug": None})
     monkeypatch.setattr(replica_eval, "load_scene", lambda path: scene)
     assert (
-        run_cli(
-            "replica",
-            "--load-config",
-            str(config),
-            "--replica-root",
-            str(tmp_path / "Replica"),
+        run_replica(
+            config,
+            tmp_path,
             "--pitch",
             str(PITCH),
             "--radius",
@@ -462,7 +458,7 @@ def test_replica_bad_numbers_are_refused_before_loading(tmp_path, monkeypatch, c
     write_replica_gt(tmp_path / "Replica", "office0")
     config = touch(tmp_path / "run" / "config.yml")
     monkeypatch.setattr(replica_eval, "load_scene", lambda path: pytest.fail("must not load a model"))
-    assert run_cli("replica", "--load-config", str(config), "--replica-root", str(tmp_path / "Replica"), *flags) == 2
+    assert run_replica(config, tmp_path, *flags) == 2
     assert message in capsys.readouterr().err
 
 
@@ -472,12 +468,9 @@ def test_replica_unusable_out_is_refused_before_loading(tmp_path, monkeypatch, c
     monkeypatch.setattr(replica_eval, "load_scene", lambda path: pytest.fail("must not load a model"))
     (tmp_path / "report").write_text("a file")
     assert (
-        run_cli(
-            "replica",
-            "--load-config",
-            str(config),
-            "--replica-root",
-            str(tmp_path / "Replica"),
+        run_replica(
+            config,
+            tmp_path,
             "--out",
             str(tmp_path / "report"),
         )

@@ -125,16 +125,7 @@ def test_trajectory_and_intrinsics_parse_to_known_camera(tmp_path):
 def test_default_intrinsics_when_cam_params_absent(tmp_path):
     (tmp_path / "office0").mkdir()
     assert find_cam_params(tmp_path / "office0") is None
-    camera = DEFAULT_REPLICA_CAMERA
-    assert (camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy, camera.depth_scale) == (
-        1200,
-        680,
-        600.0,
-        600.0,
-        600.0,
-        340.0,
-        6553.5,
-    )
+    assert DEFAULT_REPLICA_CAMERA.depth_scale == 6553.5  # its intrinsics: test_replica_camera_convention.py
     (tmp_path / "cam_params.json").write_text("{}")
     assert find_cam_params(tmp_path / "office0") == tmp_path / "cam_params.json"
     with pytest.raises(ValueError, match="camera"):

@@ -1,5 +1,5 @@
 """The pure-torch reference rasterizer against gsplat 1.4.0 on CUDA, forward and backward (gsplat's own test
-pattern: random Gaussians, a few cameras, colours + alpha + depth, the gradients of every input).
+pattern: random Gaussians, two cameras, colours + alpha + depth, the gradients of every input).
 
 gsplat has no CPU kernels, so these tests need a CUDA device: the ``skipif`` below is a hardware gate, not a
 missing feature (on a CPU machine pytest reports them as skipped, not applicable). Both backends go through
@@ -13,19 +13,18 @@ guess, to be replaced by what the first GPU run of this file measures.
 
 from __future__ import annotations
 
-import math
-
 import pytest
 import torch
-import torch.nn.functional as F
 
+import tests.test_benchmarks_smoke  # noqa: F401  (puts benchmarks/ on the import path)
 from o3drf_splat.rasterizer import rasterize
 
 pytestmark = pytest.mark.skipif(
     not torch.cuda.is_available(), reason="gsplat rasterizes on CUDA only (hardware gate, not a missing feature)"
 )
 
-NUM_GAUSSIANS, WIDTH, HEIGHT, NUM_CAMERAS = 2000, 160, 120, 3
+NUM_GAUSSIANS, WIDTH, HEIGHT, NUM_CAMERAS = 2000, 160, 120, 2
+"""The benchmark's small scene (BENCHMARKS.md)."""
 COLOUR_MAX_REL = 2e-3
 ALPHA_MAX_ABS = 1e-3
 PIXEL_TOLERANCE = 1e-4
@@ -37,40 +36,6 @@ DEPTH_MIN_ALPHA = 0.5
 GRADIENT_MAX_REL = 1e-4
 DEPTH_GRADIENT_MAX_REL = 1e-3
 GEOMETRY = ("means", "quats", "scales", "opacities")
-
-
-def random_gaussians(width: int, channels: int, seed: int) -> dict[str, torch.Tensor]:
-    """Gaussians filling the first camera's frustum at depth 2..10, plus some behind it and off-image (culling),
-    footprints from sub-pixel to tens of pixels; unit-norm features when ``channels`` is wide, RGB when it is 3."""
-    generator = torch.Generator().manual_seed(seed)
-    focal = 0.8 * width
-    depth = torch.empty(NUM_GAUSSIANS).uniform_(-1.0, 10.0, generator=generator)
-    half_extent = torch.tensor([0.75 * WIDTH / focal, 0.75 * HEIGHT / focal])
-    xy = (torch.rand(NUM_GAUSSIANS, 2, generator=generator) * 2 - 1) * half_extent * depth.abs().clamp(min=1.0)[:, None]
-    colors = torch.rand(NUM_GAUSSIANS, channels, generator=generator)
-    return {
-        "means": torch.cat([xy, depth[:, None]], dim=1),
-        "quats": torch.randn(NUM_GAUSSIANS, 4, generator=generator),
-        "scales": torch.exp(torch.empty(NUM_GAUSSIANS, 3).uniform_(-5.0, -2.0, generator=generator)),
-        "opacities": torch.sigmoid(torch.randn(NUM_GAUSSIANS, generator=generator) * 2),
-        "colors": colors if channels == 3 else F.normalize(colors - 0.5, dim=-1),
-    }
-
-
-def cameras(width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """``[C, 4, 4]`` world-to-camera matrices (the identity, then rotated and shifted ones) and ``[C, 3, 3]`` K."""
-    viewmats = [torch.eye(4)]
-    for index in range(1, NUM_CAMERAS):
-        angle = 0.15 * index
-        pose = torch.eye(4)
-        pose[:3, :3] = torch.tensor(
-            [[math.cos(angle), 0.0, math.sin(angle)], [0.0, 1.0, 0.0], [-math.sin(angle), 0.0, math.cos(angle)]]
-        )
-        pose[:3, 3] = torch.tensor([-0.3 * index, 0.1 * index, 0.2 * index])
-        viewmats.append(pose)
-    focal = 0.8 * width
-    K = torch.tensor([[focal, 0.0, width / 2], [0.0, focal, height / 2], [0.0, 0.0, 1.0]])
-    return torch.stack(viewmats), K.expand(NUM_CAMERAS, 3, 3).contiguous()
 
 
 def render(backend: str, inputs: dict[str, torch.Tensor], render_mode: str) -> list[tuple]:
@@ -92,16 +57,20 @@ def render(backend: str, inputs: dict[str, torch.Tensor], render_mode: str) -> l
 
 
 def scene(channels: int) -> dict[str, torch.Tensor]:
-    viewmats, Ks = cameras(WIDTH, HEIGHT)
-    inputs = {**random_gaussians(WIDTH, channels, seed=channels), "viewmats": viewmats, "Ks": Ks}
-    return {name: tensor.cuda() for name, tensor in inputs.items()}
+    """The benchmark's random scene (Gaussians filling a frustum, some culled, footprints from sub-pixel to tens of
+    pixels, several cameras) with its RGB (``channels`` 3) or its unit-norm 512-d features."""
+    from raster_vs_gsplat import random_scene  # the scenes the benchmark measured the tolerances on
+
+    generated = random_scene(NUM_GAUSSIANS, WIDTH, HEIGHT, NUM_CAMERAS, seed=channels, device="cuda")
+    inputs = {name: getattr(generated, name) for name in (*GEOMETRY, "viewmats", "Ks")}
+    return {**inputs, "colors": generated.rgb if channels == 3 else generated.features}
 
 
 def relative_max(reference: torch.Tensor, gsplat: torch.Tensor) -> float:
     return float((reference - gsplat).abs().max() / gsplat.abs().max().clamp(min=1e-30))
 
 
-@pytest.mark.parametrize("channels", [3, 64])
+@pytest.mark.parametrize("channels", [3, 512])
 def test_forward_colours_alpha_depth_and_radii_match_gsplat(channels):
     inputs = scene(channels)
     with torch.no_grad():

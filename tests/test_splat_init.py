@@ -14,6 +14,7 @@ from nerfstudio.model_components.ray_generators import RayGenerator
 from o3drf_nerfstudio.point_cleanup import statistical_inliers
 from o3drf_nerfstudio.surface_query import surface_points
 from o3drf_splat.init_points import exported_point_cloud
+from tests.fakes import FakeNerfModel
 
 DEPTH = 4.0
 OUTLIER_DEPTH = 4000.0
@@ -30,23 +31,13 @@ def _direction_of_pixel(y: int, x: int) -> torch.Tensor:
     return RayGenerator(_camera())(torch.tensor([[0, y, x]])).directions[0]
 
 
-class _NeRF:
-    """What ``surface_points`` reads of a nerfacto model. Rays with a positive x direction are opaque, the others
-    transparent; every opaque ray's median depth is 4, except the ray of pixel (y 2, x 30), which sees something
-    1000 times farther away (an isolated point: an outlier)."""
+class _NeRF(FakeNerfModel):
+    """Rays with a positive x direction are opaque, the others transparent; every opaque ray's median depth is 4,
+    except the ray of pixel (y 2, x 30), which sees something 1000 times farther away (an isolated point: an
+    outlier)."""
 
-    device = torch.device("cpu")
     training = False
     outlier_direction = _direction_of_pixel(2, 30)
-
-    def eval(self):
-        self.training = False
-
-    def train(self, mode: bool = True):
-        self.training = mode
-
-    def collider(self, ray_bundle):
-        return ray_bundle
 
     def get_outputs(self, ray_bundle):
         directions = ray_bundle.directions

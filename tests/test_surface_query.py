@@ -10,26 +10,15 @@ from nerfstudio.data.scene_box import OrientedBox
 from o3drf_nerfstudio.point_cleanup import CleanupConfig
 from o3drf_nerfstudio.query_types import SurfacePoints
 from o3drf_nerfstudio.surface_query import segment_queries, select_relevant, surface_points
+from tests.fakes import FakeNerfModel
 
 MEDIAN_DEPTH = 4.0
 EXPECTED_DEPTH = 2.5
 
 
-class _Model:
-    """What ``surface_points`` reads of a nerfacto model: every ray has median depth 4 and expected depth 2.5;
-    rays with a positive x direction are opaque, the others transparent."""
-
-    device = torch.device("cpu")
-    training = True
-
-    def eval(self):
-        self.training = False
-
-    def train(self, mode: bool = True):
-        self.training = mode
-
-    def collider(self, ray_bundle):
-        return ray_bundle
+class _Model(FakeNerfModel):
+    """Every ray has median depth 4 and expected depth 2.5; rays with a positive x direction are opaque, the others
+    transparent."""
 
     def get_outputs(self, ray_bundle):
         count = ray_bundle.origins.shape[0]
