@@ -252,13 +252,6 @@ def volume_grid_indices(
     return np.stack(np.unravel_index(keys, grid.shape), axis=-1).astype(np.int64)
 
 
-def volume_grid_points(
-    mesh: MeshLike, grid: RegularGrid, shell: bool = True, chunk_size: int = DEFAULT_CHUNK_SIZE
-) -> Float[np.ndarray, "K 3"]:
-    """The grid points of a mesh's volume (see :func:`volume_grid_indices`), as coordinates."""
-    return grid.points_at(volume_grid_indices(mesh, grid, shell, chunk_size))
-
-
 def mesh_bounds(mesh: MeshLike) -> tuple[Float[np.ndarray, "3"], Float[np.ndarray, "3"]] | None:
     """Bounding box of the vertices the faces use, or None for a mesh without faces."""
     vertices, faces = as_vertices_faces(mesh)

@@ -121,13 +121,6 @@ class QueryChannels:
         return int(self.channels.shape[1])
 
 
-def gaussian_error_bounds(
-    coefficients: Float[torch.Tensor, "N c"], squared_norms: Float[torch.Tensor, " N"]
-) -> Float[torch.Tensor, " N"]:
-    """``0.2239 ln(|f| / |z|) / 2`` per Gaussian: ``error_bound`` of a pixel that sees this one feature."""
-    return _bounds_from_kept(coefficients.square().sum(-1), squared_norms)
-
-
 def _bounds_from_kept(kept: torch.Tensor, squared_norms: torch.Tensor) -> torch.Tensor:
     ratio = (squared_norms / kept.clamp(min=NORM_FLOOR)).clamp(min=1.0)
     return 0.25 * LOG_NORM_SENSITIVITY * torch.log(ratio)

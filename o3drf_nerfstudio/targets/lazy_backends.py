@@ -91,10 +91,6 @@ class LazyBackend(Generic[BackendT]):
         lazy._backend = backend
         return lazy
 
-    @property
-    def is_loaded(self) -> bool:
-        return self._backend is not None
-
     def check_weights(self) -> None:
         if self._backend is None:
             self._check_weights()
