@@ -373,17 +373,7 @@ def test_replica_empty_and_misplaced_predictions_score_zero_with_a_note(tmp_path
     far_away = cube([50.0, 50.0, 50.0])  # what a mesh left in another frame looks like
     scene = FakeScene(meshes={"box": trimesh.Trimesh(), "wall plug": far_away})
     monkeypatch.setattr(replica_eval, "load_scene", lambda path: scene)
-    assert (
-        run_replica(
-            config,
-            tmp_path,
-            "--pitch",
-            "0.05",
-            "--radius",
-            "0.05",
-        )
-        == 0
-    )
+    assert run_replica(config, tmp_path, "--pitch", "0.05", "--radius", "0.05") == 0
     record = json.loads((tmp_path / "run" / "eval" / "replica_office0_nerf.json").read_text())
     box, plug = record["classes"]
     assert (box["f1"], box["num_pred_inside"], box["note"]) == (0.0, 0, "nothing segmented")
@@ -400,17 +390,7 @@ def test_replica_class_with_too_few_points_scores_zero_with_a_note(tmp_path, mon
     config = touch(tmp_path / "run" / "config.yml")
     scene = FakeScene(meshes={"box": predictions()["box"], "wall plug": None})
     monkeypatch.setattr(replica_eval, "load_scene", lambda path: scene)
-    assert (
-        run_replica(
-            config,
-            tmp_path,
-            "--pitch",
-            str(PITCH),
-            "--radius",
-            str(RADIUS),
-        )
-        == 0
-    )
+    assert run_replica(config, tmp_path, "--pitch", str(PITCH), "--radius", str(RADIUS)) == 0
     record = json.loads((tmp_path / "run" / "eval" / "replica_office0_nerf.json").read_text())
     box, plug = record["classes"]
     assert box["f1"] == pytest.approx(volume_f1(predictions()["box"], GT_BOX, pitch=PITCH, radius=RADIUS).f1)
@@ -467,15 +447,7 @@ def test_replica_unusable_out_is_refused_before_loading(tmp_path, monkeypatch, c
     config = touch(tmp_path / "run" / "config.yml")
     monkeypatch.setattr(replica_eval, "load_scene", lambda path: pytest.fail("must not load a model"))
     (tmp_path / "report").write_text("a file")
-    assert (
-        run_replica(
-            config,
-            tmp_path,
-            "--out",
-            str(tmp_path / "report"),
-        )
-        == 2
-    )
+    assert run_replica(config, tmp_path, "--out", str(tmp_path / "report")) == 2
     assert "report folder (--out)" in capsys.readouterr().err
 
 
