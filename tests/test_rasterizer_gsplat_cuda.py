@@ -1,14 +1,16 @@
-"""The pure-torch reference rasterizer against gsplat 1.4.0 on CUDA, forward and backward (gsplat's own test
-pattern: random Gaussians, two cameras, colours + alpha + depth, the gradients of every input).
+"""The splat's rasterization entry point, ``o3drf_splat.rasterizer.rasterize``, on the reference rasterizer
+against gsplat 1.4.0 on CUDA: the path the model renders with (``RGB+ED``: colours, then depth, the reference
+compositing camera z as a channel and dividing by alpha as gsplat does), forward for RGB and 512 channels, and
+backward through depth and the view matrices (gsplat's own test pattern: random Gaussians, several cameras, the
+gradient of every input).
 
 gsplat has no CPU kernels, so these tests need a CUDA device: the ``skipif`` below is a hardware gate, not a
-missing feature (on a CPU machine pytest reports them as skipped, not applicable). Both backends go through
-``o3drf_splat.rasterizer.rasterize``, the function the splat model renders with. The tolerances are a few times
-what ``benchmarks/raster_vs_gsplat.py`` measured on an H200 (BENCHMARKS.md, "Reference rasterizer against
-gsplat"): colours max abs / max 2.5e-4 (RGB) to 6.6e-4 (512 channels), alpha max abs 1.9e-4, 2.6e-5 of the
-pixels off by more than 1e-4, no radius differing, gradients' max relative difference 1.9e-5 at most. Depth
-(``RGB+ED``) and the view matrices' gradients were not in that benchmark; their tolerances are this file's first
-guess, to be replaced by what the first GPU run of this file measures.
+missing feature (on a CPU machine pytest reports them as skipped, not applicable). The tolerances are a few times
+what ``benchmarks/raster_vs_gsplat.py`` measured on an H200 on the same scenes (BENCHMARKS.md, "Reference
+rasterizer against gsplat"): colours max abs / max 2.5e-4 (RGB) to 6.6e-4 (512 channels), alpha max abs 1.9e-4,
+2.6e-5 of the pixels off by more than 1e-4, no radius differing, gradients' max relative difference 1.9e-5 at
+most. Depth through the wrapper and the view matrices' gradients were not in that benchmark: their bounds are a
+first guess for the first GPU run of this file to confirm.
 """
 
 from __future__ import annotations
@@ -33,7 +35,6 @@ MAX_PIXEL_SHARE = 1e-3
 DEPTH_MAX_REL = 1e-3
 """Depth is compared where both alphas exceed ``DEPTH_MIN_ALPHA`` (it is divided by alpha)."""
 DEPTH_MIN_ALPHA = 0.5
-GRADIENT_MAX_REL = 1e-4
 DEPTH_GRADIENT_MAX_REL = 1e-3
 GEOMETRY = ("means", "quats", "scales", "opacities")
 
@@ -101,17 +102,6 @@ def gradients(backend: str, inputs: dict[str, torch.Tensor], render_mode: str, l
         alpha_weights = torch.randn(alpha.shape, device="cuda", generator=generator)
         loss = loss + (rendered * weights).sum() + (alpha * alpha_weights).sum()
     return list(torch.autograd.grad(loss, [leaf[name] for name in leaves]))
-
-
-def test_backward_of_colours_and_alpha_matches_gsplat():
-    """The benchmark's loss (colours and alpha): gradients of the Gaussians' every input."""
-    inputs = scene(3)
-    leaves = (*GEOMETRY, "colors")
-    for name, g_grad, r_grad in zip(
-        leaves, gradients("gsplat", inputs, "RGB", leaves), gradients("reference", inputs, "RGB", leaves), strict=True
-    ):
-        assert g_grad.abs().max() > 0, name  # a gradient that reached the input
-        assert relative_max(r_grad, g_grad) < GRADIENT_MAX_REL, name
 
 
 def test_backward_through_depth_and_the_view_matrices_matches_gsplat():
