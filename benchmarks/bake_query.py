@@ -19,19 +19,21 @@ of the 40 text differences; a variant counts when it is within 1e-3 of the refer
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable, Dict, List, Optional
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from _timing import base_parser, environment, print_table, repeats_and_warmup, resolve_device, time_call, write_json
-
 from nerfstudio.field_components.spatial_distortions import SceneContraction
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from o3drf_nerfstudio.language_field import LanguageField
 from o3drf_nerfstudio.model import O3DRFModelConfig
-from o3drf_nerfstudio.relevancy import LERF_TEMPERATURE, relevancy, relevancy_by_margins
+from o3drf_nerfstudio.paper_constants import LERF_TEMPERATURE, PAPER_SPLAT_THRESHOLD
+from o3drf_nerfstudio.relevancy import relevancy, relevancy_by_margins
 from o3drf_splat.language_features import bake_language
 from o3drf_splat.model import O3DRFSplatModelConfig
 
@@ -40,8 +42,8 @@ NUM_QUERIES, NUM_CANONICAL = 10, 4
 BAKE_TARGET_MS, QUERY_TARGET_MS = 20.0, 1.0
 QUERY_TOLERANCE = 1e-3
 BAKE_RELEVANCY_TOLERANCE = 1e-2
-"""A bake variant agrees when no relevancy moves by more than this (issue 5's bound on a render's error)."""
-THRESHOLD_3D = 0.6
+"""A bake variant agrees when no relevancy moves by more than this (the real-time render modes' error target)."""
+THRESHOLD_3D = PAPER_SPLAT_THRESHOLD
 SMOKE_FIELD = dict(num_levels=4, max_res=64, log2_hashmap_size=12, features_per_level=2, hidden_dim=32, num_layers=2)
 
 
@@ -109,7 +111,7 @@ def random_texts(features: torch.Tensor, count: int, seed: int) -> torch.Tensor:
     return F.normalize(features[rows.to(features.device)].float() + noise.to(features.device), dim=-1)
 
 
-def bake_variants(num_points: int, compile_enabled: bool) -> List[BakeVariant]:
+def bake_variants(num_points: int, compile_enabled: bool) -> list[BakeVariant]:
     model_chunk = O3DRFSplatModelConfig().bake_chunk_size
     quarter = num_points // 4  # equal chunks: one compiled graph
     variants = [
@@ -127,27 +129,27 @@ def bake_variants(num_points: int, compile_enabled: bool) -> List[BakeVariant]:
     return variants
 
 
-def run_bake(args, device, repeats, warmup, smoke) -> tuple[List[Dict[str, Any]], torch.Tensor, torch.Tensor]:
+def run_bake(args, device, repeats, warmup, smoke) -> tuple[list[dict[str, Any]], torch.Tensor, torch.Tensor]:
     num_points = args.num_points or (4096 if smoke else 1_000_000)
     generator = torch.Generator().manual_seed(1)
     points = (torch.rand(num_points, 3, generator=generator) * 2 - 1).to(device)
     field = build_field(smoke, device)
     backend = "eager" if smoke else "inductor"  # the CPU smoke traces with dynamo without compiling kernels
-    rows: List[Dict[str, Any]] = []
-    reference: Optional[torch.Tensor] = None
-    texts: Optional[torch.Tensor] = None
+    rows: list[dict[str, Any]] = []
+    reference: torch.Tensor | None = None
+    texts: torch.Tensor | None = None
     for variant in bake_variants(num_points, not args.no_compile):
-        row: Dict[str, Any] = {"name": variant.name, "chunk": variant.chunk, "autocast_fp16": variant.autocast,
+        row: dict[str, Any] = {"name": variant.name, "chunk": variant.chunk, "autocast_fp16": variant.autocast,
                                "compiled": variant.compiled}  # fmt: skip
         bake = bake_function(field, variant, device, backend)
         try:
-            first = time_call(lambda: bake(points), device, repeats=1, warmup=0)  # includes any compilation
+            first = time_call(functools.partial(bake, points), device, repeats=1, warmup=0)  # includes any compilation
             features = bake(points)
         except Exception as error:  # torch.compile may be unavailable offline (no triton / compiler)
             rows.append({**row, "error": f"{type(error).__name__}: {str(error)[:300]}"})
             continue
         row["first_call_ms"] = first.median_ms
-        row.update(time_call(lambda: bake(points), device, repeats, warmup).as_dict())
+        row.update(time_call(functools.partial(bake, points), device, repeats, warmup).as_dict())
         if reference is None:
             reference = features
             texts = random_texts(reference, NUM_QUERIES + NUM_CANONICAL, seed=2)
@@ -162,7 +164,7 @@ def run_bake(args, device, repeats, warmup, smoke) -> tuple[List[Dict[str, Any]]
     return rows, reference, texts
 
 
-def compare_bakes(features: torch.Tensor, reference: torch.Tensor, texts: torch.Tensor) -> Dict[str, float]:
+def compare_bakes(features: torch.Tensor, reference: torch.Tensor, texts: torch.Tensor) -> dict[str, float]:
     positives, negatives = texts[:NUM_QUERIES], texts[NUM_QUERIES:]
     scores, reference_scores = relevancy(features, positives, negatives), relevancy(reference, positives, negatives)
     flips = (scores > THRESHOLD_3D) != (reference_scores > THRESHOLD_3D)
@@ -180,7 +182,7 @@ def fused_relevancy(features: torch.Tensor, texts: torch.Tensor, num_queries: in
     return torch.sigmoid(LERF_TEMPERATURE * (similarity[:, :num_queries] - hardest_negative)).T
 
 
-def run_query(features16: torch.Tensor, texts: torch.Tensor, device, repeats, warmup) -> List[Dict[str, Any]]:
+def run_query(features16: torch.Tensor, texts: torch.Tensor, device, repeats, warmup) -> list[dict[str, Any]]:
     positives, negatives = texts[:NUM_QUERIES], texts[NUM_QUERIES:]
     features32 = features16.float()
     variants = {
@@ -188,8 +190,9 @@ def run_query(features16: torch.Tensor, texts: torch.Tensor, device, repeats, wa
         "relevancy(), fp32 features": lambda: relevancy(features32, positives, negatives),
         "one fp16 matmul of 14 texts, fp16 features": lambda: fused_relevancy(features16, texts, NUM_QUERIES),
         "one fp32 matmul of 14 texts, fp32 features": lambda: fused_relevancy(features32, texts, NUM_QUERIES),
-        "one fp16 matmul of 40 text differences, fp16 features": lambda: relevancy_by_margins(features16, positives,
-                                                                                          negatives),
+        "one fp16 matmul of 40 text differences, fp16 features": lambda: relevancy_by_margins(
+            features16, positives, negatives
+        ),
     }
     reference = relevancy(features16, positives, negatives)
     rows = []
@@ -201,7 +204,7 @@ def run_query(features16: torch.Tensor, texts: torch.Tensor, device, repeats, wa
     return rows
 
 
-def main(argv: Optional[List[str]] = None) -> Dict[str, Any]:
+def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = base_parser(__doc__.split("\n\n")[0])
     parser.add_argument("--num-points", type=int, help="centres to bake (default 1M on GPU, 4096 on CPU)")
     parser.add_argument("--no-compile", action="store_true", help="leave out the torch.compile variants")
@@ -232,8 +235,9 @@ def main(argv: Optional[List[str]] = None) -> Dict[str, Any]:
     best_bake = min(agreeing_bakes, key=lambda r: r["median_ms"])
     best_query = min(matching_queries, key=lambda r: r["median_ms"])
     print(f"fastest agreeing bake: {best_bake['name']} {best_bake['median_ms']:.2f} ms (target {BAKE_TARGET_MS} ms)")
-    print(f"fastest matching query: {best_query['name']} {best_query['median_ms']:.3f} ms "
-          f"(target {QUERY_TARGET_MS} ms)")
+    print(
+        f"fastest matching query: {best_query['name']} {best_query['median_ms']:.3f} ms (target {QUERY_TARGET_MS} ms)"
+    )
     payload = {
         "benchmark": "bake_query",
         "environment": environment(device),

@@ -16,12 +16,11 @@ from __future__ import annotations
 
 import statistics
 import time
-from typing import Any, Dict, List, Optional
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from _timing import base_parser, environment, print_table, repeats_and_warmup, resolve_device, write_json
-
 from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
 from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.data.scene_box import SceneBox
@@ -44,8 +43,12 @@ class RandomTexts:
 def build(mode: str, device: torch.device, rays: int):
     config = O3DRFModelConfig(implementation="torch", camera_optimizer=CameraOptimizerConfig(mode="off"),
                               eval_num_rays_per_chunk=rays, relevancy_render=mode)  # fmt: skip
-    model = config.setup(scene_box=SceneBox(aabb=torch.tensor([[-1.0] * 3, [1.0] * 3])), num_train_data=2,
-                         metadata={"o3drf": {"embedding_dim": EMBEDDING_DIM, "dino_dim": DINO_DIM}}, device="cpu")
+    model = config.setup(
+        scene_box=SceneBox(aabb=torch.tensor([[-1.0] * 3, [1.0] * 3])),
+        num_train_data=2,
+        metadata={"o3drf": {"embedding_dim": EMBEDDING_DIM, "dino_dim": DINO_DIM}},
+        device="cpu",
+    )
     model.set_text_encoder_factory(RandomTexts)
     return model.to(device).eval()
 
@@ -58,7 +61,7 @@ def ray_bundle(rays: int, device: torch.device) -> RayBundle:
                      nears=torch.full((rays, 1), 0.05), fars=torch.full((rays, 1), 10.0)).to(device)  # fmt: skip
 
 
-def main(argv: Optional[List[str]] = None) -> Dict[str, Any]:
+def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = base_parser(__doc__.split("\n\n")[0])
     parser.add_argument("--rays", type=int, help="rays per forward (default 32768 on GPU, 1024 on CPU)")
     args = parser.parse_args(argv)

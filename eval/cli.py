@@ -13,7 +13,7 @@ import sys
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Dict, Optional, Protocol
+from typing import Annotated, Protocol
 
 import tyro
 from rich.console import Console
@@ -59,7 +59,7 @@ class VolumeF1Command:
     walls have no inside); --no-shell: the winding-number volume only."""
     max_grid_points: int = DEFAULT_MAX_GRID_POINTS
     """Refuse a grid that would test more points than this (memory and time); the message says what pitch fits."""
-    json_path: Annotated[Optional[Path], tyro.conf.arg(name="json")] = None
+    json_path: Annotated[Path | None, tyro.conf.arg(name="json")] = None
     """Also write the result as JSON to this file."""
 
     def main(self) -> int:
@@ -67,8 +67,14 @@ class VolumeF1Command:
             pred, gt = self._checked_meshes()
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", EmptyVolumeWarning)  # the note below says it
-                result = volume_f1(pred, gt, pitch=self.pitch, radius=self.radius, shell=self.shell,
-                                   max_grid_points=self.max_grid_points)
+                result = volume_f1(
+                    pred,
+                    gt,
+                    pitch=self.pitch,
+                    radius=self.radius,
+                    shell=self.shell,
+                    max_grid_points=self.max_grid_points,
+                )
         except (MissingInputError, MeshInputError, GridTooLargeError) as error:
             return fail(str(error))
         note = "" if len(pred[1]) else "the prediction has no faces: nothing was segmented, F1 0"
@@ -88,8 +94,14 @@ class VolumeF1Command:
         if note:
             console.print(f"[yellow]note: {note}")
         if self.json_path is not None:
-            record = {"pred": str(self.pred), "gt": str(self.gt), "pitch": self.pitch, "radius": self.radius,
-                      "shell": self.shell, "note": note}
+            record = {
+                "pred": str(self.pred),
+                "gt": str(self.gt),
+                "pitch": self.pitch,
+                "radius": self.radius,
+                "shell": self.shell,
+                "note": note,
+            }
             record.update(result._asdict())
             write_text_atomic(self.json_path, json.dumps(record, indent=2) + "\n")
         return 0
@@ -120,7 +132,7 @@ class VolumeF1Command:
         return pred, gt
 
 
-COMMANDS: Dict[str, type] = {
+COMMANDS: dict[str, type] = {
     "f1": VolumeF1Command,
     "replica": replica_eval.ReplicaCommand,
     "replica-all": replica_eval.ReplicaAllCommand,

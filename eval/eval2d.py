@@ -1,22 +1,23 @@
 """``o3drf-eval lerf`` / ``3dovs``: the paper's 2D protocol (mIoU and mAP of rendered relevancy maps).
 
 At every labelled view the model renders the relevancy of each query the view has a mask for
-(``LoadedScene.render_relevancy_at_image``; the query is the normalised class name, as in the 3D protocol).
-A pixel belongs to the query where its relevancy exceeds the threshold (the paper's appendix table as
-default); IoU compares that mask with the ground truth, AP ranks the pixels by relevancy. Each (view, query)
-pair is one sample and mIoU / mAP are their plain means, in percent as the paper reports them. A relevancy map rendered at another size than the ground truth is resized to it
-(bilinear) so that every score counts annotation pixels. Pixels where the rendering is not finite (an empty
-embedding, e.g. where nothing was reconstructed) count as relevancy 0, with a note. The report is rewritten
-(atomically) after every view, so a stopped evaluation keeps the views already scored.
+(``LoadedScene.render_relevancy_at_image``; the query is the normalised class name, as in the 3D protocol). A pixel
+belongs to the query where its relevancy exceeds the threshold (the paper's appendix table as default); IoU compares
+that mask with the ground truth, AP ranks the pixels by relevancy. Each (view, query) pair is one sample and mIoU /
+mAP are their plain means, in percent as the paper reports them. A relevancy map rendered at another size than the
+ground truth is resized to it (bilinear) so that every score counts annotation pixels. Pixels where the rendering is
+not finite (an empty embedding, e.g. where nothing was reconstructed) count as relevancy 0, with a note. The report
+is rewritten (atomically) after every view, so a stopped evaluation keeps the views already scored.
 """
 
 from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Literal, Optional, Protocol, Sequence
+from typing import Literal, Protocol
 
 import numpy as np
 from jaxtyping import Bool, Float
@@ -26,7 +27,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from o3drf_eval.datasets.lerf_ovs import read_lerf_labels
 from o3drf_eval.datasets.ovs3d import read_ovs3d_views
-from o3drf_eval.metrics2d import EmptyMaskWarning, average_precision, relevancy_iou
+from o3drf_eval.metrics2d import EmptyMaskWarning, average_precision, mean_of_defined, relevancy_iou
 from o3drf_eval.paper_results import LERF_MIOU_MAP, METHOD_NAMES, OVS3D_MIOU_MAP
 from o3drf_eval.reports import (
     MissingInputError,
@@ -40,7 +41,7 @@ from o3drf_eval.reports import (
     rich_table,
     write_report,
 )
-from o3drf_eval.thresholds import paper_threshold
+from o3drf_nerfstudio.paper_constants import paper_threshold
 
 
 class RenderingScene(Protocol):
@@ -87,8 +88,7 @@ class Scene2DScore:
 
     def mean(self, metric: Literal["iou", "ap"]) -> float:
         """Mean over the samples where the metric is defined (NaN when none is)."""
-        values = [getattr(sample, metric) for sample in self.samples if not math.isnan(getattr(sample, metric))]
-        return float(np.mean(values)) if values else math.nan
+        return mean_of_defined([getattr(sample, metric) for sample in self.samples])
 
     @property
     def num_undefined(self) -> int:
@@ -100,14 +100,14 @@ class Scene2DScore:
         return record
 
 
-def resize_relevancy(
-    relevancy: Float[np.ndarray, "Q h w"], height: int, width: int
-) -> Float[np.ndarray, "Q H W"]:
+def resize_relevancy(relevancy: Float[np.ndarray, "Q h w"], height: int, width: int) -> Float[np.ndarray, "Q H W"]:
     """Bilinear resize of each map to ``height x width`` (unchanged when the size already matches)."""
     relevancy = np.asarray(relevancy, dtype=np.float32)
     if relevancy.shape[1:] == (height, width):
         return relevancy
-    resized = [Image.fromarray(np.ascontiguousarray(plane)).resize((width, height), Image.BILINEAR) for plane in relevancy]
+    resized = [
+        Image.fromarray(np.ascontiguousarray(plane)).resize((width, height), Image.BILINEAR) for plane in relevancy
+    ]
     return np.stack([np.asarray(plane, dtype=np.float32) for plane in resized])
 
 
@@ -116,7 +116,7 @@ def score_views(
     views: Sequence[LabelledView],
     threshold: float,
     description: str = "views",
-    on_view_scored: Optional[Callable[[list[MaskSample]], None]] = None,
+    on_view_scored: Callable[[list[MaskSample]], None] | None = None,
 ) -> list[MaskSample]:
     """Render the relevancy of each view's queries and score every (view, query) pair; ``on_view_scored``
     receives the samples so far after each view (e.g. to rewrite a report)."""
@@ -148,24 +148,36 @@ def _score_view(model: RenderingScene, view: LabelledView, queries: list[str], t
     with warnings.catch_warnings():
         # An empty ground-truth mask makes a sample undefined (NaN); the report counts those.
         warnings.simplefilter("ignore", EmptyMaskWarning)
-        for query, plane in zip(queries, relevancy):
+        for query, plane in zip(queries, relevancy, strict=True):
             unrendered = int(np.count_nonzero(~np.isfinite(plane)))
             note = f"{unrendered} pixels rendered no finite relevancy: scored as 0" if unrendered else ""
             plane = resize_relevancy(np.nan_to_num(plane, nan=0.0, posinf=1.0, neginf=0.0)[None], height, width)[0]
             mask = view.masks[query]
-            samples.append(MaskSample(view.image_name, query, relevancy_iou(plane, mask, threshold),
-                                      average_precision(plane, mask), note))
+            samples.append(
+                MaskSample(
+                    view.image_name, query, relevancy_iou(plane, mask, threshold), average_precision(plane, mask), note
+                )
+            )
     return samples
 
 
 def scene_markdown(score: Scene2DScore, load_config: Path) -> str:
     headers = ["view", "query", "IoU (%)", "AP (%)", "note"]
-    rows = [[s.image_name, s.query, format_number(100 * s.iou, 2), format_number(100 * s.ap, 2), s.note]
-            for s in score.samples]
+    rows = [
+        [s.image_name, s.query, format_number(100 * s.iou, 2), format_number(100 * s.ap, 2), s.note]
+        for s in score.samples
+    ]
     summary = markdown_table(
         ["scene", "mIoU (%)", "mAP (%)", "samples", "undefined"],
-        [[score.scene, format_number(100 * score.mean("iou"), 2), format_number(100 * score.mean("ap"), 2),
-          str(len(score.samples)), str(score.num_undefined)]],
+        [
+            [
+                score.scene,
+                format_number(100 * score.mean("iou"), 2),
+                format_number(100 * score.mean("ap"), 2),
+                str(len(score.samples)),
+                str(score.num_undefined),
+            ]
+        ],
     )
     status = "" if score.complete else "**partial: the evaluation is running or was stopped**\n\n"
     return (
@@ -176,14 +188,22 @@ def scene_markdown(score: Scene2DScore, load_config: Path) -> str:
 
 
 def _print_summary(score: Scene2DScore, paper: dict[str, dict[str, tuple[float, float]]], report: Path) -> None:
-    rows = [[METHOD_NAMES.get(score.method, score.method), format_number(100 * score.mean("iou"), 2),
-             format_number(100 * score.mean("ap"), 2)]]
+    rows = [
+        [
+            METHOD_NAMES.get(score.method, score.method),
+            format_number(100 * score.mean("iou"), 2),
+            format_number(100 * score.mean("ap"), 2),
+        ]
+    ]
     if score.scene in paper.get(score.method, {}):
         paper_miou, paper_map = paper[score.method][score.scene]
         rows.append([f"{METHOD_NAMES[score.method]} (paper)", f"{paper_miou:.2f}", f"{paper_map:.2f}"])
     console = Console()
-    console.print(rich_table(f"{score.dataset} {score.scene} (threshold {score.threshold:g})",
-                             ["method", "mIoU (%)", "mAP (%)"], rows))
+    console.print(
+        rich_table(
+            f"{score.dataset} {score.scene} (threshold {score.threshold:g})", ["method", "mIoU (%)", "mAP (%)"], rows
+        )
+    )
     if score.num_undefined:
         console.print(f"[yellow]{score.num_undefined} samples have an empty ground-truth mask and are left out")
     console.print(f"report: {report}")
@@ -195,8 +215,8 @@ def _evaluate(
     scene: str,
     load_config: Path,
     views: Sequence[LabelledView],
-    threshold: Optional[float],
-    out: Optional[Path],
+    threshold: float | None,
+    out: Path | None,
 ) -> tuple[Scene2DScore, Path]:
     check_segmentation_numbers(threshold, 1, 1)
     folder = check_output_dir(out if out is not None else load_config.parent / "eval", "report folder (--out)")
@@ -210,9 +230,31 @@ def _evaluate(
         record = {"load_config": str(load_config), **score.as_record()}
         return write_report(folder, f"{dataset}_{scene}_{model.method}", scene_markdown(score, load_config), record)[0]
 
-    samples = score_views(model, views, threshold, description=f"{title} {scene}",
-                          on_view_scored=lambda so_far: write(so_far, complete=False))
+    samples = score_views(
+        model,
+        views,
+        threshold,
+        description=f"{title} {scene}",
+        on_view_scored=lambda so_far: write(so_far, complete=False),
+    )
     return Scene2DScore(title, scene, model.method, threshold, samples), write(samples, complete=True)
+
+
+def _evaluate_and_summarise(
+    dataset: Literal["lerf", "3dovs"],
+    title: str,
+    scene: str,
+    command: LerfCommand | OVS3DCommand,
+    views: Sequence[LabelledView],
+    paper: dict[str, dict[str, tuple[float, float]]],
+) -> int:
+    """A 2D command's scoring and printed summary; its exit status (2 with the message on bad input)."""
+    try:
+        score, report = _evaluate(dataset, title, scene, command.load_config, views, command.threshold, command.out)
+    except MissingInputError as error:
+        return fail(str(error))
+    _print_summary(score, paper, report)
+    return 0
 
 
 @dataclass(kw_only=True)
@@ -223,11 +265,11 @@ class LerfCommand:
     """config.yml of the run trained on the scene."""
     labels_root: Path
     """The scene's label folder: label/<scene>/frame_XXXXX.json (the frame names are the image stems)."""
-    scene: Optional[str] = None
+    scene: str | None = None
     """Scene name for the report (default: the label folder's name)."""
-    threshold: Optional[float] = None
+    threshold: float | None = None
     """Relevancy threshold in (0, 1); default: the paper's for LERF (0.6 for both o3drf models)."""
-    out: Optional[Path] = None
+    out: Path | None = None
     """Report folder (default: <run folder>/eval)."""
 
     def main(self) -> int:
@@ -241,12 +283,7 @@ class LerfCommand:
         if not views:
             return fail(f"the label files in {self.labels_root} hold no objects")
         scene = self.scene or self.labels_root.name
-        try:
-            score, report = _evaluate("lerf", "LERF", scene, self.load_config, views, self.threshold, self.out)
-        except MissingInputError as error:
-            return fail(str(error))
-        _print_summary(score, LERF_MIOU_MAP, report)
-        return 0
+        return _evaluate_and_summarise("lerf", "LERF", scene, self, views, LERF_MIOU_MAP)
 
 
 @dataclass(kw_only=True)
@@ -259,25 +296,22 @@ class OVS3DCommand:
     """The scene folder: images/, poses_bounds.npy, segmentations/classes.txt and segmentations/<view>/."""
     images_folder: str = "images"
     """Image folder whose sorted list the view numbers index (the one the model was trained on)."""
-    scene: Optional[str] = None
+    scene: str | None = None
     """Scene name for the report (default: the scene folder's name)."""
-    threshold: Optional[float] = None
+    threshold: float | None = None
     """Relevancy threshold in (0, 1); default: the paper's for 3D-OVS (0.55 for both o3drf models)."""
-    out: Optional[Path] = None
+    out: Path | None = None
     """Report folder (default: <run folder>/eval)."""
 
     def main(self) -> int:
         try:
             require_file(self.load_config, "nerfstudio config (--load-config)")
             require_dir(self.scene_root, "3D-OVS scene folder (--scene-root)")
-            views = [LabelledView(view.image_name, view.masks)
-                     for view in read_ovs3d_views(self.scene_root, self.images_folder)]
+            views = [
+                LabelledView(view.image_name, view.masks)
+                for view in read_ovs3d_views(self.scene_root, self.images_folder)
+            ]
         except (MissingInputError, FileNotFoundError, ValueError) as error:
             return fail(str(error))
         scene = self.scene or self.scene_root.name
-        try:
-            score, report = _evaluate("3dovs", "3D-OVS", scene, self.load_config, views, self.threshold, self.out)
-        except MissingInputError as error:
-            return fail(str(error))
-        _print_summary(score, OVS3D_MIOU_MAP, report)
-        return 0
+        return _evaluate_and_summarise("3dovs", "3D-OVS", scene, self, views, OVS3D_MIOU_MAP)

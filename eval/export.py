@@ -11,9 +11,9 @@ from __future__ import annotations
 import hashlib
 import inspect
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import trimesh
@@ -26,17 +26,15 @@ from o3drf_eval.export_files import mesh_path, points_path, write_manifest
 from o3drf_eval.frames import DataparserTransform, to_original_frame
 from o3drf_eval.meshing import poisson_mesh, write_points_ply
 from o3drf_eval.reports import MissingInputError, check_output_dir, check_segmentation_numbers
-from o3drf_eval.thresholds import paper_threshold
+from o3drf_nerfstudio.paper_constants import PAPER_NUM_POINTS, paper_threshold
 from o3drf_nerfstudio.point_cleanup import CleanupConfig
 
-PAPER_NUM_POINTS = 30000
 DEFAULT_NUM_RAYS = 1 << 20
 """Rays cast over the training cameras for the NeRF's surface-point pool."""
 MIN_MESH_POINTS = 16
 EXIT_BAD_INPUT = 2
 EXIT_INCOMPLETE = 3
 """``o3drf-export``'s status when some query got too few points for a mesh (the manifest says which)."""
-O3DRF_PACKAGES = ("o3drf_nerfstudio", "o3drf_splat")
 
 
 class RunConfigError(MissingInputError, ValueError):
@@ -48,10 +46,10 @@ class RunConfigError(MissingInputError, ValueError):
 class CropBox:
     """An oriented box in the model's (dataparser) frame, given as ``ns-export pointcloud --obb-*`` takes it."""
 
-    center: Tuple[float, float, float]
-    rotation: Tuple[float, float, float]
+    center: tuple[float, float, float]
+    rotation: tuple[float, float, float]
     """Roll, pitch, yaw in radians."""
-    scale: Tuple[float, float, float]
+    scale: tuple[float, float, float]
     """Side lengths."""
 
     def oriented_box(self):
@@ -60,7 +58,7 @@ class CropBox:
         return OrientedBox.from_params(self.center, self.rotation, self.scale)
 
     @classmethod
-    def from_flags(cls, center, rotation, scale) -> Optional["CropBox"]:
+    def from_flags(cls, center, rotation, scale) -> "CropBox" | None:
         given = [value is not None for value in (center, rotation, scale)]
         if not any(given):
             return None
@@ -81,12 +79,12 @@ class Segmented:
     """[N, 3] float32 in [0, 1]."""
     view_points: np.ndarray
     """[N, 3] the camera centre (original frame) each point was seen from."""
-    mesh: Optional[trimesh.Trimesh]
+    mesh: trimesh.Trimesh | None
     """Poisson mesh of ``mesh_points``; None when fewer points than Poisson needs were found (or not asked for)."""
-    mesh_points: Optional[np.ndarray] = None
+    mesh_points: np.ndarray | None = None
     """[M, 3] what the export protocol meshes, original frame: the segmented points (NeRF), or samples on the
     segmented Gaussians (3DGS, ``O3DRFSplatModel.mesh_input``); None when too few points were found."""
-    mesh_view_points: Optional[np.ndarray] = None
+    mesh_view_points: np.ndarray | None = None
     """[M, 3] the camera centre each of ``mesh_points`` was seen from (orients the Poisson normals)."""
 
 
@@ -94,8 +92,9 @@ def read_run_config(load_config: Path):
     """The nerfstudio ``TrainerConfig`` of an o3drf run, checked before anything is built: a readable YAML
     file, an o3drf method, a checkpoint to load. Raises ``RunConfigError`` saying what is wrong."""
     import yaml
-
     from nerfstudio.engine.trainer import TrainerConfig
+
+    from o3drf_nerfstudio.query_model import QueryModel
 
     load_config = Path(load_config)
     if not load_config.is_file():
@@ -113,7 +112,8 @@ def read_run_config(load_config: Path):
             f"{load_config} holds a {type(config).__name__}, not a nerfstudio training config; pass the config.yml "
             "that ns-train wrote in the run folder (outputs/<experiment>/<method>/<timestamp>/config.yml)"
         )
-    if type(config.pipeline.model).__module__.split(".")[0] not in O3DRF_PACKAGES:
+    model_class = getattr(config.pipeline.model, "_target", None)
+    if not (isinstance(model_class, type) and issubclass(model_class, QueryModel)):
         raise RunConfigError(
             f"{load_config} is a {config.method_name} run, not o3drf-nerf or o3drf-splat: train one with "
             "ns-train o3drf-nerf (or o3drf-splat --load-nerf ...) to query it in 3D"
@@ -130,17 +130,17 @@ def read_run_config(load_config: Path):
 class LoadedScene:
     """A trained o3drf run, loaded for querying (no targets are built, no weights besides the text encoder's)."""
 
-    def __init__(self, config_path: Path, pipeline, checkpoint_path: Optional[Path] = None) -> None:
+    def __init__(self, config_path: Path, pipeline, checkpoint_path: Path | None = None) -> None:
         self.config_path = Path(config_path)
         self.pipeline = pipeline
         self.model = pipeline.model
         self.checkpoint_path = None if checkpoint_path is None else Path(checkpoint_path)
         """The checkpoint the weights came from; keys the on-disk pool cache (None: no cache)."""
-        self.method = getattr(self.model, "o3drf_method", "nerf")
+        self.method = self.model.o3drf_method
         self.default_threshold = paper_threshold(self.method, "replica")
         self.dataparser_transforms = self.config_path.parent / "dataparser_transforms.json"
         self.frame = DataparserTransform.load(self.dataparser_transforms)
-        self._pools: Dict[tuple, object] = {}
+        self._pools: dict[tuple, object] = {}
 
     @classmethod
     def load(cls, load_config: Path) -> "LoadedScene":
@@ -148,63 +148,85 @@ class LoadedScene:
         ``RunConfigError`` before any model is built."""
         from nerfstudio.utils.eval_utils import eval_setup
 
+        from o3drf_nerfstudio.query_model import QueryModel
+
         read_run_config(load_config)
         _, pipeline, checkpoint_path, _ = eval_setup(Path(load_config), test_mode="inference")
-        if not hasattr(pipeline.model, "relevancy_at_points"):
-            raise RunConfigError(f"{load_config} is a {type(pipeline.model).__name__} run, not o3drf-nerf or o3drf-splat")
+        if not isinstance(pipeline.model, QueryModel):
+            raise RunConfigError(
+                f"{load_config} is a {type(pipeline.model).__name__} run, not o3drf-nerf or o3drf-splat"
+            )
         return cls(load_config, pipeline, checkpoint_path)
 
     # ------------------------------------------------------------------------------------------------ 3D
     def segment_many(
         self,
         queries: Sequence[str],
-        threshold: Optional[float] = None,
+        threshold: float | None = None,
         num_points: int = PAPER_NUM_POINTS,
         num_rays: int = DEFAULT_NUM_RAYS,
         seed: int = 0,
         mesh: bool = True,
         cleanup: bool = True,
-        crop: Optional[CropBox] = None,
-    ) -> Dict[str, Segmented]:
+        crop: CropBox | None = None,
+    ) -> dict[str, Segmented]:
         """Each query's segmented points and (``mesh``) Poisson mesh; the queries are scored in one batched call.
 
         ``cleanup`` removes each query's stray points before meshing (``o3drf_nerfstudio.point_cleanup``; off is
         the paper's protocol). ``crop`` bounds the candidates by an oriented box in the model's frame.
         """
         threshold = self.default_threshold if threshold is None else float(threshold)
-        found = self.model.segment_queries(self._pool(num_rays, seed, crop), queries, threshold=threshold,
-                                           num_points=num_points, seed=seed,
-                                           cleanup=CleanupConfig() if cleanup else None)
+        found = self.model.segment_queries(
+            self._pool(num_rays, seed, crop),
+            queries,
+            threshold=threshold,
+            num_points=num_points,
+            seed=seed,
+            cleanup=CleanupConfig() if cleanup else None,
+        )
         result = {}
-        for query, part in track(found.items(), "Poisson meshing", total=len(found), transient=True, disable=not mesh,
-                                 console=Console(stderr=True)):
+        for query, part in track(
+            found.items(),
+            "Poisson meshing",
+            total=len(found),
+            transient=True,
+            disable=not mesh,
+            console=Console(stderr=True),
+        ):
             points = self._to_original(part.points.numpy())
             view_points = self._to_original(part.origins.numpy())
             mesh_points = mesh_view_points = surface = None
             if len(points) >= MIN_MESH_POINTS:
                 # The 3DGS export protocol meshes samples on the segmented Gaussians, not their centres (README).
-                source = self.model.mesh_input(part, num_points, seed) if self.method == "splat" else part
+                source = self.model.mesh_input(part, num_points, seed)
                 mesh_points = self._to_original(source.points.numpy())
                 mesh_view_points = self._to_original(source.origins.numpy())
                 surface = poisson_mesh(mesh_points, view_points=mesh_view_points) if mesh else None
             colors = part.colors.numpy().clip(0, 1)
-            result[query] = Segmented(query, threshold, points.astype(np.float32), colors, view_points, surface,
-                                      mesh_points, mesh_view_points)
+            result[query] = Segmented(
+                query, threshold, points.astype(np.float32), colors, view_points, surface, mesh_points, mesh_view_points
+            )
         return result
 
-    def segment(self, query: str, threshold: Optional[float] = None, num_points: int = PAPER_NUM_POINTS,
-                num_rays: int = DEFAULT_NUM_RAYS, seed: int = 0) -> Segmented:
+    def segment(
+        self,
+        query: str,
+        threshold: float | None = None,
+        num_points: int = PAPER_NUM_POINTS,
+        num_rays: int = DEFAULT_NUM_RAYS,
+        seed: int = 0,
+    ) -> Segmented:
         if not query.strip():
             raise ValueError("Empty query: give the text of the object to segment")
         return self.segment_many([query], threshold, num_points, num_rays, seed)[query.strip()]
 
-    def _pool(self, num_rays: int, seed: int, crop: Optional[CropBox] = None):
+    def _pool(self, num_rays: int, seed: int, crop: CropBox | None = None):
         """The query-independent surface points (NeRF) or Gaussian centres (splat) inside the optional ``crop``,
         computed once per process and, for a NeRF, cached on disk next to the run (``o3drf_eval.pool_cache``)."""
         key = (num_rays, seed, crop)
         if key not in self._pools:
             cameras = self.pipeline.datamanager.train_dataset.cameras
-            if self.method != "nerf" or self.checkpoint_path is None:
+            if not self.model.pool_is_costly or self.checkpoint_path is None:
                 # A splat's pool is its Gaussians, read in milliseconds: nothing to cache.
                 box = None if crop is None else crop.oriented_box()
                 self._pools[key] = self.model.query_pool(cameras, num_rays=num_rays, seed=seed, crop=box)
@@ -212,22 +234,31 @@ class LoadedScene:
                 self._pools[key] = self._cached_pool(cameras, num_rays, seed, crop)
         return self._pools[key]
 
-    def _cached_pool(self, cameras, num_rays: int, seed: int, crop: Optional[CropBox]):
+    def _cached_pool(self, cameras, num_rays: int, seed: int, crop: CropBox | None):
         import torch
 
         from o3drf_eval.pool_cache import CACHE_FOLDER, load_pool, pool_key, save_pool
         from o3drf_nerfstudio import surface_query
 
         code = inspect.getsource(surface_query) + inspect.getsource(type(self.model).query_pool)
-        key = pool_key(self.checkpoint_path, self.config_path.read_text(encoding="utf-8"), _cameras_digest(cameras),
-                       hashlib.sha256(code.encode("utf-8")).hexdigest(), num_rays, seed,
-                       None if crop is None else (crop.center, crop.rotation, crop.scale))
+        key = pool_key(
+            self.checkpoint_path,
+            self.config_path.read_text(encoding="utf-8"),
+            _cameras_digest(cameras),
+            hashlib.sha256(code.encode("utf-8")).hexdigest(),
+            num_rays,
+            seed,
+            None if crop is None else (crop.center, crop.rotation, crop.scale),
+        )
         folder = self.config_path.parent / CACHE_FOLDER
         stored = load_pool(folder, key)
         if stored is not None:
-            return surface_query.SurfacePoints(*(torch.from_numpy(stored[name]) for name in ("points", "colors", "origins")))
-        pool = self.model.query_pool(cameras, num_rays=num_rays, seed=seed,
-                                     crop=None if crop is None else crop.oriented_box())
+            return surface_query.SurfacePoints(
+                *(torch.from_numpy(stored[name]) for name in ("points", "colors", "origins"))
+            )
+        pool = self.model.query_pool(
+            cameras, num_rays=num_rays, seed=seed, crop=None if crop is None else crop.oriented_box()
+        )
         save_pool(folder, key, {name: getattr(pool, name).numpy() for name in ("points", "colors", "origins")})
         return pool
 
@@ -235,7 +266,7 @@ class LoadedScene:
         return to_original_frame(points, self.frame.transform, self.frame.scale)
 
     # ------------------------------------------------------------------------------------------------ 2D
-    def image_names(self) -> List[str]:
+    def image_names(self) -> list[str]:
         names = []
         for dataset in self._datasets():
             names += [Path(f).stem for f in dataset._dataparser_outputs.image_filenames]
@@ -290,14 +321,20 @@ def write_segmented(segmented: Segmented, output_dir: Path) -> dict:
     result; the returned ``note`` says why there is none.
     """
     query = segmented.query
-    written = {"query": query, "threshold": segmented.threshold, "num_points": int(len(segmented.points)),
-               "points": str(write_points_ply(points_path(output_dir, query), segmented.points, segmented.colors))}
+    written = {
+        "query": query,
+        "threshold": segmented.threshold,
+        "num_points": int(len(segmented.points)),
+        "points": str(write_points_ply(points_path(output_dir, query), segmented.points, segmented.colors)),
+    }
     mesh_file = mesh_path(output_dir, query)
     if segmented.mesh is not None:
         written["mesh"] = str(write_bytes_atomic(mesh_file, trimesh.exchange.ply.export_ply(segmented.mesh)))
     else:
-        written["note"] = (f"only {written['num_points']} points above the threshold {segmented.threshold:g}, "
-                           f"fewer than the {MIN_MESH_POINTS} a mesh needs; lower --threshold or check the query")
+        written["note"] = (
+            f"only {written['num_points']} points above the threshold {segmented.threshold:g}, "
+            f"fewer than the {MIN_MESH_POINTS} a mesh needs; lower --threshold or check the query"
+        )
         if mesh_file.exists():
             mesh_file.unlink()
             written["removed"] = str(mesh_file)
@@ -314,7 +351,7 @@ class ExportArgs:
     """The text to segment; several separated by ';'."""
     output_dir: Path = Path("exports")
     """Folder for <slug>_<hash>_points.ply / _mesh.ply per query and manifest.json."""
-    threshold: Optional[float] = None
+    threshold: float | None = None
     """Relevancy threshold in (0, 1); default the paper's (0.55 NeRF, 0.6 3DGS)."""
     num_points: int = PAPER_NUM_POINTS
     """At most this many segmented points per query (the paper exports 30K)."""
@@ -325,15 +362,15 @@ class ExportArgs:
     cleanup: bool = True
     """Remove each query's stray points before meshing (statistical outliers, negligible clusters);
     --no-cleanup is the paper's protocol."""
-    obb_center: Optional[Tuple[float, float, float]] = None
+    obb_center: tuple[float, float, float] | None = None
     """Optional crop box centre, in the model's frame (as ns-export pointcloud --obb-center)."""
-    obb_rotation: Optional[Tuple[float, float, float]] = None
+    obb_rotation: tuple[float, float, float] | None = None
     """Crop box rotation (roll, pitch, yaw in radians)."""
-    obb_scale: Optional[Tuple[float, float, float]] = None
+    obb_scale: tuple[float, float, float] | None = None
     """Crop box side lengths."""
 
 
-def main(args: ExportArgs) -> List[dict]:
+def main(args: ExportArgs) -> list[dict]:
     """Export every query; returns what was written per query (also in ``<output-dir>/manifest.json``)."""
     from o3drf_nerfstudio.relevancy import parse_queries
 
@@ -345,17 +382,25 @@ def main(args: ExportArgs) -> List[dict]:
     check_output_dir(args.output_dir, "--output-dir")
     crop = CropBox.from_flags(args.obb_center, args.obb_rotation, args.obb_scale)
     scene = LoadedScene.load(args.load_config)
-    segmented = scene.segment_many(queries, args.threshold, args.num_points, args.num_rays, args.seed,
-                                   cleanup=args.cleanup, crop=crop)
+    segmented = scene.segment_many(
+        queries, args.threshold, args.num_points, args.num_rays, args.seed, cleanup=args.cleanup, crop=crop
+    )
     results = []
     for query, part in segmented.items():
         result = write_segmented(part, args.output_dir)
         if "note" in result:
             console.print(f"[yellow]'{query}': {result['note']}")
-        console.print(f"[green]'{query}'[/green]: {result['num_points']} points -> {result['points']} {result.get('mesh', '')}")
+        console.print(
+            f"[green]'{query}'[/green]: {result['num_points']} points -> {result['points']} {result.get('mesh', '')}"
+        )
         results.append(result)
-    run = {"load_config": str(args.load_config), "num_points": args.num_points, "num_rays": args.num_rays,
-           "seed": args.seed, "cleanup": args.cleanup}
+    run = {
+        "load_config": str(args.load_config),
+        "num_points": args.num_points,
+        "num_rays": args.num_rays,
+        "seed": args.seed,
+        "cleanup": args.cleanup,
+    }
     manifest_entries = [_relative_names(result) for result in results]
     console.print(f"manifest: {write_manifest(args.output_dir, run, manifest_entries)}")
     return results
@@ -379,5 +424,7 @@ def entrypoint() -> None:
         sys.exit(EXIT_BAD_INPUT)
     missing = [r["query"] for r in results if "mesh" not in r]
     if missing:
-        print(f"o3drf-export: no mesh for {missing} (see manifest.json); exit status {EXIT_INCOMPLETE}", file=sys.stderr)
+        print(
+            f"o3drf-export: no mesh for {missing} (see manifest.json); exit status {EXIT_INCOMPLETE}", file=sys.stderr
+        )
         sys.exit(EXIT_INCOMPLETE)

@@ -14,9 +14,10 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, Literal, Optional, Protocol, Sequence
+from typing import Literal, Protocol
 
 import numpy as np
 import trimesh
@@ -38,7 +39,6 @@ from o3drf_eval.reports import (
     rich_table,
     write_report,
 )
-from o3drf_eval.thresholds import paper_threshold
 from o3drf_eval.volume import (
     DEFAULT_MAX_GRID_POINTS,
     DEFAULT_PITCH,
@@ -52,9 +52,10 @@ from o3drf_eval.volume import (
     coarsest_resolving_pitch,
     volume_f1,
 )
+from o3drf_nerfstudio.paper_constants import PAPER_NUM_POINTS, paper_threshold
 
-PAPER_NUM_POINTS = 30000
 """Points the paper exports per query for the NeRF meshes."""
+
 
 class SegmentingScene(Protocol):
     """What the 3D evaluation needs from a trained model (``o3drf_eval.export.LoadedScene``)."""
@@ -64,13 +65,13 @@ class SegmentingScene(Protocol):
     def segment_many(
         self,
         queries: Sequence[str],
-        threshold: Optional[float] = None,
+        threshold: float | None = None,
         num_points: int = PAPER_NUM_POINTS,
         num_rays: int = DEFAULT_NUM_RAYS,
         seed: int = 0,
         mesh: bool = True,
         cleanup: bool = True,
-    ) -> Dict[str, Segmented]: ...
+    ) -> dict[str, Segmented]: ...
 
 
 def load_scene(load_config: Path) -> SegmentingScene:
@@ -150,14 +151,14 @@ def score_scene(
     num_points: int = PAPER_NUM_POINTS,
     pitch: float = DEFAULT_PITCH,
     radius: float = DEFAULT_RADIUS,
-    mesh_folder: Optional[Path] = None,
+    mesh_folder: Path | None = None,
     *,
     num_rays: int = DEFAULT_NUM_RAYS,
     seed: int = 0,
     cleanup: bool = True,
     shell: bool = True,
     max_grid_points: int = DEFAULT_MAX_GRID_POINTS,
-    on_class_scored: Optional[Callable[[SceneScore], None]] = None,
+    on_class_scored: Callable[[SceneScore], None] | None = None,
 ) -> SceneScore:
     """Segment every class's query in one batched call, then score each class's mesh against its ground truth.
 
@@ -166,10 +167,26 @@ def score_scene(
     """
     scene_low, scene_high = _scene_bounds(list(ground_truth.values()))
     queries = {name: class_query(name) for name in classes}
-    segmented = model.segment_many(list(dict.fromkeys(queries.values())), threshold=threshold,
-                                   num_points=num_points, num_rays=num_rays, seed=seed, cleanup=cleanup)
-    settings = dict(scene=scene, method=model.method, threshold=threshold, pitch=pitch, radius=radius,
-                    num_points=num_points, num_rays=num_rays, seed=seed, cleanup=cleanup, shell=shell)
+    segmented = model.segment_many(
+        list(dict.fromkeys(queries.values())),
+        threshold=threshold,
+        num_points=num_points,
+        num_rays=num_rays,
+        seed=seed,
+        cleanup=cleanup,
+    )
+    settings = dict(
+        scene=scene,
+        method=model.method,
+        threshold=threshold,
+        pitch=pitch,
+        radius=radius,
+        num_points=num_points,
+        num_rays=num_rays,
+        seed=seed,
+        cleanup=cleanup,
+        shell=shell,
+    )
     scores, predicted = [], {}
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     with Progress(*columns, console=Console(stderr=True)) as progress:
@@ -177,8 +194,19 @@ def score_scene(
         for class_name in classes:
             progress.update(task, description=f"{scene}: volume F1 of {queries[class_name]}")
             part = segmented[queries[class_name]]
-            scores.append(_score_class(class_name, queries[class_name], part, ground_truth[class_name], pitch,
-                                       radius, shell, max_grid_points, (scene_low, scene_high)))
+            scores.append(
+                _score_class(
+                    class_name,
+                    queries[class_name],
+                    part,
+                    ground_truth[class_name],
+                    pitch,
+                    radius,
+                    shell,
+                    max_grid_points,
+                    (scene_low, scene_high),
+                )
+            )
             if part.mesh is not None:
                 predicted[class_name] = part.mesh
             if on_class_scored is not None:
@@ -221,9 +249,17 @@ def _score_class(
         result = VolumeF1(0.0, 0.0, 0.0, 0, 0)
     if len(mesh.faces) and result.num_pred == 0 and result.num_gt:
         notes.append("mesh encloses no grid point")
-    return ClassScore(class_name=class_name, query=query, precision=result.precision, recall=result.recall,
-                      f1=result.f1, num_pred_inside=result.num_pred, num_gt_inside=result.num_gt,
-                      num_segmented_points=int(len(part.points)), note="; ".join(notes))
+    return ClassScore(
+        class_name=class_name,
+        query=query,
+        precision=result.precision,
+        recall=result.recall,
+        f1=result.f1,
+        num_pred_inside=result.num_pred,
+        num_gt_inside=result.num_gt,
+        num_segmented_points=int(len(part.points)),
+        note="; ".join(notes),
+    )
 
 
 # ---------------------------------------------------------------------------------------------- commands
@@ -231,9 +267,9 @@ def _score_class(
 
 @dataclass(kw_only=True)
 class _ReplicaScoringOptions(ReplicaGroundTruthOptions):
-    classes: Optional[tuple[str, ...]] = None
+    classes: tuple[str, ...] | None = None
     """Classes to score (ground-truth class names); default: every labelled class of the scene."""
-    threshold: Optional[float] = None
+    threshold: float | None = None
     """Relevancy threshold in (0, 1); default: the paper's (0.55 for o3drf-nerf, 0.6 for o3drf-splat)."""
     num_points: int = PAPER_NUM_POINTS
     """Points segmented per query (the paper exports 30K)."""
@@ -280,7 +316,7 @@ class _ReplicaScoringOptions(ReplicaGroundTruthOptions):
                 raise MissingInputError(f"ground-truth class {name!r}: {error}") from error
 
     def evaluate(
-        self, load_config: Path, scene: str, ground_truth: dict, out: Path, run_name: Optional[str] = None
+        self, load_config: Path, scene: str, ground_truth: dict, out: Path, run_name: str | None = None
     ) -> tuple[SceneScore, Path]:
         """Score one trained run on one scene; writes ``<out>/replica_<scene>_<run>.md/.json`` (run: the
         method folder, or the model's method) after every class, and returns the score and the markdown path."""
@@ -296,9 +332,23 @@ class _ReplicaScoringOptions(ReplicaGroundTruthOptions):
             record = {"load_config": str(load_config), **score.as_record()}
             return write_report(out, stem, scene_markdown(score, load_config), record)[0]
 
-        score = score_scene(model, ground_truth, classes, scene, threshold, self.num_points, self.pitch,
-                            self.radius, meshes, num_rays=self.num_rays, seed=self.seed, cleanup=self.cleanup,
-                            shell=self.shell, max_grid_points=self.max_grid_points, on_class_scored=write)
+        score = score_scene(
+            model,
+            ground_truth,
+            classes,
+            scene,
+            threshold,
+            self.num_points,
+            self.pitch,
+            self.radius,
+            meshes,
+            num_rays=self.num_rays,
+            seed=self.seed,
+            cleanup=self.cleanup,
+            shell=self.shell,
+            max_grid_points=self.max_grid_points,
+            on_class_scored=write,
+        )
         return score, write(score)
 
 
@@ -310,7 +360,7 @@ class ReplicaCommand(_ReplicaScoringOptions):
     """config.yml of the trained run."""
     scene: str = "office0"
     """Scene name (office0 ... room2)."""
-    out: Optional[Path] = None
+    out: Path | None = None
     """Report folder (default: <run folder>/eval)."""
 
     def main(self) -> int:
@@ -322,10 +372,19 @@ class ReplicaCommand(_ReplicaScoringOptions):
         except MissingInputError as error:
             return fail(str(error))
         headers = ["class", "precision", "recall", "F1", "note"]
-        rows = [[c.class_name, format_number(c.precision), format_number(c.recall), format_number(c.f1), c.note]
-                for c in score.classes]
-        rows.append(["mean", format_number(score.mean("precision")), format_number(score.mean("recall")),
-                     format_number(score.mean("f1")), ""])
+        rows = [
+            [c.class_name, format_number(c.precision), format_number(c.recall), format_number(c.f1), c.note]
+            for c in score.classes
+        ]
+        rows.append(
+            [
+                "mean",
+                format_number(score.mean("precision")),
+                format_number(score.mean("recall")),
+                format_number(score.mean("f1")),
+                "",
+            ]
+        )
         console = Console()
         title = f"Replica {self.scene} ({score.method}, threshold {score.threshold:g})"
         console.print(rich_table(title, headers, rows))
@@ -364,7 +423,7 @@ class ReplicaAllCommand(_ReplicaScoringOptions):
     """Folder of nerfstudio runs, one experiment folder per scene (ns-train ... --experiment-name office0)."""
     scenes: tuple[str, ...] = REPLICA_SCENES
     """Scenes to evaluate (default: the paper's eight)."""
-    out: Optional[Path] = None
+    out: Path | None = None
     """Report folder (default: <configs-dir>/eval_replica)."""
 
     def main(self) -> int:
@@ -378,8 +437,10 @@ class ReplicaAllCommand(_ReplicaScoringOptions):
             for scene in self.scenes:
                 runs[scene], skipped = find_run_configs(self.configs_dir, scene)
                 for config in skipped:
-                    console.print(f"[yellow]note: skipping {config.parent}: no nerfstudio_models/step-*.ckpt "
-                                  "(stopped before its first save); using an older run of the method if there is one")
+                    console.print(
+                        f"[yellow]note: skipping {config.parent}: no nerfstudio_models/step-*.ckpt "
+                        "(stopped before its first save); using an older run of the method if there is one"
+                    )
             missing = [scene for scene, found in runs.items() if not found]
             if missing:
                 raise MissingInputError(
@@ -393,8 +454,9 @@ class ReplicaAllCommand(_ReplicaScoringOptions):
                 for method_folder, config in sorted(runs[scene].items()):
                     score, _ = self.evaluate(config, scene, ground_truth, out / scene, run_name=method_folder)
                     results.setdefault(method_folder, {})[scene] = score
-            incomplete = {run: sorted(set(self.scenes) - set(per)) for run, per in results.items()
-                          if len(per) != len(self.scenes)}
+            incomplete = {
+                run: sorted(set(self.scenes) - set(per)) for run, per in results.items() if len(per) != len(self.scenes)
+            }
             if incomplete:
                 raise MissingInputError(
                     f"runs missing for some scenes: {incomplete}; every method needs a run per scene for the "

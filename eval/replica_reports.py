@@ -3,8 +3,9 @@ scenes with the paper's own rows beside ours."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -18,14 +19,34 @@ if TYPE_CHECKING:
 def scene_markdown(score: SceneScore, load_config: Path) -> str:
     headers = ["class", "query", "precision", "recall", "F1", "pred inside", "gt inside", "note"]
     rows = [
-        [c.class_name, c.query, format_number(c.precision), format_number(c.recall), format_number(c.f1),
-         str(c.num_pred_inside), str(c.num_gt_inside), c.note]
+        [
+            c.class_name,
+            c.query,
+            format_number(c.precision),
+            format_number(c.recall),
+            format_number(c.f1),
+            str(c.num_pred_inside),
+            str(c.num_gt_inside),
+            c.note,
+        ]
         for c in score.classes
     ]
-    rows.append(["**mean**", "", format_number(score.mean("precision")), format_number(score.mean("recall")),
-                 f"**{format_number(score.mean('f1'))}**", "", "", ""])
-    status = "" if score.complete else (
-        f"**partial: {len(score.classes)} classes scored so far** (the evaluation is running or was stopped)\n\n"
+    rows.append(
+        [
+            "**mean**",
+            "",
+            format_number(score.mean("precision")),
+            format_number(score.mean("recall")),
+            f"**{format_number(score.mean('f1'))}**",
+            "",
+            "",
+            "",
+        ]
+    )
+    status = (
+        ""
+        if score.complete
+        else (f"**partial: {len(score.classes)} classes scored so far** (the evaluation is running or was stopped)\n\n")
     )
     return (
         f"# Replica {score.scene}: volume F1 ({METHOD_NAMES.get(score.method, score.method)})\n\n{status}"
@@ -49,7 +70,7 @@ def summary_tables(results: dict[str, dict[str, SceneScore]], scenes: Sequence[s
         mean = float(np.mean(per))
         table1.append([BACKBONE_NAMES.get(method, method), run, format_number(mean)])
         per_scene.append([run, *map(format_number, per), format_number(mean)])
-        record["runs"][run] = {"method": method, "per_scene_f1": dict(zip(scenes, per)), "mean_f1": mean}
+        record["runs"][run] = {"method": method, "per_scene_f1": dict(zip(scenes, per, strict=True)), "mean_f1": mean}
         if method in REPLICA_F1 and method not in paper_rows_done and all(s in REPLICA_F1[method] for s in scenes):
             paper_rows_done.add(method)
             paper = [REPLICA_F1[method][scene] for scene in scenes]

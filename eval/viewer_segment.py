@@ -11,20 +11,20 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 
 from o3drf_eval.export import (
     DEFAULT_NUM_RAYS,
     MIN_MESH_POINTS,
-    PAPER_NUM_POINTS,
     LoadedScene,
     Segmented,
     write_segmented,
 )
 from o3drf_eval.export_files import export_stem
+from o3drf_nerfstudio.paper_constants import PAPER_NUM_POINTS
 from o3drf_nerfstudio.queries import query_colour
 from o3drf_nerfstudio.viewer_bridge import VISER_SCALE
 
@@ -42,30 +42,36 @@ def add_segment_controls(panel) -> "SegmentControls":
     return SegmentControls(panel)
 
 
-SegmentKey = Tuple[Tuple[str, ...], float, int]
+SegmentKey = tuple[tuple[str, ...], float, int]
 """What a segmentation depends on in the viewer: the queries, the threshold, the NeRF's pool rays."""
 
 
 class SegmentControls:
     def __init__(self, panel) -> None:
         self.panel = panel
-        self._scene: Optional[LoadedScene] = None
-        self._last: Optional[Tuple[SegmentKey, Dict[str, Segmented]]] = None
-        self._nodes: List = []
+        self._scene: LoadedScene | None = None
+        self._last: tuple[SegmentKey, dict[str, Segmented]] | None = None
+        self._nodes: list = []
         self._busy = threading.Lock()
         gui = panel.viewer.viser_server.gui
         with panel.folder:
             self.show_button = gui.add_button(
-                "Show 3D segment", order=panel.extension_order(),
+                "Show 3D segment",
+                order=panel.extension_order(),
                 hint="Segment the queries in 3D with the threshold above and draw the points, then the mesh",
             )
             self.export_button = gui.add_button(
-                "Export .ply", order=panel.extension_order(),
+                "Export .ply",
+                order=panel.extension_order(),
                 hint="Write <query>_points.ply and <query>_mesh.ply, as o3drf-export does, into the run's exports/",
             )
             self.clear_button = gui.add_button("Clear 3D segment", order=panel.extension_order())
             self.rays = gui.add_number(
-                "Rays (NeRF)", DEFAULT_NUM_RAYS, min=1024, step=1024, order=panel.extension_order(),
+                "Rays (NeRF)",
+                DEFAULT_NUM_RAYS,
+                min=1024,
+                step=1024,
+                order=panel.extension_order(),
                 visible=panel.method == "o3drf-nerf",
                 hint="Rays cast over the training cameras for the surface points (o3drf-export --num-rays)",
             )
@@ -78,7 +84,7 @@ class SegmentControls:
         return self.panel.config_path.parent / "exports"
 
     # ------------------------------------------------------------------------------------------- actions
-    def show(self) -> Dict[str, Segmented]:
+    def show(self) -> dict[str, Segmented]:
         """Draw the current queries' points at once, then their meshes (Poisson takes seconds per query)."""
         segments = self.segment(mesh=False)
         self._draw(segments)
@@ -90,7 +96,7 @@ class SegmentControls:
         self._draw(segments)
         return segments
 
-    def export(self) -> List[dict]:
+    def export(self) -> list[dict]:
         """Write the current queries' points and meshes with ``write_segmented`` (what o3drf-export writes)."""
         try:
             segments = self.segment(mesh=True)
@@ -108,7 +114,7 @@ class SegmentControls:
         self._nodes = []
 
     # ---------------------------------------------------------------------------------------------- work
-    def segment(self, mesh: bool) -> Dict[str, Segmented]:
+    def segment(self, mesh: bool) -> dict[str, Segmented]:
         """``segment_many`` of the panel's queries at its threshold; reused while those (and the rays) are the
         same and the meshes asked for are there."""
         queries = list(self.panel.texts.queries)
@@ -123,8 +129,9 @@ class SegmentControls:
         )
         try:
             with self.panel.exclusive_model(), self.panel.texts.without_queries():
-                segments = scene.segment_many(queries, threshold=key[1], num_points=PAPER_NUM_POINTS,
-                                              num_rays=key[2], mesh=mesh)
+                segments = scene.segment_many(
+                    queries, threshold=key[1], num_points=PAPER_NUM_POINTS, num_rays=key[2], mesh=mesh
+                )
         finally:
             for notice in notices:
                 notice.remove()
@@ -134,11 +141,13 @@ class SegmentControls:
     def _pool_note(self, num_rays: int) -> str:
         if self.panel.method != "o3drf-nerf":
             return ""
-        return (f"; the surface points are cast once per ray count ({num_rays} rays over the training cameras, "
-                "progress in the terminal)")
+        return (
+            f"; the surface points are cast once per ray count ({num_rays} rays over the training cameras, "
+            "progress in the terminal)"
+        )
 
     @staticmethod
-    def _has_meshes(segments: Dict[str, Segmented]) -> bool:
+    def _has_meshes(segments: dict[str, Segmented]) -> bool:
         return all(part.mesh is not None or len(part.points) < MIN_MESH_POINTS for part in segments.values())
 
     def _loaded_scene(self) -> LoadedScene:
@@ -146,7 +155,7 @@ class SegmentControls:
             self._scene = LoadedScene(self.panel.config_path, self.panel.viewer.pipeline)
         return self._scene
 
-    def _draw(self, segments: Dict[str, Segmented]) -> None:
+    def _draw(self, segments: dict[str, Segmented]) -> None:
         """Points (and meshes) in viser's scene, in the model's frame as the viewer shows it, one colour per query."""
         self.clear()
         frame = self._loaded_scene().frame
@@ -159,16 +168,30 @@ class SegmentControls:
             colour = tuple(int(round(255 * c)) for c in query_colour(index))
             node = f"{SCENE_ROOT}/{export_stem(query)}"  # one node per exact query text, as its files
             points = (frame.to_dataparser(part.points) * VISER_SCALE).astype(np.float32)
-            self._nodes.append(scene_api.add_point_cloud(
-                f"{node}/points", points=points, colors=colour, point_size=POINT_SIZE, point_shape="circle"))
+            self._nodes.append(
+                scene_api.add_point_cloud(
+                    f"{node}/points", points=points, colors=colour, point_size=POINT_SIZE, point_shape="circle"
+                )
+            )
             if part.mesh is not None:
                 vertices = (frame.to_dataparser(np.asarray(part.mesh.vertices)) * VISER_SCALE).astype(np.float32)
-                self._nodes.append(scene_api.add_mesh_simple(
-                    f"{node}/mesh", vertices=vertices, faces=np.asarray(part.mesh.faces, dtype=np.int32),
-                    color=colour, opacity=MESH_OPACITY, side="double"))
+                self._nodes.append(
+                    scene_api.add_mesh_simple(
+                        f"{node}/mesh",
+                        vertices=vertices,
+                        faces=np.asarray(part.mesh.faces, dtype=np.int32),
+                        color=colour,
+                        opacity=MESH_OPACITY,
+                        side="double",
+                    )
+                )
         if empty:
-            self.panel.notify("Nothing segmented", f"No point of {', '.join(map(repr, empty))} has relevancy above "
-                              f"{self.panel.texts.threshold:.2f}: lower the threshold", colour="yellow")
+            self.panel.notify(
+                "Nothing segmented",
+                f"No point of {', '.join(map(repr, empty))} has relevancy above "
+                f"{self.panel.texts.threshold:.2f}: lower the threshold",
+                colour="yellow",
+            )
 
     def _in_background(self, action: Callable[[], object]) -> None:
         """Run a button's work off viser's message thread, one at a time (both buttons disabled meanwhile), errors

@@ -23,8 +23,9 @@ from __future__ import annotations
 import math
 import os
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
-from typing import NamedTuple, Sequence, Tuple, Union
+from typing import NamedTuple
 
 import igl
 import numpy as np
@@ -44,15 +45,15 @@ INSIDE_WINDING_THRESHOLD = 0.5
 DEFAULT_CHUNK_SIZE = 1 << 20
 """Points per winding-number / distance / KD-tree batch: about 25 MB of float64 coordinates."""
 DEFAULT_MAX_GRID_POINTS = 200_000_000
-"""Grid points one volume F1 may test (about 3 minutes of winding numbers on one core; a 6 x 5 x 3 m room at
-1 cm is 9e7)."""
+"""Grid points one volume F1 may test (a 6 x 5 x 3 m room at 1 cm is 9e7; the cost: BENCHMARKS.md, "Volume F1
+with the surface shell")."""
 MIN_STEPS_ACROSS = 4
 """A ground-truth mesh must span at least this many pitches along its longest side to be resolved at all."""
 
 # Show a progress bar only when a mesh needs this many chunks (about a second each on one core).
 _PROGRESS_MIN_CHUNKS = 4
 
-MeshLike = Union[trimesh.Trimesh, Tuple[np.ndarray, np.ndarray], str, os.PathLike]
+MeshLike = trimesh.Trimesh | tuple[np.ndarray, np.ndarray] | str | os.PathLike
 
 
 class MeshInputError(ValueError):
@@ -152,9 +153,7 @@ def _load_mesh_file(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return loaded.vertices, loaded.faces
 
 
-def _winding_numbers(
-    vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, exact: bool = False
-) -> np.ndarray:
+def _winding_numbers(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, exact: bool = False) -> np.ndarray:
     wind = igl.winding_number if exact else igl.fast_winding_number
     return wind(vertices, faces, np.ascontiguousarray(points, dtype=np.float64))
 
@@ -177,7 +176,7 @@ def inside_mesh(
     points: Float[np.ndarray, "P 3"],
     chunk_size: int = DEFAULT_CHUNK_SIZE,
     exact: bool = False,
-) -> Bool[np.ndarray, "P"]:
+) -> Bool[np.ndarray, " P"]:
     """Whether each point's generalized winding number w.r.t. the triangle mesh exceeds 0.5.
 
     Uses libigl's fast (Barnes-Hut) winding number, ``chunk_size`` points at a time; ``exact=True`` uses the
@@ -251,13 +250,6 @@ def volume_grid_indices(
     union = np.concatenate([inside, shell_indices(vertices, faces, grid, chunk_size)])
     keys = np.unique(np.ravel_multi_index(union.T, grid.shape))
     return np.stack(np.unravel_index(keys, grid.shape), axis=-1).astype(np.int64)
-
-
-def volume_grid_points(
-    mesh: MeshLike, grid: RegularGrid, shell: bool = True, chunk_size: int = DEFAULT_CHUNK_SIZE
-) -> Float[np.ndarray, "K 3"]:
-    """The grid points of a mesh's volume (see :func:`volume_grid_indices`), as coordinates."""
-    return grid.points_at(volume_grid_indices(mesh, grid, shell, chunk_size))
 
 
 def mesh_bounds(mesh: MeshLike) -> tuple[Float[np.ndarray, "3"], Float[np.ndarray, "3"]] | None:

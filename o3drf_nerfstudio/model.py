@@ -2,19 +2,18 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Dict, List, Literal, Sequence, Tuple, Type
+from typing import Literal
 
 import torch
 from jaxtyping import Float
-from torch.nn import Parameter
-
 from nerfstudio.cameras.rays import RayBundle, RaySamples
 from nerfstudio.field_components.field_heads import FieldHeadNames
 from nerfstudio.model_components.losses import scale_gradients_by_distance_squared
 from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
+from torch.nn import Parameter
 
-from o3drf_nerfstudio.encoders.base import ImageTextEncoder
 from o3drf_nerfstudio.head_space import head_space_relevancy
 from o3drf_nerfstudio.language_field import LanguageField
 from o3drf_nerfstudio.losses import (
@@ -24,35 +23,47 @@ from o3drf_nerfstudio.losses import (
     rendered_language_loss,
 )
 from o3drf_nerfstudio.offline import deferred_lpips
-from o3drf_nerfstudio.queries import QueryTexts, relevancy_images, relevancy_outputs
-from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES, relevancy
-from o3drf_nerfstudio.surface_query import PAPER_NERF_THRESHOLD
-from o3drf_nerfstudio.viewer_panel import QueryPanel, QueryViewMixin
+from o3drf_nerfstudio.paper_constants import DEFAULT_CANONICAL_PHRASES, PAPER_NERF_THRESHOLD
+from o3drf_nerfstudio.queries import relevancy_images, relevancy_outputs
+from o3drf_nerfstudio.query_model import QueryModel
+from o3drf_nerfstudio.query_types import SurfacePoints
+from o3drf_nerfstudio.relevancy import relevancy
 from o3drf_nerfstudio.widths import read_widths
 
 
 @dataclass
 class O3DRFModelConfig(NerfactoModelConfig):
-    _target: Type = field(default_factory=lambda: O3DRFModel)
+    _target: type = field(default_factory=lambda: O3DRFModel)
     language_loss: Literal["pointwise", "rendered"] = "pointwise"
     """``pointwise``: the paper's L_PS on 3D samples. ``rendered``: LERF's loss on the rendered embedding (the
     paper's "w/o L_PS" ablation); the DINO regulariser follows the same switch."""
     num_language_samples: int = 24
     """The top-k samples by weight on which the language field is evaluated (LERF's choice)."""
     language_loss_mult: float = 0.1
+    """Weight of the language loss (point-wise or rendered, per ``language_loss``) in the total loss."""
     dino_loss_mult: float = 1.0
+    """Weight of the DINO regulariser in the total loss (no effect with ``--pipeline.backends.dense-features
+    none``)."""
     language_num_levels: int = 16
+    """Levels of the language field's multiresolution hash grid."""
     language_base_res: int = 16
+    """Coarsest resolution of the language field's hash grid."""
     language_max_res: int = 512
+    """Finest resolution of the language field's hash grid."""
     language_log2_hashmap_size: int = 19
+    """log2 of the language field's hash table size per level."""
     language_features_per_level: int = 4
+    """Features per level of the language field's hash grid."""
     language_hidden_dim: int = 256
+    """Width of the language field's hidden layers (the input of its final linear layer unless
+    ``language_bottleneck_dim`` is set)."""
     language_num_layers: int = 3
+    """Layers of the language field's MLP."""
     language_bottleneck_dim: int = 0
     """Width of the input of the field's final linear layer (0: the hidden width, the paper's head). 31 makes every
     embedding lie in a 32-d subspace (o3drf-splat's ``subspace`` mode then renders it exactly in one gsplat pass),
     but it lost classes in 3D in a measured run; the splat's default ``query`` mode needs no bottleneck."""
-    canonical_phrases: Tuple[str, ...] = DEFAULT_CANONICAL_PHRASES
+    canonical_phrases: tuple[str, ...] = DEFAULT_CANONICAL_PHRASES
     """Negatives of the relevancy score (paper eq. 3)."""
     composite_threshold: float = PAPER_NERF_THRESHOLD
     """The viewer's starting threshold: ``composited`` colours pixels whose relevancy exceeds it, the viewer's 3D
@@ -65,9 +76,10 @@ class O3DRFModelConfig(NerfactoModelConfig):
     """Points per field evaluation in 3D queries."""
 
 
-class O3DRFModel(QueryViewMixin, NerfactoModel):
+class O3DRFModel(QueryModel, NerfactoModel):
     config: O3DRFModelConfig
     o3drf_method = "nerf"
+    pool_is_costly = True
 
     def populate_modules(self):
         if self.config.predict_normals:
@@ -90,25 +102,18 @@ class O3DRFModel(QueryViewMixin, NerfactoModel):
             bottleneck_dim=self.config.language_bottleneck_dim,
             implementation=self.config.implementation,
         )
-        self.texts = QueryTexts(canonical=self.config.canonical_phrases, threshold=self.config.composite_threshold)
-        self.viewer_panel = QueryPanel(self.texts, method="o3drf-nerf")
-
-    # ----------------------------------------------------------------------------------------------- texts
-    def set_text_encoder_factory(self, factory: Callable[[], ImageTextEncoder]) -> None:
-        """How to build the text encoder when a query first needs it (never at construction)."""
-        self.texts.encoder_factory = factory
-
-    def set_queries(self, queries: Sequence[str] | str) -> None:
-        self.texts.set_queries(queries)
+        self.setup_queries(self.config.canonical_phrases, self.config.composite_threshold)
 
     # ---------------------------------------------------------------------------------------------- params
-    def get_param_groups(self) -> Dict[str, List[Parameter]]:
+    def get_param_groups(self) -> dict[str, list[Parameter]]:
         groups = super().get_param_groups()
         groups["language_field"] = list(self.language_field.parameters())
         return groups
 
     # --------------------------------------------------------------------------------------------- forward
     def get_outputs(self, ray_bundle: RayBundle):
+        # Adapted from nerfstudio 1.1.5's NerfactoModel.get_outputs (proposal sampling, renders, training-only
+        # outputs), plus the language outputs on the same samples.
         if self.training:
             self.camera_optimizer.apply_to_raybundle(ray_bundle)
         ray_samples: RaySamples
@@ -145,7 +150,7 @@ class O3DRFModel(QueryViewMixin, NerfactoModel):
 
     def _top_language_samples(
         self, ray_samples: RaySamples, weights: torch.Tensor
-    ) -> Tuple[Float[torch.Tensor, "R k 3"], Float[torch.Tensor, "R k 1"]]:
+    ) -> tuple[Float[torch.Tensor, "R k 3"], Float[torch.Tensor, "R k 1"]]:
         """Positions and weights of the top-k samples of each ray by weight, where the language field is evaluated."""
         weights = weights.detach()
         k = min(self.config.num_language_samples, weights.shape[-2])
@@ -153,7 +158,7 @@ class O3DRFModel(QueryViewMixin, NerfactoModel):
         positions = ray_samples.frustums.get_positions().detach()
         return torch.gather(positions, -2, top.expand(-1, -1, 3)), torch.gather(weights, -2, top)
 
-    def _language_outputs(self, ray_samples: RaySamples, weights: torch.Tensor) -> Dict[str, torch.Tensor]:
+    def _language_outputs(self, ray_samples: RaySamples, weights: torch.Tensor) -> dict[str, torch.Tensor]:
         """Language field on the top-k samples of each ray; the rendered (normalised) embedding."""
         top_positions, top_weights = self._top_language_samples(ray_samples, weights)
         need_dino = self.training and self.language_field.dino_dim > 0
@@ -170,7 +175,7 @@ class O3DRFModel(QueryViewMixin, NerfactoModel):
 
     def _head_space_relevancy_outputs(
         self, ray_samples: RaySamples, weights: torch.Tensor, rgb: torch.Tensor
-    ) -> Dict[str, torch.Tensor]:
+    ) -> dict[str, torch.Tensor]:
         """What ``_language_outputs`` + ``_relevancy_outputs`` give, from the field's hidden features
         (``head_space``): no D-d embedding is formed, per sample or per ray."""
         encoded = self.texts.encoded(rgb.device)
@@ -183,7 +188,7 @@ class O3DRFModel(QueryViewMixin, NerfactoModel):
                                       encoded.negatives)  # fmt: skip
         return relevancy_outputs(scores, rgb, self.texts.threshold, encoded.queries)
 
-    def _relevancy_outputs(self, outputs: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+    def _relevancy_outputs(self, outputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """``relevancy: <query>`` per query and ``composited``; the raw embedding is dropped (too wide to show)."""
         embedding = outputs.pop("language")
         encoded = self.texts.encoded(embedding.device)
@@ -241,16 +246,17 @@ class O3DRFModel(QueryViewMixin, NerfactoModel):
         positives, negatives = self.texts.encode_now(queries, self.device)
         return relevancy(self.language_at_points(points), positives, negatives)
 
-    def query_pool(self, cameras, num_rays: int = 1 << 20, seed: int = 0, crop=None):
+    def query_pool(self, cameras, num_rays: int = 1 << 20, seed: int = 0, crop=None) -> SurfacePoints:
         """The query-independent candidates of a 3D query: median-depth surface points over ``cameras``, inside
         the optional oriented box ``crop`` (dataparser frame)."""
         from o3drf_nerfstudio.surface_query import surface_points
 
         return surface_points(self, cameras, num_rays=num_rays, seed=seed, crop=crop)
 
-    def segment_queries(self, pool, queries: Sequence[str], **kwargs):
-        """Each query's segmented surface points from a ``query_pool`` (see ``surface_query.segment_queries``
-        for ``threshold``, ``num_points``, ``seed`` and ``cleanup``)."""
-        from o3drf_nerfstudio.surface_query import segment_queries
+    def pool_relevancy(self, pool: SurfacePoints, queries: Sequence[str]) -> Float[torch.Tensor, "Q N"]:
+        """The field's relevancy at the pool's surface points."""
+        return self.relevancy_at_points(pool.points, queries)
 
-        return segment_queries(lambda texts: self.relevancy_at_points(pool.points, texts), pool, queries, **kwargs)
+    def mesh_input(self, segmented: SurfacePoints, num_points: int, seed: int = 0) -> SurfacePoints:
+        """A NeRF's segmented surface points are what the export protocol meshes, as they are."""
+        return segmented

@@ -11,8 +11,7 @@ from __future__ import annotations
 import torch
 from jaxtyping import Float
 
-DEFAULT_CANONICAL_PHRASES = ("object", "things", "stuff", "texture")
-LERF_TEMPERATURE = 10.0
+from o3drf_nerfstudio.paper_constants import LERF_TEMPERATURE
 
 
 def relevancy(
@@ -20,7 +19,7 @@ def relevancy(
     positives: Float[torch.Tensor, "Q D"],
     negatives: Float[torch.Tensor, "C D"],
     temperature: float = LERF_TEMPERATURE,
-) -> Float[torch.Tensor, "Q *batch"]:
+) -> Float[torch.Tensor, " Q *batch"]:
     """Relevancy of each embedding to each positive (query) text against all negatives (canonical phrases).
 
     Embeddings and texts are expected unit-norm (the caller normalises rendered embeddings); the score is
@@ -46,13 +45,13 @@ def relevancy_by_margins(
     positives: Float[torch.Tensor, "Q D"],
     negatives: Float[torch.Tensor, "C D"],
     temperature: float = LERF_TEMPERATURE,
-) -> Float[torch.Tensor, "Q *batch"]:
+) -> Float[torch.Tensor, " Q *batch"]:
     """The same score as ``sigmoid(T min_j <e, q - c_j>)``: one matmul with the Q x C text differences, in the
     embeddings' own dtype (no float32 copy of them).
 
     ``relevancy`` takes this path for half-precision CUDA embeddings (baked fp16 features): the margins are small
     numbers that fp16 keeps to ~1e-4, where raw similarities near 0.5-1 would each lose up to 2.4e-4, and the
-    1M-feature 3D query drops from 3.3 ms to 0.7 ms on an H200 (BENCHMARKS.md).
+    3D query over a million baked features is faster (BENCHMARKS.md, "Bake and 3D query").
     """
     flat = embeddings.reshape(-1, embeddings.shape[-1])
     differences = (positives.float()[:, None, :] - negatives.float()[None, :, :]).reshape(-1, positives.shape[1])

@@ -14,38 +14,18 @@ batched call.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Callable, Dict, Optional, Sequence
+from collections.abc import Callable, Sequence
 
 import torch
-from jaxtyping import Float, Int
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
+from jaxtyping import Float
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.data.scene_box import OrientedBox
 from nerfstudio.model_components.ray_generators import RayGenerator
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+from o3drf_nerfstudio.paper_constants import PAPER_NERF_THRESHOLD, PAPER_NUM_POINTS
 from o3drf_nerfstudio.point_cleanup import CleanupConfig, clean_points
-
-PAPER_NERF_THRESHOLD = 0.55
-
-
-@dataclass
-class SurfacePoints:
-    points: Float[torch.Tensor, "N 3"]
-    """Dataparser-frame positions."""
-    colors: Float[torch.Tensor, "N 3"]
-    origins: Float[torch.Tensor, "N 3"]
-    """The camera centre each point was seen from (orients normals for meshing)."""
-    indices: Optional[Int[torch.Tensor, " N"]] = None
-    """o3drf-splat: the Gaussian each point is the centre of (None for NeRF surface points)."""
-
-    def __len__(self) -> int:
-        return int(self.points.shape[0])
-
-    def select(self, keep: torch.Tensor) -> "SurfacePoints":
-        indices = None if self.indices is None else self.indices[keep]
-        return SurfacePoints(self.points[keep], self.colors[keep], self.origins[keep], indices)
+from o3drf_nerfstudio.query_types import SurfacePoints
 
 
 def sample_pixel_indices(cameras: Cameras, count: int, generator: torch.Generator) -> torch.Tensor:
@@ -66,7 +46,7 @@ def surface_points(
     rays_per_batch: int = 1 << 14,
     min_accumulation: float = 0.5,
     seed: int = 0,
-    crop: Optional[OrientedBox] = None,
+    crop: OrientedBox | None = None,
     progress: bool = True,
 ) -> SurfacePoints:
     """Median-depth surface points of ``num_rays`` random training rays that hit something opaque.
@@ -98,7 +78,9 @@ def surface_points(
                 keep = outputs["accumulation"][:, 0] > min_accumulation
                 if crop is not None:
                     keep &= crop.within(points)
-                parts.append(SurfacePoints(points[keep].cpu(), outputs["rgb"][keep].cpu(), ray_bundle.origins[keep].cpu()))
+                parts.append(
+                    SurfacePoints(points[keep].cpu(), outputs["rgb"][keep].cpu(), ray_bundle.origins[keep].cpu())
+                )
                 bar.update(task, advance=count)
     finally:
         model.train(was_training)
@@ -107,11 +89,11 @@ def surface_points(
 
 def select_relevant(
     pool: SurfacePoints,
-    scores: Float[torch.Tensor, "N"],
+    scores: Float[torch.Tensor, " N"],
     threshold: float,
     num_points: int,
     seed: int = 0,
-    cleanup: Optional[CleanupConfig] = None,
+    cleanup: CleanupConfig | None = None,
 ) -> SurfacePoints:
     """Points above ``threshold``, cleaned of stray points (``cleanup``; None keeps them all, the paper's
     protocol), then at most ``num_points`` of them (a seeded random subset when there are more).
@@ -134,10 +116,10 @@ def segment_queries(
     pool: SurfacePoints,
     queries: Sequence[str],
     threshold: float = PAPER_NERF_THRESHOLD,
-    num_points: int = 30000,
+    num_points: int = PAPER_NUM_POINTS,
     seed: int = 0,
-    cleanup: Optional[CleanupConfig] = None,
-) -> Dict[str, SurfacePoints]:
+    cleanup: CleanupConfig | None = None,
+) -> dict[str, SurfacePoints]:
     """Each query's segmented points of ``pool``; ``score(queries)`` gives all queries' relevancy at the pool's
     points in one batched call (the field at surface points for a NeRF, the baked features for a splat)."""
     queries = [q.strip() for q in queries]

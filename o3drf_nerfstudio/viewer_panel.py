@@ -4,7 +4,7 @@ The panel is a nerfstudio ``ViewerControl`` the model holds (``viewer_panel``): 
 model's attributes and calls ``_setup`` with itself once its own panels exist. The panel then builds its
 elements first in the Control tab (nerfstudio would put model elements in a folder below every render option),
 moves each new browser to the first training camera, and attaches the panel extensions other packages register
-under the ``o3drf.viewer_panels`` entry-point group (``o3drf_eval``'s 3D segment and export: see DESIGN.md).
+under the ``o3drf.viewer_panels`` entry-point group (``o3drf_eval``'s 3D segment and export: see docs/DESIGN.md).
 
 Rendering goes through ``QueryViewMixin.get_outputs_for_camera``, which lets the panel say that a slow frame is
 being rendered, switch the view to a new query once a frame holds it, keep relevancy on a fixed 0-1 scale, and
@@ -17,8 +17,8 @@ import contextlib
 import logging
 import threading
 import time
+from collections.abc import Iterator
 from importlib.metadata import entry_points
-from typing import Dict, Iterator, List, Optional
 
 import torch
 from nerfstudio.viewer.viewer_elements import ViewerControl
@@ -37,7 +37,7 @@ LOGGER = logging.getLogger(__name__)
 PANEL_EXTENSIONS_GROUP = "o3drf.viewer_panels"
 """Entry points ``name = "module:function"``; each function is called with the set-up ``QueryPanel``."""
 SLOW_FRAME_S = 1.0
-"""A frame still rendering after this long gets a notification (a NeRF frame on a CPU takes about a minute)."""
+"""A frame still rendering after this long gets a notification (a NeRF frame on a CPU takes far longer)."""
 PANEL_ORDER = -1.0
 """viser orders siblings by this; nerfstudio's Control-tab elements take the positive orders of its counter."""
 EXTENSION_ORDERS = (10.0, 20.0)
@@ -46,14 +46,14 @@ QUERY_PROMPT = "Type what to find, e.g. **mug; spoon** (`;` separates queries)."
 """Shown above the empty query box: viser 0.2.7's text input has no placeholder of its own."""
 
 
-def view_for(queries: List[str]) -> Optional[str]:
+def view_for(queries: list[str]) -> str | None:
     """The output to show once ``queries`` are rendered: the query's relevancy, or ``composited`` for several."""
     if not queries:
         return None
     return relevancy_output_name(queries[0]) if len(queries) == 1 else COMPOSITED
 
 
-def legend_markdown(queries: List[str], threshold: float, max_in_view: Dict[str, float]) -> str:
+def legend_markdown(queries: list[str], threshold: float, max_in_view: dict[str, float]) -> str:
     """One line per query: its colour in ``composited`` and, once a frame is rendered, its largest relevancy."""
     lines = [f"**composited** colours relevancy > {threshold:.2f}:"]
     for index, query in enumerate(queries):
@@ -74,10 +74,10 @@ class QueryPanel(ViewerControl):
         """``o3drf-nerf`` or ``o3drf-splat`` (messages, and what extensions offer)."""
         self.viewer = None
         self.folder = None
-        self._pending_view: Optional[str] = None
-        self._shown_output: Optional[str] = None
-        self._user_range: Optional[bridge.ColormapRange] = None
-        self._max_in_view: Dict[str, float] = {}
+        self._pending_view: str | None = None
+        self._shown_output: str | None = None
+        self._user_range: bridge.ColormapRange | None = None
+        self._max_in_view: dict[str, float] = {}
         self._extension_order = EXTENSION_ORDERS[0]
         self._frame_lock = threading.Lock()
         self._frame_id = 0
@@ -99,12 +99,19 @@ class QueryPanel(ViewerControl):
             self._prompt = gui.add_markdown(QUERY_PROMPT, order=1.0)
             self.query_box = gui.add_text("Query", "", order=2.0, hint="What to find; several separated by ';'")
             self.threshold_slider = gui.add_slider(
-                "Threshold", 0.0, 1.0, 0.01, self.texts.threshold, order=3.0,
+                "Threshold",
+                0.0,
+                1.0,
+                0.01,
+                self.texts.threshold,
+                order=3.0,
                 hint="composited colours pixels whose relevancy exceeds this; the 3D segment keeps such points",
             )
             self.legend = gui.add_markdown("", order=4.0, visible=False)
             self.canonical_box = gui.add_text(
-                "Canonical phrases", "; ".join(self.texts.canonical), order=EXTENSION_ORDERS[1] + 1,
+                "Canonical phrases",
+                "; ".join(self.texts.canonical),
+                order=EXTENSION_ORDERS[1] + 1,
                 hint="The negatives of the relevancy score, ';'-separated (at least one)",
             )
             self.status = gui.add_markdown("", order=EXTENSION_ORDERS[1] + 2, visible=False)
@@ -133,7 +140,7 @@ class QueryPanel(ViewerControl):
         """The run's config.yml, where nerfstudio's own render and export tabs take it from."""
         return self.viewer.log_filename.parent / "config.yml"
 
-    def notify(self, title: str, body: str, loading: bool = False, colour: Optional[str] = None) -> list:
+    def notify(self, title: str, body: str, loading: bool = False, colour: str | None = None) -> list:
         return bridge.notify(self.viewer, title, body, loading=loading, colour=colour) if self.viewer else []
 
     @contextlib.contextmanager
@@ -145,8 +152,9 @@ class QueryPanel(ViewerControl):
 
     def _start_at_first_training_camera(self, client) -> None:
         cameras = self.viewer.pipeline.datamanager.train_dataset.cameras
-        pose = bridge.viser_pose(cameras.camera_to_worlds[0].cpu().numpy(), float(cameras.fy[0]),
-                                 float(cameras.height[0]))
+        pose = bridge.viser_pose(
+            cameras.camera_to_worlds[0].cpu().numpy(), float(cameras.fy[0]), float(cameras.height[0])
+        )
         moved = threading.Event()
 
         # viser knows a browser's camera only after its first camera message: move it then, once.
@@ -177,8 +185,11 @@ class QueryPanel(ViewerControl):
     def on_canonical(self, text: str) -> None:
         if not self.texts.set_canonical(text):
             kept = "; ".join(self.texts.canonical)
-            self.notify("At least one canonical phrase is needed",
-                        f"Kept: {kept}. To change them, type the new phrases over the old ones.", colour="yellow")
+            self.notify(
+                "At least one canonical phrase is needed",
+                f"Kept: {kept}. To change them, type the new phrases over the old ones.",
+                colour="yellow",
+            )
             if self.viewer is not None:
                 self.canonical_box.value = kept
             return
@@ -221,7 +232,8 @@ class QueryPanel(ViewerControl):
                 return
             self._frame_notices = self.notify(
                 f"Rendering {width}x{height} px on {self.model.device}",
-                "The view updates when the frame is done; moving the camera starts a smaller one.", loading=True,
+                "The view updates when the frame is done; moving the camera starts a smaller one.",
+                loading=True,
             )
         self.status.content = f"Rendering {width}x{height} px ..."
         self.status.visible = True
@@ -232,15 +244,16 @@ class QueryPanel(ViewerControl):
         for notice in notices:
             notice.remove()
 
-    def after_render(self, outputs: Dict[str, torch.Tensor]) -> None:
+    def after_render(self, outputs: dict[str, torch.Tensor]) -> None:
         """Before the viewer shows ``outputs``: the legend's maxima, the view switch, the colormap range."""
         if self.viewer is None:
             return
         if self._hide_start_frustum and bridge.hide_training_frustum(self.viewer, 0):
             self._hide_start_frustum = False
         queries = list(self.texts.queries)
-        maxima = {q: float(outputs[relevancy_output_name(q)].max()) for q in queries
-                  if relevancy_output_name(q) in outputs}
+        maxima = {
+            q: float(outputs[relevancy_output_name(q)].max()) for q in queries if relevancy_output_name(q) in outputs
+        }
         if maxima:
             self._max_in_view = maxima
             self._refresh_legend()
@@ -277,4 +290,3 @@ class QueryViewMixin:
             outputs = super().get_outputs_for_camera(camera, obb_box=obb_box)  # type: ignore[misc]
         self.viewer_panel.after_render(outputs)
         return outputs
-

@@ -14,14 +14,12 @@ have no effect here.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Dict, List, Literal, Optional, Sequence, Tuple, Type, Union
+from typing import Literal
 
 import torch
 from jaxtyping import Float, Int
-from pytorch_msssim import SSIM
-from torch.nn import Parameter
-
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
 from nerfstudio.model_components.lib_bilagrid import BilateralGrid
@@ -33,13 +31,15 @@ from nerfstudio.models.splatfacto import (
     random_quat_tensor,
 )
 from nerfstudio.utils.colors import get_color
+from pytorch_msssim import SSIM
+from torch.nn import Parameter
 
 from o3drf_nerfstudio.offline import deferred_lpips
-from o3drf_nerfstudio.point_cleanup import CleanupConfig
-from o3drf_nerfstudio.queries import QueryTexts, relevancy_images, relevancy_outputs
-from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES, relevancy
-from o3drf_nerfstudio.surface_query import SurfacePoints, segment_queries
-from o3drf_nerfstudio.viewer_panel import QueryPanel, QueryViewMixin
+from o3drf_nerfstudio.paper_constants import DEFAULT_CANONICAL_PHRASES, PAPER_SPLAT_THRESHOLD
+from o3drf_nerfstudio.queries import relevancy_images, relevancy_outputs
+from o3drf_nerfstudio.query_model import QueryModel
+from o3drf_nerfstudio.query_types import SurfacePoints
+from o3drf_nerfstudio.relevancy import relevancy
 from o3drf_splat.init_points import InitialGaussians, nearest_neighbour_scales
 from o3drf_splat.language_features import (
     MODE_CODES,
@@ -58,7 +58,6 @@ from o3drf_splat.nerf_source import NeRFSource
 from o3drf_splat.rasterizer import RasterBackend, render_colour_and_channels, resolve_backend, world_to_camera_opencv
 from o3drf_splat.surface_samples import gaussian_surface_samples
 
-PAPER_SPLAT_THRESHOLD = 0.6
 TRAINED_GAUSSIAN_PARAMS = ("scales", "quats", "features_dc", "features_rest", "opacities")
 """Everything but the means (frozen)."""
 INITIAL_OPACITY = 0.1
@@ -67,7 +66,7 @@ INITIAL_OPACITY = 0.1
 
 @dataclass
 class O3DRFSplatModelConfig(SplatfactoModelConfig):
-    _target: Type = field(default_factory=lambda: O3DRFSplatModel)
+    _target: type = field(default_factory=lambda: O3DRFSplatModel)
     rasterizer: RasterBackend = "auto"
     """``auto``: gsplat on CUDA, the pure-torch reference rasterizer elsewhere; or force one."""
     feature_render_mode: FeatureRenderMode = "query"
@@ -91,7 +90,7 @@ class O3DRFSplatModelConfig(SplatfactoModelConfig):
     """Centres per language-field evaluation when baking."""
     feature_channel_chunk: int = 32
     """gsplat's ``channel_chunk`` when rendering features (its default; larger chunks are slower on an H100)."""
-    canonical_phrases: Tuple[str, ...] = DEFAULT_CANONICAL_PHRASES
+    canonical_phrases: tuple[str, ...] = DEFAULT_CANONICAL_PHRASES
     """Negatives of the relevancy score (paper eq. 3)."""
     composite_threshold: float = PAPER_SPLAT_THRESHOLD
     """The viewer's starting threshold: ``composited`` colours pixels whose relevancy exceeds it, the viewer's 3D
@@ -104,22 +103,23 @@ class O3DRFSplatModelConfig(SplatfactoModelConfig):
     that training never touched keeps exactly that, and splatfacto's cull threshold of 0.1 put it on the cut."""
 
 
-class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
+class O3DRFSplatModel(QueryModel, SplatfactoModel):
     config: O3DRFSplatModelConfig
     o3drf_method = "splat"
+    pool_is_costly = False
 
     def __init__(
         self,
         *args,
-        initial_gaussians: Optional[InitialGaussians] = None,
-        nerf_source: Optional[NeRFSource] = None,
+        initial_gaussians: InitialGaussians | None = None,
+        nerf_source: NeRFSource | None = None,
         **kwargs,
     ):
         # Plain attributes, not submodules: the NeRF must stay out of the state dict, optimisers and viewer.
         self._initial_gaussians = initial_gaussians
         self._nerf_source = nerf_source
-        self._float_channels: Optional[Tuple[tuple, torch.Tensor]] = None
-        self._query_selector: Optional[QueryChannelSelector] = None
+        self._float_channels: tuple[tuple, torch.Tensor] | None = None
+        self._query_selector: QueryChannelSelector | None = None
         super().__init__(*args, seed_points=None, **kwargs)
 
     # ------------------------------------------------------------------------------------------------ setup
@@ -179,8 +179,7 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
                 grid_W=self.config.grid_shape[2],
             )
 
-        self.texts = QueryTexts(canonical=self.config.canonical_phrases, threshold=self.config.composite_threshold)
-        self.viewer_panel = QueryPanel(self.texts, method="o3drf-splat")
+        self.setup_queries(self.config.canonical_phrases, self.config.composite_threshold)
         if initial is not None:
             self._set_language_buffers(self._bake(means))
 
@@ -189,7 +188,7 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
         return torch.float16 if self.config.baked_dtype == "float16" else torch.float32
 
     # ------------------------------------------------------------------------------------------------ baking
-    def _bake(self, means: Float[torch.Tensor, "N 3"]) -> Dict[str, torch.Tensor]:
+    def _bake(self, means: Float[torch.Tensor, "N 3"]) -> dict[str, torch.Tensor]:
         """All language buffers for ``means``, from the NeRF's field (loads the NeRF)."""
         if self._nerf_source is None or self._nerf_source.config_path is None:
             raise ValueError(
@@ -206,7 +205,7 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
         baked = features.to(self._baked_dtype).cpu()
         return self._derived_buffers(baked, language_head(field).cpu())
 
-    def _derived_buffers(self, baked: torch.Tensor, head: torch.Tensor) -> Dict[str, torch.Tensor]:
+    def _derived_buffers(self, baked: torch.Tensor, head: torch.Tensor) -> dict[str, torch.Tensor]:
         """The buffers of the configured mode from the stored features and ``[W | b]`` (no NeRF needed)."""
         basis = feature_basis(self.config.feature_render_mode, baked, head, self.config.pca_components)
         return {
@@ -217,17 +216,19 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
             "feature_mode": torch.tensor(MODE_CODES[self.config.feature_render_mode]),
         }
 
-    def _set_language_buffers(self, buffers: Dict[str, torch.Tensor]) -> None:
+    def _set_language_buffers(self, buffers: dict[str, torch.Tensor]) -> None:
         for name, value in buffers.items():
             setattr(self, name, value.to(self.gauss_params["means"].device))
         self._float_channels = None
 
-    def _basis_is_stale(self, state: Dict[str, torch.Tensor]) -> bool:
+    def _basis_is_stale(self, state: dict[str, torch.Tensor]) -> bool:
         if int(state["feature_mode"]) != MODE_CODES[self.config.feature_render_mode]:
             return True
         if state["baked_language"].dtype != self._baked_dtype:
             return True
-        return self.config.feature_render_mode == "pca" and state["feature_basis"].shape[1] != self.config.pca_components
+        return (
+            self.config.feature_render_mode == "pca" and state["feature_basis"].shape[1] != self.config.pca_components
+        )
 
     def load_state_dict(self, state_dict, strict: bool = True, **kwargs):  # type: ignore[override]
         """Resize to the checkpoint's Gaussians; bake only if the checkpoint lacks the features (needs the NeRF);
@@ -247,7 +248,7 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
         self._float_channels = None  # the buffers are refilled in place: a cached copy would be stale
         return torch.nn.Module.load_state_dict(self, state, strict=strict, **kwargs)
 
-    def set_feature_render_mode(self, mode: FeatureRenderMode, pca_components: Optional[int] = None) -> None:
+    def set_feature_render_mode(self, mode: FeatureRenderMode, pca_components: int | None = None) -> None:
         """Switch how language is rendered, re-deriving the basis from the stored features (no NeRF needed)."""
         if mode not in MODE_CODES:
             raise ValueError(f"unknown feature_render_mode '{mode}'; choose one of {sorted(MODE_CODES)}")
@@ -259,21 +260,13 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
     def update_to_step(self, step: int) -> None:
         self.step = step
 
-    # ----------------------------------------------------------------------------------------------- texts
-    def set_text_encoder_factory(self, factory) -> None:
-        """How to build the text encoder when a query first needs it (never at construction)."""
-        self.texts.encoder_factory = factory
-
-    def set_queries(self, queries: Sequence[str] | str) -> None:
-        self.texts.set_queries(queries)
-
     # ---------------------------------------------------------------------------------------------- training
-    def get_gaussian_param_groups(self) -> Dict[str, List[Parameter]]:
+    def get_gaussian_param_groups(self) -> dict[str, list[Parameter]]:
         return {name: [self.gauss_params[name]] for name in TRAINED_GAUSSIAN_PARAMS}
 
     def get_training_callbacks(
         self, training_callback_attributes: TrainingCallbackAttributes
-    ) -> List[TrainingCallback]:
+    ) -> list[TrainingCallback]:
         # splatfacto's second callback runs the densification strategy: left out on purpose.
         return [
             TrainingCallback(
@@ -304,7 +297,9 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
             self._float_channels = (key, source.float())
         return self._float_channels[1]
 
-    def get_outputs(self, camera: Cameras) -> Dict[str, Union[torch.Tensor, List]]:
+    def get_outputs(self, camera: Cameras) -> dict[str, torch.Tensor | list]:
+        # Adapted from nerfstudio 1.1.5's SplatfactoModel.get_outputs (camera optimiser, crop box, downscale, SH
+        # degree schedule, RGB+ED), with the language channels rendered in the same rasterization.
         if not isinstance(camera, Cameras):
             raise TypeError(f"o3drf-splat renders Cameras, got {type(camera).__name__}")
         if self.training:
@@ -318,7 +313,9 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
         if self.crop_box is not None and not self.training:
             crop_ids = self.crop_box.within(self.means).squeeze()
             if crop_ids.sum() == 0:
-                return self.get_empty_outputs(int(camera.width.item()), int(camera.height.item()), self.background_color)
+                return self.get_empty_outputs(
+                    int(camera.width.item()), int(camera.height.item()), self.background_color
+                )
 
         def crop(tensor: torch.Tensor) -> torch.Tensor:
             return tensor if crop_ids is None else tensor[crop_ids]
@@ -353,11 +350,16 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
         encoded = None if self.training or not self.texts.has_queries else self.texts.encoded(self.device)
         language, single_call = None, False
         if encoded is not None:
+
             def channels_of(extra: int) -> LanguageChannels:
                 return self.language_channels(encoded.positives, encoded.negatives, extra)
 
-            language, single_call = language_layout(channels_of, 3 + (render_mode == "RGB+ED"),
-                                                    self.config.feature_channel_chunk, self.config.single_rasterization)
+            language, single_call = language_layout(
+                channels_of,
+                3 + (render_mode == "RGB+ED"),
+                self.config.feature_channel_chunk,
+                self.config.single_rasterization,
+            )
         render, language_render, alpha, self.info = render_colour_and_channels(
             self.backend, colors=colors, channels=None if language is None else crop(language.channels),
             single_call=single_call, sh_degree=sh_degree, render_mode=render_mode,
@@ -413,7 +415,9 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
         else:
             # Scoring every centre and picking columns beats gathering a copy of the channels first.
             channels = self.float_render_channels()
-            scores = feature_relevancy(self.config.feature_render_mode, channels, self.feature_basis, positives, negatives)
+            scores = feature_relevancy(
+                self.config.feature_render_mode, channels, self.feature_basis, positives, negatives
+            )
         return scores[:, indices.to(scores.device)]
 
     @torch.no_grad()
@@ -451,22 +455,11 @@ class O3DRFSplatModel(QueryViewMixin, SplatfactoModel):
             indices=indices.cpu(),
         )
 
-    @torch.no_grad()
-    def segment_queries(
-        self,
-        pool: SurfacePoints,
-        queries: Sequence[str],
-        threshold: float = PAPER_SPLAT_THRESHOLD,
-        num_points: int = 30000,
-        seed: int = 0,
-        cleanup: Optional[CleanupConfig] = None,
-    ) -> Dict[str, SurfacePoints]:
-        """Each query's segmented centres from a ``query_pool``, all queries scored in one batched call (see
-        ``surface_query.segment_queries``)."""
+    def pool_relevancy(self, pool: SurfacePoints, queries: Sequence[str]) -> Float[torch.Tensor, "Q N"]:
+        """The baked features' relevancy at the pool's Gaussians (the paper's definition: at the centres)."""
         if pool.indices is None:
             raise ValueError("the pool holds no Gaussian indices: build it with this model's query_pool")
-        return segment_queries(lambda texts: self.relevancy_of_gaussians(pool.indices, texts), pool, queries,
-                               threshold=threshold, num_points=num_points, seed=seed, cleanup=cleanup)
+        return self.relevancy_of_gaussians(pool.indices, queries)
 
     @torch.no_grad()
     def mesh_input(self, segmented: SurfacePoints, num_points: int, seed: int = 0) -> SurfacePoints:

@@ -29,13 +29,14 @@ numbers); when no candidate does, ``None`` tells the caller to render the exact 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Optional, Sequence
 
 import torch
 from jaxtyping import Float
 
-from o3drf_nerfstudio.relevancy import LERF_TEMPERATURE, relevancy
+from o3drf_nerfstudio.paper_constants import LERF_TEMPERATURE
+from o3drf_nerfstudio.relevancy import relevancy
 
 LOG_NORM_SENSITIVITY = 0.22388
 """``max_y y sigmoid(y) (1 - sigmoid(y))`` = 0.223872 (at ``y = 1.5434``), rounded up: d relevancy / d ln(norm
@@ -120,13 +121,6 @@ class QueryChannels:
         return int(self.channels.shape[1])
 
 
-def gaussian_error_bounds(
-    coefficients: Float[torch.Tensor, "N c"], squared_norms: Float[torch.Tensor, " N"]
-) -> Float[torch.Tensor, " N"]:
-    """``0.2239 ln(|f| / |z|) / 2`` per Gaussian: ``error_bound`` of a pixel that sees this one feature."""
-    return _bounds_from_kept(coefficients.square().sum(-1), squared_norms)
-
-
 def _bounds_from_kept(kept: torch.Tensor, squared_norms: torch.Tensor) -> torch.Tensor:
     ratio = (squared_norms / kept.clamp(min=NORM_FLOOR)).clamp(min=1.0)
     return 0.25 * LOG_NORM_SENSITIVITY * torch.log(ratio)
@@ -150,7 +144,7 @@ def build_query_channels(
     negatives: Float[torch.Tensor, "C D"],
     candidates: Sequence[int],
     max_error: float = math.inf,
-) -> Optional[QueryChannels]:
+) -> QueryChannels | None:
     """Channels of ``features`` for these texts with the smallest candidate k whose per-Gaussian error bound at
     ``BOUND_QUANTILE`` is within ``max_error``; ``None`` when no candidate is.
 
@@ -185,7 +179,9 @@ def build_query_channels(
     return None
 
 
-def norm_bounds(rendered: Float[torch.Tensor, "*batch c"]) -> tuple[Float[torch.Tensor, "*batch"], Float[torch.Tensor, "*batch"]]:
+def norm_bounds(
+    rendered: Float[torch.Tensor, "*batch c"],
+) -> tuple[Float[torch.Tensor, "*batch"], Float[torch.Tensor, "*batch"]]:
     """``(L, H)``: the lower and upper bounds of ``|e|`` from rendered ``(A^T e, B^T e, s)``."""
     lower_squared = rendered[..., :-1].square().sum(-1)
     upper_squared = lower_squared + rendered[..., -1].square()
@@ -202,7 +198,7 @@ def relevancy_from_query_channels(
     rendered: Float[torch.Tensor, "*batch c"],
     query_channels: QueryChannels,
     temperature: float = LERF_TEMPERATURE,
-) -> Float[torch.Tensor, "Q *batch"]:
+) -> Float[torch.Tensor, " Q *batch"]:
     """LERF relevancy of the rendered embedding from its rendered query channels (norm: ``sqrt(L H)``)."""
     if rendered.shape[-1] != query_channels.num_channels:
         raise ValueError(

@@ -8,14 +8,12 @@ the volume a Gaussian stands for, sampled where it is dense enough to show (docs
 
 from __future__ import annotations
 
-from typing import Dict
-
 import numpy as np
 import torch
 from jaxtyping import Float, Int
 from scipy.spatial.transform import Rotation
 
-from o3drf_nerfstudio.surface_query import SurfacePoints
+from o3drf_nerfstudio.query_types import SurfacePoints
 
 
 def opacity_weighted_counts(opacities: Float[np.ndarray, " N"], total: int) -> Int[np.ndarray, " N"]:
@@ -67,7 +65,7 @@ def ellipsoid_samples(
 
 
 def gaussian_surface_samples(
-    segmented: SurfacePoints, gauss_params: Dict[str, torch.Tensor], num_points: int, radius: float, seed: int = 0
+    segmented: SurfacePoints, gauss_params: dict[str, torch.Tensor], num_points: int, radius: float, seed: int = 0
 ) -> SurfacePoints:
     """``num_points`` points on the ellipsoids (Mahalanobis ``radius``) of the Gaussians ``segmented.indices``,
     shared by opacity; each point carries its Gaussian's colour, camera centre (it orients the Poisson normals) and

@@ -10,13 +10,19 @@ import torch
 from o3drf_eval.replica_eval import class_query
 from o3drf_nerfstudio.encoders.base import Segmentation
 from o3drf_nerfstudio.encoders.labels import LabelEncoderConfig, label_vector, normalise_class_name
-from o3drf_nerfstudio.relevancy import DEFAULT_CANONICAL_PHRASES, relevancy
+from o3drf_nerfstudio.paper_constants import DEFAULT_CANONICAL_PHRASES
+from o3drf_nerfstudio.relevancy import relevancy
 
 
 @pytest.mark.parametrize(
     "raw, expected",
-    [("wall-plug", "wall plug"), ("Wall_Plug", "wall plug"), ("  tv--screen \t", "tv screen"),
-     ("kitchen_utensil-holder", "kitchen utensil holder"), ("red box", "red box")],
+    [
+        ("wall-plug", "wall plug"),
+        ("Wall_Plug", "wall plug"),
+        ("  tv--screen \t", "tv screen"),
+        ("kitchen_utensil-holder", "kitchen utensil holder"),
+        ("red box", "red box"),
+    ],
 )
 def test_normalise_class_name_turns_separators_into_single_spaces(raw, expected):
     assert normalise_class_name(raw) == expected

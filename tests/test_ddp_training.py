@@ -10,7 +10,6 @@ gloo: it builds the same one-machine process group and calls the same ``train_lo
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Dict, List
 
 import pytest
 import torch
@@ -28,8 +27,15 @@ STEPS = 3
 def _language_field() -> LanguageField:
     torch.manual_seed(0)
     return LanguageField(
-        torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]), embedding_dim=EMBEDDING_DIM, num_levels=2, max_res=16,
-        log2_hashmap_size=8, features_per_level=2, hidden_dim=16, num_layers=2, implementation="torch",
+        torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]),
+        embedding_dim=EMBEDDING_DIM,
+        num_levels=2,
+        max_res=16,
+        log2_hashmap_size=8,
+        features_per_level=2,
+        hidden_dim=16,
+        num_layers=2,
+        implementation="torch",
     )
 
 
@@ -95,7 +101,7 @@ def train_rank(rank: int, world_size: int, config, out: Path) -> None:
     from torch.nn.parallel import DistributedDataParallel
 
     comms.LOCAL_PROCESS_GROUP = dist.new_group(list(range(world_size)))  # one machine, as _distributed_worker does
-    record: Dict = {"language_loss": [], "checkpoints": []}
+    record: dict = {"language_loss": [], "checkpoints": []}
     save = torch.save
 
     def recording_save(obj, path, *args, **kwargs):
@@ -115,11 +121,14 @@ def train_rank(rank: int, world_size: int, config, out: Path) -> None:
         language_field = self.pipeline.model.language_field
         record["wrapped_in_ddp"] = isinstance(self.pipeline._model, DistributedDataParallel)
         groups = self.pipeline.get_param_groups()
-        grouped: List[int] = [id(p) for params in groups.values() for p in params]
+        grouped: list[int] = [id(p) for params in groups.values() for p in params]
         record["grouped_twice"] = len(grouped) - len(set(grouped))
         # nerfstudio's empty device_indicator_param is in no group, and holds nothing to train
-        record["ungrouped"] = [name for name, p in self.pipeline._model.named_parameters()
-                               if p.requires_grad and p.numel() and id(p) not in grouped]
+        record["ungrouped"] = [
+            name
+            for name, p in self.pipeline._model.named_parameters()
+            if p.requires_grad and p.numel() and id(p) not in grouped
+        ]
         record["language_group_is_the_field"] = [id(p) for p in groups["language_field"]] == [
             id(p) for p in language_field.parameters()
         ]
@@ -136,16 +145,11 @@ def train_rank(rank: int, world_size: int, config, out: Path) -> None:
 @pytest.fixture(scope="module")
 def ddp_run(tmp_path_factory):
     from o3drf_eval.synthetic.dataset import generate_scene
-    from o3drf_nerfstudio.training import synthetic_config
-    from tests.tiny import tiny_model_config
+    from tests.tiny import tiny_synthetic_config
 
     root = tmp_path_factory.mktemp("ddp")
     data = generate_scene(root / "scene", seed=1, num_views=10, width=32, height=24)
-    config = synthetic_config(data, root / "outputs", steps=STEPS, small=True, embedding_dim=16, rays_per_batch=128)
-    tiny = tiny_model_config()
-    for name in tiny.__dataclass_fields__:
-        if name not in ("language_loss", "_target"):
-            setattr(config.pipeline.model, name, getattr(tiny, name))
+    config = tiny_synthetic_config(data, root / "outputs", steps=STEPS, embedding_dim=16, rays_per_batch=128)
     config.machine.num_devices = WORLD_SIZE
     # what nerfstudio's main() does before it launches the workers
     config.set_timestamp()

@@ -12,11 +12,10 @@ import numpy as np
 import pytest
 import torch
 
-from o3drf_nerfstudio.relevancy import relevancy
-
 from o3drf_eval.synthetic import generate_scene
 from o3drf_nerfstudio.encoders.base import ImageTextEncoder, Segmentation, Segmenter
 from o3drf_nerfstudio.encoders.labels import LabelEncoder, LabelEncoderConfig, LabelSegmenterConfig
+from o3drf_nerfstudio.relevancy import relevancy
 
 
 def _independent_unit(seed_text: str, dim: int) -> np.ndarray:
@@ -50,8 +49,18 @@ def test_encoder_is_deterministic_unit_norm_and_matches_sha256_recipe(encoder: L
     assert not torch.allclose(vectors[0], vectors[4])
 
 
-NAMES = ["floor", "red box", "blue sphere", "green cylinder", "yellow torus", "pencil", "marble", "purple cone",
-         "orange capsule", "grey pillar"]
+NAMES = [
+    "floor",
+    "red box",
+    "blue sphere",
+    "green cylinder",
+    "yellow torus",
+    "pencil",
+    "marble",
+    "purple cone",
+    "orange capsule",
+    "grey pillar",
+]
 CANONICAL = ["object", "things", "stuff", "texture"]
 
 

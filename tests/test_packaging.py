@@ -3,8 +3,9 @@
 import importlib
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
+
+import tomllib
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE_DIRS = {"o3drf_nerfstudio": "o3drf_nerfstudio", "o3drf_splat": "o3drf_splat", "o3drf_eval": "eval"}
@@ -26,7 +27,10 @@ def test_declared_packages_match_the_folders_on_disk():
 
 def _ns_train(*args: str) -> str:
     result = subprocess.run(
-        [sys.executable, "-m", "nerfstudio.scripts.train", *args], capture_output=True, text=True, timeout=300,
+        [sys.executable, "-m", "nerfstudio.scripts.train", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
         env={"COLUMNS": "250", "PATH": "/usr/bin:/bin", "HOME": str(Path.home())},
     )
     assert result.returncode == 0, result.stderr[-2000:]
@@ -40,8 +44,18 @@ def test_ns_train_lists_the_method_and_its_flags():
         assert flag in method_help
 
 
-def test_console_scripts_are_declared():
+def test_every_command_is_declared_resolves_and_is_documented():
+    """Each module with an ``entrypoint`` is a console script, each script's target is a callable, and the README's
+    command table names each script."""
     scripts = _pyproject()["project"]["scripts"]
-    assert {"o3drf-demo", "o3drf-synth", "o3drf-export", "o3drf-eval", "o3drf-targets"} <= set(scripts)
-    module, function = scripts["o3drf-targets"].split(":")
-    assert callable(getattr(importlib.import_module(module), function))
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    with_entrypoint = set()
+    for name, folder in PACKAGE_DIRS.items():
+        for path in (ROOT / folder).rglob("*.py"):
+            if "\ndef entrypoint(" in path.read_text(encoding="utf-8"):
+                with_entrypoint.add(".".join((name, *path.relative_to(ROOT / folder).with_suffix("").parts)))
+    assert with_entrypoint == {target.split(":")[0] for target in scripts.values()}
+    for script, target in scripts.items():
+        module, function = target.split(":")
+        assert callable(getattr(importlib.import_module(module), function)), script
+        assert f"| `{script}` |" in readme, f"{script} is not in the README's command table"

@@ -13,9 +13,9 @@ import logging
 import os
 import signal
 import time
+from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import Dict, List, Sequence
 
 import numpy as np
 import pytest
@@ -45,7 +45,7 @@ class RecordingSegmenter(HalvesSegmenter):
 
     def __init__(self, slow: Sequence[str] = (), delay_s: float = 0.0):
         super().__init__()
-        self.segmented: List[str] = []
+        self.segmented: list[str] = []
         self.slow, self.delay_s = set(slow), delay_s
 
     def segment(self, image, image_path):
@@ -55,7 +55,7 @@ class RecordingSegmenter(HalvesSegmenter):
         return super().segment(image, image_path)
 
 
-def _log_writes_and_reads(events: List[list]) -> None:
+def _log_writes_and_reads(events: list[list]) -> None:
     """Wrap the builder's entry writers and its cache lookup so that each appends [what, entry, time]."""
     save_image, save_dense, load = builder.save_image_targets, builder.save_dense_targets, builder.load_entry
 
@@ -72,11 +72,13 @@ def _log_writes_and_reads(events: List[list]) -> None:
         return load(path, parse)
 
     builder.save_image_targets, builder.save_dense_targets, builder.load_entry = (
-        logged_save_image, logged_save_dense, logged_load,
+        logged_save_image,
+        logged_save_dense,
+        logged_load,
     )
 
 
-def _warnings_into(messages: List[str]) -> None:
+def _warnings_into(messages: list[str]) -> None:
     handler = logging.Handler(level=logging.WARNING)
     handler.emit = lambda record: messages.append(record.getMessage())  # type: ignore[method-assign]
     logging.getLogger("o3drf_nerfstudio").addHandler(handler)
@@ -85,27 +87,27 @@ def _warnings_into(messages: List[str]) -> None:
 def _check_targets(images: Sequence[Path], language, dense=None) -> None:
     """Each image's targets are what the fake backends give it by their definitions."""
     assert len(language) == len(images)
-    for path, targets in zip(images, language):
+    for path, targets in zip(images, language, strict=True):
         expected = expected_targets(path)
         np.testing.assert_array_equal(targets.mask_ids, expected.mask_ids)
         np.testing.assert_array_equal(targets.table, expected.table)
     if dense is not None:
         assert len(dense) == len(images)
-        for path, targets in zip(images, dense):
+        for path, targets in zip(images, dense, strict=True):
             image = np.asarray(Image.open(path).convert("RGB"))
             expected_features = (image[::2, ::2].astype(np.float32) / 255.0).astype(np.float16)
             np.testing.assert_array_equal(targets.features, expected_features)
 
 
-def _files(cache: Path) -> Dict[str, bytes]:
+def _files(cache: Path) -> dict[str, bytes]:
     return {str(path.relative_to(cache)): path.read_bytes() for path in sorted(cache.rglob("*.npz"))}
 
 
-def _logs(out: Path) -> List[Dict]:
+def _logs(out: Path) -> list[dict]:
     return [json.loads((out / f"rank{rank}.json").read_text()) for rank in range(WORLD_SIZE)]
 
 
-def _image_folder(root: Path, sizes=SIZES) -> List[Path]:
+def _image_folder(root: Path, sizes=SIZES) -> list[Path]:
     (root / "images").mkdir(parents=True)
     return write_images(root / "images", sizes)
 
@@ -113,9 +115,9 @@ def _image_folder(root: Path, sizes=SIZES) -> List[Path]:
 # ------------------------------------------------------------------------------------- sharding and the barrier
 
 
-def build_rank(rank: int, world_size: int, images: List[Path], cache: Path, out: Path, slow: List[str]) -> None:
+def build_rank(rank: int, world_size: int, images: list[Path], cache: Path, out: Path, slow: list[str]) -> None:
     """One rank of a build of language and dense targets; logs to ``out/rank<r>.json``."""
-    events: List[list] = []
+    events: list[list] = []
     _log_writes_and_reads(events)
     segmenter = RecordingSegmenter(slow=slow, delay_s=1.0)
     with ranks_of_process_group() as ranks:
@@ -177,8 +179,9 @@ def test_no_rank_reads_an_entry_of_another_rank_before_every_rank_has_written(tw
 def test_two_rank_entries_are_byte_identical_to_a_one_process_build(two_rank_build, tmp_path):
     images, cache, _ = two_rank_build
     reference = tmp_path / "one_process"
-    build_training_targets(images, RecordingSegmenter(), MeanColourEncoder(), SubsampleExtractor(), reference,
-                           progress=False)
+    build_training_targets(
+        images, RecordingSegmenter(), MeanColourEncoder(), SubsampleExtractor(), reference, progress=False
+    )
     sharded, single = _files(cache), _files(reference)
     assert len(single) == 2 * len(images)
     assert sharded.keys() == single.keys()
@@ -188,25 +191,35 @@ def test_two_rank_entries_are_byte_identical_to_a_one_process_build(two_rank_bui
 def test_one_process_builds_everything_as_the_reference_does(tmp_path):
     images = _image_folder(tmp_path, SIZES[:3])
     segmenter = RecordingSegmenter()
-    built = build_targets_across_ranks(images, segmenter, MeanColourEncoder(), SubsampleExtractor(), tmp_path / "a",
-                                       RankGroup(), progress=False)
+    built = build_targets_across_ranks(
+        images, segmenter, MeanColourEncoder(), SubsampleExtractor(), tmp_path / "a", RankGroup(), progress=False
+    )
     _check_targets(images, built.image_targets, built.dense_targets)
     assert segmenter.segmented == [p.name for p in images]
     assert [(r.shard, r.cached, r.built, r.verified, r.rebuilt) for r in built.reports] == [(3, 0, 3, 0, 0)] * 2
-    build_training_targets(images, RecordingSegmenter(), MeanColourEncoder(), SubsampleExtractor(), tmp_path / "b",
-                           progress=False)
+    build_training_targets(
+        images, RecordingSegmenter(), MeanColourEncoder(), SubsampleExtractor(), tmp_path / "b", progress=False
+    )
     assert _files(tmp_path / "a") == _files(tmp_path / "b")
-    verified = build_targets_across_ranks(images, RecordingSegmenter(), MeanColourEncoder(), None, tmp_path / "a",
-                                          RankGroup(), progress=False, keep_entries=False)
+    verified = build_targets_across_ranks(
+        images,
+        RecordingSegmenter(),
+        MeanColourEncoder(),
+        None,
+        tmp_path / "a",
+        RankGroup(),
+        progress=False,
+        keep_entries=False,
+    )
     assert verified.image_targets == [] and [(r.cached, r.built) for r in verified.reports] == [(3, 0)]
 
 
 # ------------------------------------------------------------------------------ entries lost after the barrier
 
 
-def damaging_rank(rank: int, world_size: int, images: List[Path], cache: Path, out: Path) -> None:
+def damaging_rank(rank: int, world_size: int, images: list[Path], cache: Path, out: Path) -> None:
     """Rank 1 writes a damaged file for its first language entry and nothing for its second (a lost write)."""
-    warnings: List[str] = []
+    warnings: list[str] = []
     _warnings_into(warnings)
     if rank == 1:
         save, calls = builder.save_image_targets, []
@@ -248,14 +261,15 @@ def test_an_entry_damaged_or_missing_after_the_barrier_is_rebuilt_by_the_reader_
     assert _files(cache) == _files(reference)  # the cache ends complete and sound
 
 
-def unshared_cache_rank(rank: int, world_size: int, images: List[Path], caches: List[Path], out: Path) -> None:
+def unshared_cache_rank(rank: int, world_size: int, images: list[Path], caches: list[Path], out: Path) -> None:
     """Each rank on its own cache folder, as ranks on two machines with a local cache each."""
-    warnings: List[str] = []
+    warnings: list[str] = []
     _warnings_into(warnings)
     segmenter = RecordingSegmenter()
     with ranks_of_process_group() as ranks:
-        built = build_targets_across_ranks(images, segmenter, MeanColourEncoder(), None, caches[rank], ranks,
-                                           progress=False)
+        built = build_targets_across_ranks(
+            images, segmenter, MeanColourEncoder(), None, caches[rank], ranks, progress=False
+        )
     _check_targets(images, built.image_targets)
     (out / f"rank{rank}.json").write_text(json.dumps({"segmented": segmenter.segmented, "warnings": warnings}))
 
@@ -275,11 +289,12 @@ def test_a_cache_folder_the_ranks_do_not_share_gives_correct_targets_and_says_wh
 # ------------------------------------------------------------------------------------------- a failing rank
 
 
-def failing_rank(rank: int, world_size: int, images: List[Path], cache: Path, out: Path) -> None:
+def failing_rank(rank: int, world_size: int, images: list[Path], cache: Path, out: Path) -> None:
     """Rank 1's segmenter lacks its weights; both ranks record how they ended."""
     segmenter = RecordingSegmenter()
     lazy = LazyBackend.loaded(segmenter)
     if rank == 1:
+
         def missing_weights():
             raise FileNotFoundError("FakeSAM weights not found at '/nowhere/sam.pth'")
 
@@ -310,7 +325,7 @@ def test_a_rank_without_weights_stops_every_rank_before_any_image_with_its_messa
 # ------------------------------------------------------------------------------------------- a SIGKILLed rank
 
 
-def stalling_rank(rank: int, world_size: int, images: List[Path], cache: Path, stall_at_write: int) -> None:
+def stalling_rank(rank: int, world_size: int, images: list[Path], cache: Path, stall_at_write: int) -> None:
     """Rank 1 stalls inside its ``stall_at_write``-th atomic write (after the temp file exists) until killed."""
     if rank == 1 and stall_at_write:
         fsync, calls = os.fsync, []
@@ -323,11 +338,12 @@ def stalling_rank(rank: int, world_size: int, images: List[Path], cache: Path, s
 
         os.fsync = stalling_fsync
     with ranks_of_process_group() as ranks:
-        build_targets_across_ranks(images, RecordingSegmenter(), MeanColourEncoder(), None, cache, ranks,
-                                   progress=False)
+        build_targets_across_ranks(
+            images, RecordingSegmenter(), MeanColourEncoder(), None, cache, ranks, progress=False
+        )
 
 
-def resuming_rank(rank: int, world_size: int, images: List[Path], cache: Path, out: Path) -> None:
+def resuming_rank(rank: int, world_size: int, images: list[Path], cache: Path, out: Path) -> None:
     segmenter = RecordingSegmenter()
     with ranks_of_process_group() as ranks:
         build_targets_across_ranks(images, segmenter, MeanColourEncoder(), None, cache, ranks, progress=False)
@@ -347,8 +363,9 @@ def test_a_rank_killed_mid_write_leaves_only_whole_entries_and_a_rerun_completes
     images = _image_folder(tmp_path, SIZES[:6])  # shards: 0 2 4 | 1 3 5
     alone = []  # the entry each image gets when built on its own: {relative path: bytes}
     for index, image in enumerate(images):
-        build_image_targets([image], RecordingSegmenter(), MeanColourEncoder(), tmp_path / f"alone{index}",
-                            progress=False)
+        build_image_targets(
+            [image], RecordingSegmenter(), MeanColourEncoder(), tmp_path / f"alone{index}", progress=False
+        )
         alone.append(_files(tmp_path / f"alone{index}"))
     cache = tmp_path / "cache"
     folder = cache / LANGUAGE_KIND

@@ -13,9 +13,9 @@ import dataclasses
 import pytest
 import torch
 
+import o3drf_splat.rasterizer as splat_rasterizer
 from o3drf_nerfstudio.queries import is_relevancy_output
 from o3drf_nerfstudio.queries import relevancy_maps as relevancy_maps_of
-import o3drf_splat.rasterizer as splat_rasterizer
 from o3drf_splat.language_features import MODE_CODES
 from tests.splat_helpers import EMBEDDING_DIM, tiny_splat_config, train_tiny_nerf
 from tests.test_query_channels import spectrum_features, texts_near
@@ -33,7 +33,9 @@ def nerf_config(tmp_path_factory):
 @pytest.fixture(scope="module")
 def baked_exact(nerf_config, tmp_path_factory):
     """An exact-mode splat baked in float32, built the way ns-train builds it."""
-    config = tiny_splat_config(nerf_config, tmp_path_factory.mktemp("modes_out"), baked_dtype="float32", feature_render_mode="exact")
+    config = tiny_splat_config(
+        nerf_config, tmp_path_factory.mktemp("modes_out"), baked_dtype="float32", feature_render_mode="exact"
+    )
     torch.manual_seed(0)
     pipeline = config.pipeline.setup(device="cpu", test_mode="val")
     pipeline.eval()
@@ -107,7 +109,7 @@ def test_pca_error_decreases_with_k(baked_exact, cameras, exact_maps):
     assert errors[-1] <= 1e-6
 
 
-def test_fp16_storage_stays_within_the_issue_target(baked_exact, cameras, exact_maps):
+def test_fp16_storage_stays_within_the_error_target(baked_exact, cameras, exact_maps):
     model = model_with_mode(baked_exact, feature_render_mode="subspace", baked_dtype="float16")
     assert model.baked_language.dtype == torch.float16 and model.feature_coefficients.dtype == torch.float16
     assert float((relevancy_maps(model, cameras) - exact_maps).abs().max()) <= 1e-2
@@ -192,7 +194,7 @@ class SceneTexts:
 
     def __init__(self, features: torch.Tensor, canonical: list[str]) -> None:
         positives, negatives = texts_near(features, len(QUERIES), len(canonical), seed=22)
-        self.table = dict(zip(QUERIES + canonical, torch.cat([positives, negatives])))
+        self.table = dict(zip(QUERIES + canonical, torch.cat([positives, negatives]), strict=True))
 
     def encode_text(self, texts):
         return torch.stack([self.table[text] for text in texts])

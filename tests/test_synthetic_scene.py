@@ -6,7 +6,6 @@ import hashlib
 import json
 import os
 from pathlib import Path
-from typing import Dict, Tuple
 
 import cv2
 import numpy as np
@@ -27,7 +26,7 @@ def scene_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return generate_scene(tmp_path_factory.mktemp("synth") / "seed0", seed=0)
 
 
-def _tree_digests(root: Path) -> Dict[str, str]:
+def _tree_digests(root: Path) -> dict[str, str]:
     return {
         str(path.relative_to(root)): hashlib.sha256(path.read_bytes()).hexdigest()
         for path in sorted(root.rglob("*"))
@@ -39,7 +38,7 @@ def _read_json(path: Path) -> dict:
     return json.loads(path.read_text())
 
 
-def _camera_rays(transforms: dict, frame: dict) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _camera_rays(transforms: dict, frame: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rays through pixel centres written from the nerfstudio convention (not with the renderer's helper)."""
     pose = np.asarray(frame["transform_matrix"])
     width, height = transforms["w"], transforms["h"]
@@ -179,9 +178,7 @@ def test_depth_matches_the_analytic_floor_plane(scene_dir: Path) -> None:
         with np.errstate(divide="ignore"):
             t = -origins[:, 2] / directions[:, 2]
         hits = origins + t[:, None] * directions
-        on_floor_top = (
-            (instance == 1) & (t > 0) & np.all(np.abs(hits[:, :2]) < half_extent - 0.01, axis=1)
-        )
+        on_floor_top = (instance == 1) & (t > 0) & np.all(np.abs(hits[:, :2]) < half_extent - 0.01, axis=1)
         expected = t * (directions @ forward)
         assert np.abs(depth[on_floor_top] - expected[on_floor_top]).max() <= 0.5e-3 + 1e-6
         checked += int(on_floor_top.sum())
@@ -260,6 +257,11 @@ def test_cli_parses_the_documented_flags(tmp_path: Path) -> None:
     )
     out = main(args)
     assert _read_json(out / "scene.json")["parameters"] == {
-        "format_version": 2, "layout": "tabletop", "seed": 4, "num_views": 3, "width": 24, "height": 16,
+        "format_version": 2,
+        "layout": "tabletop",
+        "seed": 4,
+        "num_views": 3,
+        "width": 24,
+        "height": 16,
     }
     assert cv2.imread(str(out / "images" / "frame_00002.png")).shape == (16, 24, 3)

@@ -2,15 +2,14 @@
 load the checkpoint the way the viewer and evaluation do and run 3D queries."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 from o3drf_eval.synthetic.dataset import generate_scene
-from o3drf_nerfstudio.training import synthetic_config, train
-from tests.tiny import tiny_model_config
+from o3drf_nerfstudio.training import train
+from tests.tiny import tiny_synthetic_config
 
 STEPS = 4
 
@@ -19,11 +18,7 @@ STEPS = 4
 def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("smoke")
     data = generate_scene(root / "scene", seed=1, num_views=10, width=32, height=24)
-    config = synthetic_config(data, root / "outputs", steps=STEPS, small=True, embedding_dim=16, rays_per_batch=256)
-    tiny = tiny_model_config()
-    for name in tiny.__dataclass_fields__:
-        if name not in ("language_loss", "_target"):
-            setattr(config.pipeline.model, name, getattr(tiny, name))
+    config = tiny_synthetic_config(data, root / "outputs", steps=STEPS, embedding_dim=16, rays_per_batch=256)
     config_path = train(config)
     return data, config_path
 
@@ -77,17 +72,25 @@ def test_relevancy_maps_at_a_dataset_view(trained):
 
 
 def test_o3drf_export_writes_points_and_mesh(trained, tmp_path):
-    from o3drf_eval.export import ExportArgs, main
-    from o3drf_eval.meshing import read_points_ply
     import trimesh
 
+    from o3drf_eval.export import ExportArgs, main
     from o3drf_eval.export_files import mesh_path, points_path
+    from o3drf_eval.meshing import read_points_ply
 
     _, config_path = trained
     # Relevancy of unit embeddings is at least sigmoid(-20) = 2e-9: a threshold of 1e-9 keeps every surface
     # point, so the files cannot be empty whatever the tiny model learned.
-    results = main(ExportArgs(load_config=config_path, query="floor; red box", output_dir=tmp_path, threshold=1e-9,
-                              num_points=500, num_rays=4096))
+    results = main(
+        ExportArgs(
+            load_config=config_path,
+            query="floor; red box",
+            output_dir=tmp_path,
+            threshold=1e-9,
+            num_points=500,
+            num_rays=4096,
+        )
+    )
     assert [r["query"] for r in results] == ["floor", "red box"]
     points = read_points_ply(points_path(tmp_path, "floor"))
     assert points.points.shape == (500, 3) and points.colors is not None

@@ -6,9 +6,9 @@ import pytest
 import torch
 
 import o3drf_nerfstudio.viewer_panel as viewer_panel
-from o3drf_eval.thresholds import paper_threshold
 from o3drf_nerfstudio import viewer_bridge as bridge
 from o3drf_nerfstudio.model import O3DRFModelConfig
+from o3drf_nerfstudio.paper_constants import paper_threshold
 from o3drf_nerfstudio.queries import (
     COMPOSITED,
     QueryTexts,
@@ -60,9 +60,11 @@ def test_the_view_follows_the_number_of_queries():
 
 def test_legend_names_colours_and_largest_relevancy():
     text = legend_markdown(["mug", "spoon"], 0.55, {"mug": 0.812, "spoon": 0.3})
-    assert text == ("**composited** colours relevancy > 0.55:  \n"
-                    "`#e6194b` **mug**: max 0.81 in view  \n"
-                    "`#3cb44b` **spoon**: max 0.30 in view, nothing above the threshold")
+    assert text == (
+        "**composited** colours relevancy > 0.55:  \n"
+        "`#e6194b` **mug**: max 0.81 in view  \n"
+        "`#3cb44b` **spoon**: max 0.30 in view, nothing above the threshold"
+    )
 
 
 def test_query_texts_reject_empty_canonical_phrases_and_bad_thresholds():

@@ -1,14 +1,14 @@
 """Per-image target cache entries: what is stored, how it is keyed, read back and validated.
 
-One ``.npz`` file per image and kind (``language/`` for mask ids + embedding table, ``dense/`` for DINO
-features) in a folder the caller picks (by default ``<dataset>/.o3drf_cache``). The file name is a sha256 over
-the image's BYTES, the backends' ``cache_key()``s, the overlap policy and ``FORMAT_VERSION``: moving or renaming
-the dataset keeps its cache, and changing any setting that changes the targets gives new entries instead of
-stale ones. Entries are written atomically (temp file in the same folder, then ``os.replace``), so a killed
-build loses at most the image it was working on; the temp file a kill leaves behind names its writer (host and
-PID) and is removed the next time the folder is opened, once that writer is gone. An entry's bytes depend on its
-arrays only, so ranks sharing the folder write exactly what one process would. Reading checks everything a
-later stage relies on; an entry that fails is reported once, deleted and recomputed by the caller.
+One ``.npz`` file per image and kind (``language/`` for mask ids + embedding table, ``dense/`` for DINO features) in
+a folder the caller picks (by default ``<dataset>/.o3drf_cache``). The file name is a sha256 over the image's BYTES,
+the backends' ``cache_key()``s, the overlap policy and ``FORMAT_VERSION``: moving or renaming the dataset keeps its
+cache, and changing any setting that changes the targets gives new entries instead of stale ones. Entries are
+written atomically (``o3drf_nerfstudio.atomic``: temp file in the same folder, fsync, ``os.replace``), so a killed
+build loses at most the image it was working on; the temp file a kill leaves behind names its writer (host and PID)
+and is removed the next time the folder is opened, once that writer is gone. An entry's bytes depend on its arrays
+only, so ranks sharing the folder write exactly what one process would. Reading checks everything a later stage
+relies on; an entry that fails is reported once, deleted and recomputed by the caller.
 """
 
 from __future__ import annotations
@@ -18,17 +18,17 @@ import hashlib
 import json
 import logging
 import os
-import re
-import socket
-import tempfile
 import time
 import zipfile
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterator, Mapping, Optional, Tuple, TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 from jaxtyping import Float16, Int32
+
+from o3drf_nerfstudio.atomic import HOST, TEMP_NAME, atomic_file
 
 LOGGER = logging.getLogger(__name__)
 
@@ -40,9 +40,6 @@ UNIT_NORM_TOLERANCE = 1e-2
 """fp16 rounding moves a unit vector's norm by ~1e-3 at most; anything further off was not normalised."""
 STALE_TEMP_AGE_S = 3600.0
 """A temp file untouched this long is abandoned whoever wrote it: one entry is written in well under a second."""
-HOST = re.sub(r"[^A-Za-z0-9_]", "_", socket.gethostname()) or "host"
-TEMP_NAME = re.compile(r"^\.(?P<target>.+)\.(?P<host>[A-Za-z0-9_]+)-(?P<pid>\d+)\.[^.]+\.tmp$")
-"""``.<target name>.<host>-<pid>.<random>.tmp``, as ``atomic_file`` names its temp files."""
 ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
 """The timestamp of every member of an entry's zip (the earliest a zip can hold)."""
 
@@ -84,28 +81,6 @@ def entry_key(kind: str, image_sha256: str, settings: Mapping[str, Any]) -> str:
 
 def entry_path(folder: Path, key: str) -> Path:
     return Path(folder) / f"{key}.npz"
-
-
-@contextlib.contextmanager
-def atomic_file(path: Path) -> Iterator[Any]:
-    """A binary file that appears at ``path`` complete or not at all (temp file beside it, fsync, ``os.replace``).
-
-    The temp file's name carries this host and PID so that ``remove_stale_temp_files`` can tell a dead writer's
-    leftovers from a live writer's work in progress.
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    prefix = f".{path.name}.{HOST}-{os.getpid()}."
-    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=prefix, suffix=".tmp")
-    try:
-        with os.fdopen(descriptor, "wb") as file:
-            yield file
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(temporary)
-        raise
 
 
 def write_entry(path: Path, key: str, arrays: Mapping[str, np.ndarray]) -> None:
@@ -159,7 +134,7 @@ def remove_stale_temp_files(folder: Path) -> int:
     return removed
 
 
-def read_entry(path: Path, key: str, names: Tuple[str, ...]) -> Dict[str, np.ndarray]:
+def read_entry(path: Path, key: str, names: tuple[str, ...]) -> dict[str, np.ndarray]:
     """The arrays ``names`` of the entry at ``path``; CacheEntryError if unreadable, incomplete or stale."""
     try:
         with np.load(path, allow_pickle=False) as entry:
@@ -183,7 +158,7 @@ def read_entry(path: Path, key: str, names: Tuple[str, ...]) -> Dict[str, np.nda
 EntryT = TypeVar("EntryT")
 
 
-def load_entry(path: Path, parse: Callable[[Path], EntryT]) -> Optional[EntryT]:
+def load_entry(path: Path, parse: Callable[[Path], EntryT]) -> EntryT | None:
     """``parse(path)`` if the entry exists and is valid; else None, deleting a bad entry with one warning."""
     if not path.exists():
         return None
@@ -196,7 +171,7 @@ def load_entry(path: Path, parse: Callable[[Path], EntryT]) -> Optional[EntryT]:
         return None
 
 
-def validate_image_targets(targets: ImageTargets, image_size: Tuple[int, int], embedding_dim: int) -> None:
+def validate_image_targets(targets: ImageTargets, image_size: tuple[int, int], embedding_dim: int) -> None:
     """CacheEntryError unless ``targets`` fits an image of ``image_size`` (H, W) and ``embedding_dim``."""
     mask_ids, table = targets.mask_ids, targets.table
     if mask_ids.dtype != np.int32 or mask_ids.shape != tuple(image_size):
@@ -231,18 +206,18 @@ def save_image_targets(path: Path, key: str, targets: ImageTargets) -> None:
     write_entry(path, key, {"mask_ids": targets.mask_ids, "table": targets.table})
 
 
-def read_image_targets(path: Path, key: str, image_size: Tuple[int, int], embedding_dim: int) -> ImageTargets:
+def read_image_targets(path: Path, key: str, image_size: tuple[int, int], embedding_dim: int) -> ImageTargets:
     arrays = read_entry(path, key, ("mask_ids", "table"))
     targets = ImageTargets(mask_ids=arrays["mask_ids"], table=arrays["table"])
     validate_image_targets(targets, image_size, embedding_dim)
     return targets
 
 
-def save_dense_targets(path: Path, key: str, targets: DenseTargets, image_size: Tuple[int, int]) -> None:
+def save_dense_targets(path: Path, key: str, targets: DenseTargets, image_size: tuple[int, int]) -> None:
     write_entry(path, key, {"features": targets.features, "image_size": np.array(image_size, dtype=np.int64)})
 
 
-def read_dense_targets(path: Path, key: str, image_size: Tuple[int, int], feature_dim: int) -> DenseTargets:
+def read_dense_targets(path: Path, key: str, image_size: tuple[int, int], feature_dim: int) -> DenseTargets:
     """The patch grid's size is the extractor's business; the source image's size is recorded and checked."""
     arrays = read_entry(path, key, ("features", "image_size"))
     if tuple(int(v) for v in arrays["image_size"].reshape(-1)) != tuple(image_size):

@@ -14,13 +14,15 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Callable, Dict, Generic, List, Mapping, Optional, TypeVar
+from typing import Any, Generic, TypeVar
 
 from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
+from o3drf_nerfstudio.atomic import atomic_file
 from o3drf_nerfstudio.encoders.base import Backend, WeightsBackendConfig, weights_fingerprint
-from o3drf_nerfstudio.targets.cache import atomic_file, sha256_hex
+from o3drf_nerfstudio.targets.cache import sha256_hex
 
 LOGGER = logging.getLogger(__name__)
 WEIGHTS_RECORD_FOLDER = "weights"
@@ -28,7 +30,7 @@ WEIGHTS_RECORD_FOLDER = "weights"
 BackendT = TypeVar("BackendT", bound=Backend)
 
 
-def backend_cache_key(backend_name: str, settings: Mapping[str, Any], weights: Optional[str]) -> str:
+def backend_cache_key(backend_name: str, settings: Mapping[str, Any], weights: str | None) -> str:
     """``Backend.cache_key()`` of a backend whose ``settings()`` are ``{**settings, "weights": weights}``."""
     return json.dumps({"class": backend_name, **settings, "weights": weights}, sort_keys=True, default=str)
 
@@ -38,7 +40,7 @@ def _record_folder(cache_root: Path, backend_name: str, settings: Mapping[str, A
     return Path(cache_root) / WEIGHTS_RECORD_FOLDER / sha256_hex(description.encode())[:32]
 
 
-def recorded_fingerprints(cache_root: Path, backend_name: str, settings: Mapping[str, Any]) -> List[str]:
+def recorded_fingerprints(cache_root: Path, backend_name: str, settings: Mapping[str, Any]) -> list[str]:
     """The fingerprints of the weights this cache's entries of (backend, settings) were computed with."""
     return sorted(path.stem for path in _record_folder(cache_root, backend_name, settings).glob("*.json"))
 
@@ -50,8 +52,12 @@ def record_fingerprint(
     path = _record_folder(cache_root, backend_name, settings) / f"{fingerprint}.json"
     if path.is_file():
         return
-    description = {"backend": backend_name, "settings": dict(settings), "fingerprint": fingerprint,
-                   "file_name": weights.name}
+    description = {
+        "backend": backend_name,
+        "settings": dict(settings),
+        "fingerprint": fingerprint,
+        "file_name": weights.name,
+    }
     with atomic_file(path) as file:
         file.write(json.dumps(description, indent=1, sort_keys=True, default=str).encode())
 
@@ -62,7 +68,7 @@ class LazyBackend(Generic[BackendT]):
     def __init__(
         self,
         name: str,
-        cache_key: Optional[str],
+        cache_key: str | None,
         load: Callable[[], BackendT],
         check_weights: Callable[[], None] = lambda: None,
         on_load: Callable[[BackendT], None] = lambda backend: None,
@@ -75,7 +81,7 @@ class LazyBackend(Generic[BackendT]):
         self._load = load
         self._check_weights = check_weights
         self._on_load = on_load
-        self._backend: Optional[BackendT] = None
+        self._backend: BackendT | None = None
 
     @classmethod
     def loaded(cls, backend: BackendT) -> "LazyBackend[BackendT]":
@@ -84,10 +90,6 @@ class LazyBackend(Generic[BackendT]):
         lazy = cls(type(backend).__name__, backend.cache_key(), load=lambda: backend, output_dim=output_dim)
         lazy._backend = backend
         return lazy
-
-    @property
-    def is_loaded(self) -> bool:
-        return self._backend is not None
 
     def check_weights(self) -> None:
         if self._backend is None:
@@ -120,7 +122,7 @@ def lazy_weights_backend(
     """The backend ``load()`` builds from ``config``, keyed by its weights' content and loaded only if needed."""
     name, settings = config.backend_name, config.cache_settings()
     weights = config.weights_file()
-    fingerprint: Optional[str] = None
+    fingerprint: str | None = None
     known = True
     if weights is not None and weights.is_file():
         fingerprint = weights_fingerprint(weights)
@@ -129,11 +131,12 @@ def lazy_weights_backend(
         known = len(recorded) == 1
         fingerprint = recorded[0] if known else None
         if known:
-            LOGGER.info("%s weights '%s' are absent; looking up the cached targets made with %s", name, weights,
-                        fingerprint)
+            LOGGER.info(
+                "%s weights '%s' are absent; looking up the cached targets made with %s", name, weights, fingerprint
+            )
 
     def record(backend: Backend) -> None:
-        loaded: Dict[str, Any] = backend.settings()
+        loaded: dict[str, Any] = backend.settings()
         if weights is not None and loaded.get("weights"):
             record_fingerprint(cache_root, name, settings, str(loaded["weights"]), weights)
 

@@ -11,18 +11,20 @@ from __future__ import annotations
 
 import contextlib
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import timedelta
-from typing import Any, Iterator, List, Optional
+from typing import Any
 
 import torch.distributed as dist
 
 SHARD_WAIT_TIMEOUT = timedelta(hours=6)
-"""How long a rank waits for the others at a barrier (a shard of SAM ViT-H images takes ~1 s per image on a GPU)."""
+"""How long a rank waits for the others at a barrier: a shard of SAM ViT-H images takes long (its time per image:
+BENCHMARKS.md, "Preprocessing throughput")."""
 TORCHRUN_VARIABLES = ("RANK", "LOCAL_RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT")
 
 
-def shard_indices(num_images: int, rank: int, world_size: int) -> List[int]:
+def shard_indices(num_images: int, rank: int, world_size: int) -> list[int]:
     """The images rank ``rank`` builds: ``i % world_size == rank``.
 
     Interleaved rather than contiguous, so a cache half-filled by an interrupted run (its first images) leaves
@@ -39,7 +41,7 @@ class RankGroup:
 
     rank: int = 0
     world_size: int = 1
-    group: Optional[Any] = None
+    group: Any | None = None
     """A ``torch.distributed`` gloo group of all ranks; None for a single process."""
 
     @property
@@ -51,11 +53,11 @@ class RankGroup:
         """What this rank's progress bars and log lines start with ("" for a single process)."""
         return f"rank {self.rank}/{self.world_size}: " if self.is_distributed else ""
 
-    def exchange(self, record: Any) -> List[Any]:
+    def exchange(self, record: Any) -> list[Any]:
         """Every rank's ``record``, in rank order; a barrier too (no rank returns before all have called it)."""
         if not self.is_distributed:
             return [record]
-        records: List[Any] = [None] * self.world_size
+        records: list[Any] = [None] * self.world_size
         dist.all_gather_object(records, record, group=self.group)
         return records
 

@@ -1,0 +1,35 @@
+"""Keeping the tests honest: fakes that take the real methods' parameters, scores checked against their parts."""
+
+import inspect
+
+import torch
+
+
+def assert_same_parameters(fake: type, real: type, *methods: str) -> None:
+    """Each of ``methods`` has the same parameter names, kinds and defaults on ``fake`` as on ``real``."""
+    for name in methods:
+        expected = [(p.name, p.kind, p.default) for p in inspect.signature(getattr(real, name)).parameters.values()]
+        actual = [(p.name, p.kind, p.default) for p in inspect.signature(getattr(fake, name)).parameters.values()]
+        assert actual == expected, f"{fake.__name__}.{name} drifted from {real.__name__}.{name}"
+
+
+def harmonic_mean(precision: float, recall: float) -> float:
+    """F1 worked from a report's own precision and recall (0 when both are 0), to check the F1 it reports."""
+    return 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
+
+
+class FakeNerfModel:
+    """What ``surface_query.surface_points`` reads of a nerfacto model, less the renders: a subclass gives
+    ``get_outputs`` (the ``depth``, ``accumulation`` and ``rgb`` of each ray). Rays need no collider here."""
+
+    device = torch.device("cpu")
+    training = True
+
+    def eval(self):
+        self.training = False
+
+    def train(self, mode: bool = True):
+        self.training = mode
+
+    def collider(self, ray_bundle):
+        return ray_bundle
