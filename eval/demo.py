@@ -1,9 +1,13 @@
 """``o3drf-demo``: the whole product on an embedded synthetic scene, offline, end to end.
 
-Generates (or reuses) the synthetic scene, trains o3drf-nerf with the label backends, queries every evaluated
-class in 3D, meshes and scores each against its ground-truth mesh by volume F1, and writes ``report.json``,
-``report.md`` and relevancy maps of one view for three classes under ``--out``. ``--scene room`` does the same
-on the indoor room through the Replica commands' code (``demo_room``), with the room's geometry in the report.
+Two halves, one code path. The first (``segment``) generates (or reuses) the scene, trains o3drf-nerf with the
+label backends (and o3drf-splat from it), queries every evaluated class in 3D, renders relevancy maps of one
+view and saves each method's segmented points (``demo_segments``) with ``segments.json``. The second
+(``score``) meshes those points, scores each class against its ground truth by volume F1 and writes
+``report.json`` / ``report.md``. ``--segment-only`` stops after the first half (it imports no open3d or
+libigl: a GPU machine runs it), ``--score-only <folder>`` runs the second on such a folder. ``--scene room``
+trains through ``replica-data`` and scores as ``o3drf-eval replica`` does (``demo_room``), with the room's
+geometry in the report.
 """
 
 from __future__ import annotations
@@ -15,18 +19,33 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Dict, Iterator, List, Literal, Optional
+from typing import Dict, Iterator, List, Literal, Optional
 
 import numpy as np
 import tyro
 from rich.console import Console
-from rich.table import Table
 
 from o3drf_eval.atomic import write_text_atomic
-from o3drf_eval.volume import DEFAULT_PITCH, DEFAULT_RADIUS, volume_f1
+from o3drf_eval.demo_report import METHODS, print_table, section, write_report
+from o3drf_eval.demo_segments import (
+    MethodSegments,
+    StoredSegments,
+    load_segments,
+    pool_sample,
+    save_segments,
+    segments_file,
+)
 
 CONSOLE = Console()
 LOGGER = logging.getLogger(__name__)
+STAGE_FILE = "segments.json"
+"""What the segment half did (settings, files, timings); the score half reads it."""
+VOLUME_PITCH = 0.01
+VOLUME_RADIUS = 0.02
+"""``o3drf_eval.volume``'s defaults (a test keeps them equal): that module imports libigl, which the segment
+half must not."""
+ROOM_RELEVANCY_CLASSES = ("wall", "floor", "table")
+"""The room's classes whose relevancy maps the report shows (the tabletop shows its first three)."""
 
 
 @dataclass
@@ -34,10 +53,22 @@ class DemoArgs:
     """Run o3drf end to end on a synthetic scene and score it in 3D."""
 
     out: Path = Path("demo_out")
-    """Where the scene, the run, the meshes and the report go."""
+    """Where the scene, the run, the segments, the meshes and the report go."""
     scene: Literal["tabletop", "room"] = "tabletop"
     """tabletop: objects on a floor seen from around; room: an indoor room scanned from inside, trained with
     replica-data and scored as o3drf-eval replica scores Replica."""
+    scene_dir: Optional[Path] = None
+    """A scene folder o3drf-synth wrote (of --scene's layout), used as it is instead of generating one under
+    --out (e.g. a GPU-sized room generated on a machine with embree); --num-views/--width/--height then do
+    not apply."""
+    outputs_dir: Optional[Path] = None
+    """Where nerfstudio's runs (checkpoints) go; default <out>/outputs."""
+    segment_only: bool = False
+    """Stop after the 3D query: --out then holds segments.json, segments_<method>.npz and the relevancy maps,
+    for --score-only on another machine (this half needs no open3d or libigl)."""
+    score_only: Optional[Path] = None
+    """Score the segments a --segment-only run left in this folder (its scene and settings; --scene-dir
+    points at the scene folder where it is not where that run had it); the report goes to --out."""
     seed: int = 0
     """Scene seed (and training seed)."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
@@ -54,14 +85,17 @@ class DemoArgs:
     embedding_dim: int = 64
     """Width of the label encoder's embeddings (CLIP's is 512; the CPU demo needs less)."""
     language_loss: Literal["pointwise", "rendered"] = "pointwise"
+    """pointwise: the paper's loss on 3D samples; rendered: LERF's loss on rendered features."""
     threshold: float = 0.55
     """3D relevancy threshold (the paper's for the NeRF on Replica)."""
     num_points: int = 30000
     """At most this many segmented points per class (the paper exports 30K)."""
     num_rays: Optional[int] = None
     """Rays for the surface-point pool; default 2^17 on the CPU, 2^20 on a GPU."""
-    pitch: float = DEFAULT_PITCH
-    radius: float = DEFAULT_RADIUS
+    pitch: float = VOLUME_PITCH
+    """Volume-F1 grid spacing in metres."""
+    radius: float = VOLUME_RADIUS
+    """Volume-F1 match radius in metres."""
     load_config: Optional[Path] = None
     """Skip training and score this trained o3drf-nerf run instead."""
     splat: bool = True
@@ -76,8 +110,8 @@ class DemoArgs:
 
 
 class Timer:
-    def __init__(self) -> None:
-        self.seconds: Dict[str, float] = {}
+    def __init__(self, seconds: Optional[Dict[str, float]] = None) -> None:
+        self.seconds: Dict[str, float] = dict(seconds or {})
 
     @contextmanager
     def __call__(self, name: str) -> Iterator[None]:
@@ -100,34 +134,41 @@ def _device(choice: str) -> str:
 
 
 def evaluated_classes(scene_dir: Path) -> Dict[str, Path]:
+    """Each evaluated class's ground-truth mesh in the scene's nerfstudio files (one per class name)."""
     labels = json.loads((scene_dir / "labels.json").read_text())
     return {c["name"]: scene_dir / c["mesh"] for c in labels["classes"] if c.get("evaluate", True)}
 
 
-def score_classes(
-    scene, classes: Dict[str, Path], args: DemoArgs, mesh_dir: Path, num_rays: int, threshold: float
-) -> Dict[str, dict]:
-    """Segment every class in one batched query, mesh, write, and score against its GT mesh."""
-    from o3drf_eval.export import write_segmented
+def class_queries(scene_dir: Path) -> List[str]:
+    """The text query of every evaluated class: its normalised name, as ``o3drf-eval replica`` asks it."""
+    from o3drf_nerfstudio.encoders.labels import normalise_class_name
 
-    segmented = scene.segment_many(list(classes), threshold=threshold, num_points=args.num_points,
-                                   num_rays=num_rays, seed=args.seed)
-    per_class = {}
-    for name, gt_mesh in classes.items():
-        part = segmented[name]
-        written = write_segmented(part, mesh_dir)
-        if part.mesh is None:
-            LOGGER.warning("'%s': %d points above %.2f, too few for a mesh; F1 = 0", name, len(part.points), threshold)
-            score = {"precision": 0.0, "recall": 0.0, "f1": 0.0}
-        else:
-            result = volume_f1(part.mesh, gt_mesh, pitch=args.pitch, radius=args.radius)
-            score = {"precision": float(result.precision), "recall": float(result.recall), "f1": float(result.f1)}
-        per_class[name] = {**score, "num_points": written["num_points"]}
-    return per_class
+    return list(dict.fromkeys(normalise_class_name(name) for name in evaluated_classes(scene_dir)))
 
 
-def write_relevancy_pngs(scene, classes: List[str], out: Path) -> List[str]:
-    """One view (the first training image) for three classes: RGB | relevancy maps, turbo colour map."""
+# -------------------------------------------------------------------------------------- the segment half
+
+
+def _scene_folder(args: DemoArgs, out: Path) -> Path:
+    if args.scene_dir is None:
+        from o3drf_eval.synthetic.dataset import generate_scene
+
+        # The demo's own scene folder: overwriting replaces only the generator's files, and is refused in a
+        # folder it did not write.
+        return generate_scene(out / ("room" if args.scene == "room" else "scene"), seed=args.seed,
+                              num_views=args.num_views, width=args.width, height=args.height, overwrite=True,
+                              layout=args.scene)
+    scene_dir = Path(args.scene_dir).resolve()
+    needed = ["labels.json"] + (["traj.txt", "results"] if args.scene == "room" else ["transforms.json"])
+    missing = [name for name in needed if not (scene_dir / name).exists()]
+    if missing:
+        raise FileNotFoundError(f"--scene-dir {scene_dir} lacks {missing}: pass a folder that o3drf-synth "
+                                f"--layout {args.scene} wrote")
+    return scene_dir
+
+
+def write_relevancy_pngs(scene, queries: List[str], out: Path) -> List[str]:
+    """One view (the first training image) for three classes: relevancy maps, turbo colour map; file names."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -135,166 +176,168 @@ def write_relevancy_pngs(scene, classes: List[str], out: Path) -> List[str]:
     from PIL import Image
 
     camera = scene.pipeline.datamanager.train_dataset.cameras[0:1]
-    maps = scene.render_relevancy(camera, classes)
+    maps = scene.render_relevancy(camera, queries)
     written = []
-    for name, relevancy in zip(classes, maps):
+    for name, relevancy in zip(queries, maps):
         heat = (colormaps["turbo"](np.clip(relevancy, 0, 1))[..., :3] * 255).astype(np.uint8)
         path = out / f"relevancy_{name.replace(' ', '_')}.png"
         Image.fromarray(heat).save(path)
-        written.append(str(path))
+        written.append(path.name)
     return written
 
 
-METHODS = ("nerf", "splat")
+def segment_method(scene, queries: List[str], args: DemoArgs, num_rays: int, threshold: float) -> MethodSegments:
+    """The 3D query of every class in one batched call (cleaned up, not meshed), and a sample of the pool."""
+    parts = scene.segment_many(queries, threshold=threshold, num_points=args.num_points, num_rays=num_rays,
+                               seed=args.seed, mesh=False)
+    pool = scene._to_original(scene._pool(num_rays, args.seed).points.numpy())
+    return MethodSegments(scene.method, threshold, parts, pool_sample(pool, args.seed))
 
 
-def _number(value: Optional[float], scale: float = 1.0, digits: int = 3) -> str:
-    return "n/a" if value is None else f"{scale * value:.{digits}f}"
+def segment(args: DemoArgs, out: Path, device: str) -> dict:
+    """Scene, training, the 3D query of both methods and the relevancy maps; writes ``segments.json``."""
+    from o3drf_eval.export import LoadedScene
+
+    small = device == "cpu"
+    room = args.scene == "room"
+    steps = args.steps if args.steps is not None else ((2000 if room else 1200) if small else 5000)
+    num_rays = args.num_rays if args.num_rays is not None else (1 << 17 if small else 1 << 20)
+    timer = Timer()
+    with timer("scene"):
+        scene_dir = _scene_folder(args, out)
+    queries = class_queries(scene_dir)
+    config_path = args.load_config
+    outputs = Path(args.outputs_dir).resolve() if args.outputs_dir is not None else out / "outputs"
+    if config_path is None:
+        from o3drf_nerfstudio.training import synthetic_config, train
+
+        config = synthetic_config(scene_dir, outputs, steps=steps, device=device, small=small,
+                                  embedding_dim=args.embedding_dim, language_loss=args.language_loss, seed=args.seed,
+                                  data_format="replica" if room else "nerfstudio")
+        with timer("train"):
+            config_path = train(config)
+    with timer("load"):
+        scene = LoadedScene.load(config_path)
+    with timer("query"):
+        save_segments(segments_file(out, "nerf"), segment_method(scene, queries, args, num_rays, args.threshold))
+    with timer("relevancy_maps"):
+        shown = list(ROOM_RELEVANCY_CLASSES) if room else queries[:3]
+        pngs = write_relevancy_pngs(scene, shown, out)
+    methods = {"nerf": {"threshold": args.threshold, "language_loss": args.language_loss}}
+    if args.splat:
+        methods["splat"] = segment_splat(Path(config_path), queries, args, out, outputs, device, small, timer)
+    stage = {"scene": args.scene, "seed": args.seed, "device": device, "steps": steps, "num_rays": num_rays,
+             "config": str(config_path), "scene_dir": str(scene_dir), "methods": methods,
+             "relevancy_maps": pngs, "timings": timer.seconds}
+    write_text_atomic(out / STAGE_FILE, json.dumps(stage, indent=2))
+    return stage
 
 
-def _geometry_lines(surface: dict) -> List[str]:
-    pool = surface["pool_distance"]
-    lines = [
-        f"Surface pool: {pool['num_points']} points, median distance to the true surfaces "
-        f"{_number(pool['median'], 100, 1)} cm (share within 2 cm {_number(pool['within_2cm'])}, within 5 cm "
-        f"{_number(pool['within_5cm'])}).", "",
-        "| class | surface covered within 5 cm | seen by the views | seen surface covered | points within 5 cm |",
-        "|---|---|---|---|---|",
-    ]
-    for name, c in surface["per_class"].items():
-        lines.append(f"| {name} | {_number(c['coverage'])} | {_number(c['seen_share'])} | "
-                     f"{_number(c['seen_coverage'])} | {_number(c['accuracy'])} |")
-    return lines + [""]
-
-
-def write_report(report: dict, out: Path) -> None:
-    lines = [f"# o3drf demo: synthetic {report['scene']} (seed {report['seed']})", "",
-             f"Volume F1 at pitch {report['pitch']} m, radius {report['radius']} m.", ""]
-    for method in (m for m in METHODS if m in report):
-        section = report[method]
-        lines += [f"## o3drf-{method} (threshold {section['threshold']})", "",
-                  "| class | precision | recall | F1 | points |", "|---|---|---|---|---|"]
-        for name, s in section["per_class"].items():
-            lines.append(f"| {name} | {s['precision']:.3f} | {s['recall']:.3f} | {s['f1']:.3f} | {s['num_points']} |")
-        lines += [f"| **mean** | | | **{section['mean_f1']:.3f}** | |", ""]
-        if "surface" in section:
-            lines += _geometry_lines(section["surface"])
-    lines += ["Timings (s): " + ", ".join(f"{k} {v}" for k, v in report["timings"].items())]
-    write_text_atomic(out / "report.md", "\n".join(lines) + "\n")
-    write_text_atomic(out / "report.json", json.dumps(report, indent=2))
-
-
-def print_table(section: dict, method: str) -> None:
-    table = Table(title=f"o3drf-{method} volume F1 (mean {section['mean_f1']:.3f})")
-    for column in ("class", "precision", "recall", "F1", "points"):
-        table.add_column(column)
-    for name, s in section["per_class"].items():
-        table.add_row(name, f"{s['precision']:.3f}", f"{s['recall']:.3f}", f"{s['f1']:.3f}", str(s["num_points"]))
-    CONSOLE.print(table)
-
-
-def _section(scored: Dict[str, dict], threshold: float, **extra) -> dict:
-    mean_f1 = float(np.mean([s["f1"] for s in scored["per_class"].values()]))
-    return {**scored, "mean_f1": mean_f1, "threshold": threshold, **extra}
-
-
-Scorer = Callable[..., Dict[str, dict]]
-"""``scorer(scene, mesh_dir, num_rays, threshold)`` -> ``{"per_class": ...}`` (the room adds ``"surface"``)."""
-
-
-def _scorer(args: DemoArgs, scene_dir: Path) -> Scorer:
-    if args.scene == "room":
-        from o3drf_eval.demo_room import score_room
-
-        return lambda scene, mesh_dir, num_rays, threshold: score_room(
-            scene, scene_dir, threshold, args.num_points, num_rays, args.pitch, args.radius, args.seed, mesh_dir
-        )
-    classes = evaluated_classes(scene_dir)
-    return lambda scene, mesh_dir, num_rays, threshold: {
-        "per_class": score_classes(scene, classes, args, mesh_dir, num_rays, threshold)
-    }
-
-
-def _relevancy_queries(args: DemoArgs, scene_dir: Path) -> List[str]:
-    if args.scene == "room":
-        from o3drf_eval.demo_room import RELEVANCY_CLASSES
-        from o3drf_eval.replica_eval import class_query
-
-        return [class_query(name) for name in RELEVANCY_CLASSES]
-    return list(evaluated_classes(scene_dir))[:3]
-
-
-def run_splat(nerf_config: Path, score: Scorer, args: DemoArgs, out: Path, device: str, small: bool,
-              timer: Timer) -> dict:
-    """o3drf-splat from the trained NeRF, scored the same way."""
+def segment_splat(nerf_config: Path, queries: List[str], args: DemoArgs, out: Path, outputs: Path, device: str,
+                  small: bool, timer: Timer) -> dict:
+    """o3drf-splat from the trained NeRF, queried the same way."""
     from o3drf_eval.export import LoadedScene
     from o3drf_splat.training import splat_config_from_nerf, train_splat
 
     steps = args.splat_steps if args.splat_steps is not None else (100 if small else 5000)
     num_gaussians = args.num_gaussians if args.num_gaussians is not None else (20_000 if small else 300_000)
-    config = splat_config_from_nerf(nerf_config, out / "outputs", steps, num_gaussians,
+    config = splat_config_from_nerf(nerf_config, outputs, steps, num_gaussians,
                                     init_max_rays=max(8 * num_gaussians, 1 << 16), device=device, seed=args.seed)
     with timer("splat_train"):
         splat_config = train_splat(config)
-    with timer("splat_query_mesh_score"):
-        scored = score(LoadedScene.load(splat_config), out / "meshes_splat", 0, args.splat_threshold)
-    return _section(scored, args.splat_threshold, steps=steps, num_gaussians=num_gaussians, config=str(splat_config))
+    with timer("splat_query"):
+        segments = segment_method(LoadedScene.load(splat_config), queries, args, 0, args.splat_threshold)
+        save_segments(segments_file(out, "splat"), segments)
+    return {"threshold": args.splat_threshold, "steps": steps, "num_gaussians": num_gaussians,
+            "config": str(splat_config)}
+
+
+# ---------------------------------------------------------------------------------------- the score half
+
+
+def score_classes(stored: StoredSegments, classes: Dict[str, Path], mesh_dir: Path, pitch: float,
+                  radius: float) -> Dict[str, dict]:
+    """Mesh every class's saved points, write them, and score each against its GT mesh (the tabletop)."""
+    from o3drf_eval.export import write_segmented
+    from o3drf_eval.replica_eval import class_query
+    from o3drf_eval.volume import volume_f1
+
+    queries = {name: class_query(name) for name in classes}
+    segmented = stored.segment_many(list(dict.fromkeys(queries.values())))
+    per_class = {}
+    for name, gt_mesh in classes.items():
+        part = segmented[queries[name]]
+        written = write_segmented(part, mesh_dir)
+        if part.mesh is None:
+            LOGGER.warning("'%s': %d points above %.2f, too few for a mesh; F1 = 0", name, len(part.points),
+                           part.threshold)
+            score = {"precision": 0.0, "recall": 0.0, "f1": 0.0}
+        else:
+            result = volume_f1(part.mesh, gt_mesh, pitch=pitch, radius=radius)
+            score = {"precision": float(result.precision), "recall": float(result.recall), "f1": float(result.f1)}
+        per_class[name] = {**score, "num_points": written["num_points"]}
+    return per_class
+
+
+def score(stage: dict, segments_dir: Path, scene_dir: Path, args: DemoArgs, out: Path) -> dict:
+    """Mesh and score every method's saved segments; writes ``report.json`` / ``report.md`` under ``out``."""
+    timer = Timer(stage["timings"])
+    report = {key: stage[key] for key in ("scene", "seed", "device", "steps", "config")}
+    report.update(pitch=args.pitch, radius=args.radius,
+                  relevancy_maps=[str(segments_dir / name) for name in stage["relevancy_maps"]])
+    for method, settings in stage["methods"].items():
+        stored = StoredSegments(load_segments(segments_file(segments_dir, method)))
+        mesh_dir = out / ("meshes" if method == "nerf" else f"meshes_{method}")
+        with timer("mesh_score" if method == "nerf" else f"{method}_mesh_score"):
+            if stage["scene"] == "room":
+                from o3drf_eval.demo_room import score_room
+
+                scored = score_room(stored, scene_dir, settings["threshold"], args.pitch, args.radius, stage["seed"],
+                                    mesh_dir)
+            else:
+                scored = {"per_class": score_classes(stored, evaluated_classes(scene_dir), mesh_dir, args.pitch,
+                                                     args.radius)}
+        report[method] = section(scored, **settings)
+    report["timings"] = timer.seconds
+    write_report(report, out)
+    for method in (m for m in METHODS if m in report):
+        print_table(report[method], method, CONSOLE)
+    CONSOLE.print(f"[bold green]report: {out / 'report.json'}, {out / 'report.md'}")
+    return report
+
+
+def read_stage(folder: Path) -> dict:
+    path = Path(folder) / STAGE_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"--score-only {folder}: no {STAGE_FILE} in it; pass the --out folder of an "
+                                "o3drf-demo --segment-only run")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path} is not valid JSON ({error}): run the --segment-only stage again") from error
 
 
 def run(args: DemoArgs) -> dict:
-    from o3drf_eval.synthetic.dataset import generate_scene
-
-    device = _device(args.device)
-    small = device == "cpu"
-    room = args.scene == "room"
-    steps = args.steps if args.steps is not None else ((2000 if room else 1200) if small else 5000)
-    num_rays = args.num_rays if args.num_rays is not None else (1 << 17 if small else 1 << 20)
+    """Both halves (or the one ``--segment-only`` / ``--score-only`` asks for); returns the report (the
+    segment half's record with ``--segment-only``)."""
+    if args.segment_only and args.score_only is not None:
+        raise ValueError("--segment-only and --score-only exclude each other: give one")
     # Absolute: the saved configs then work from any working directory (o3drf-export --load-config ...).
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    timer = Timer()
-    with timer("scene"):
-        # The demo's own scene folder: overwriting replaces only the generator's files, and is refused in a
-        # folder it did not write.
-        scene_dir = generate_scene(out / ("room" if room else "scene"), seed=args.seed, num_views=args.num_views,
-                                   width=args.width, height=args.height, overwrite=True, layout=args.scene)
-    score = _scorer(args, scene_dir)
-    config_path = args.load_config
-    if config_path is None:
-        from o3drf_nerfstudio.training import synthetic_config, train
-
-        config = synthetic_config(scene_dir, out / "outputs", steps=steps, device=device, small=small,
-                                  embedding_dim=args.embedding_dim, language_loss=args.language_loss, seed=args.seed,
-                                  data_format="replica" if room else "nerfstudio")
-        with timer("train"):
-            config_path = train(config)
-    from o3drf_eval.export import LoadedScene
-
-    with timer("load"):
-        scene = LoadedScene.load(config_path)
-    with timer("query_mesh_score"):
-        scored = score(scene, out / "meshes", num_rays, args.threshold)
-    with timer("relevancy_maps"):
-        pngs = write_relevancy_pngs(scene, _relevancy_queries(args, scene_dir), out)
-    report = {
-        "scene": args.scene,
-        "seed": args.seed,
-        "device": device,
-        "steps": steps,
-        "config": str(config_path),
-        "pitch": args.pitch,
-        "radius": args.radius,
-        "nerf": _section(scored, args.threshold, language_loss=args.language_loss),
-        "relevancy_maps": pngs,
-        "timings": timer.seconds,
-    }
-    if args.splat:
-        report["splat"] = run_splat(config_path, score, args, out, device, small, timer)
-    write_report(report, out)
-    for method in (m for m in METHODS if m in report):
-        print_table(report[method], method)
-    CONSOLE.print(f"[bold green]report: {out / 'report.json'}, {out / 'report.md'}")
-    return report
+    if args.score_only is not None:
+        segments_dir = Path(args.score_only).resolve()
+        stage = read_stage(segments_dir)
+        scene_dir = Path(args.scene_dir).resolve() if args.scene_dir is not None else Path(stage["scene_dir"])
+        if not (scene_dir / "labels.json").is_file():
+            raise FileNotFoundError(f"the scene folder {scene_dir} (with labels.json) is not here: pass it with "
+                                    "--scene-dir")
+        return score(stage, segments_dir, scene_dir, args, out)
+    stage = segment(args, out, _device(args.device))
+    if args.segment_only:
+        CONSOLE.print(f"[bold green]segments: {out / STAGE_FILE}; score them with o3drf-demo --score-only {out}")
+        return stage
+    return score(stage, out, Path(stage["scene_dir"]), args, out)
 
 
 def entrypoint() -> None:

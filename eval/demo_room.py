@@ -1,9 +1,9 @@
-"""``o3drf-demo --scene room``: the indoor room through the Replica commands' code, plus its geometry.
+"""``o3drf-demo --scene room``'s scoring: the room through the Replica commands' code, plus its geometry.
 
 The room (``o3drf-synth --layout room``) is trained with the ``replica-data`` dataparser and scored by the code
-``o3drf-eval replica`` runs (``replica_eval``: the ground truth from ``habitat/``, one query per class, volume
-F1). Besides the volume F1 the report says what decides it indoors (``surface_metrics``): how far the 3D
-query's surface pool lies from the true surfaces, and how much of each class's surface its points cover.
+``o3drf-eval replica`` runs (``replica_eval.score_scene``: the ground truth from ``habitat/``, one query per
+class, volume F1). Besides the volume F1 the report says what decides it indoors (``surface_metrics``): how far
+the surface pool lies from the true surfaces, and how much of each class's surface its points cover.
 """
 
 from __future__ import annotations
@@ -11,44 +11,21 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
-from typing import Dict, Optional
+from typing import Dict
 
 import cv2
 import numpy as np
 import trimesh
 
 from o3drf_eval import replica_eval
+from o3drf_eval.demo_segments import StoredSegments
+from o3drf_eval.replica_ground_truth import load_ground_truth, resolve_ground_truth, select_classes
 from o3drf_eval.surface_metrics import DepthViews, class_coverage, distance_summary, distances_to_surface
-
-RELEVANCY_CLASSES = ("wall", "floor", "table")
-"""The classes whose relevancy maps the report shows."""
-MAX_POOL_POINTS = 200_000
-"""The surface pool's distance to the true surfaces is measured on at most this many of its points."""
-
-
-class RecordingScene:
-    """What ``replica_eval.score_scene`` queries (a ``SegmentingScene``), with the demo's pool size, keeping each
-    query's segmented points for the surface metrics."""
-
-    def __init__(self, scene, num_rays: int, seed: int) -> None:
-        self.scene = scene
-        self.method = scene.method
-        self.num_rays = num_rays
-        self.seed = seed
-        self.segmented: Dict[str, object] = {}
-
-    def segment(self, query: str, threshold: Optional[float] = None, num_points: int = replica_eval.PAPER_NUM_POINTS):
-        part = self.scene.segment(query, threshold, num_points, num_rays=self.num_rays, seed=self.seed)
-        self.segmented[query] = part
-        if part.mesh is None:  # too few points for Poisson: scored as an empty prediction
-            part = dataclasses.replace(part, mesh=trimesh.Trimesh())
-        return part
 
 
 def ground_truth(scene_dir: Path) -> Dict[str, trimesh.Trimesh]:
     """The room's per-class meshes, read from ``habitat/`` as for any Replica scene."""
-    files = replica_eval.resolve_ground_truth(scene_dir.parent, scene_dir.name, "habitat")
-    return replica_eval.load_ground_truth(files)
+    return load_ground_truth(resolve_ground_truth(scene_dir.parent, scene_dir.name, "habitat"))
 
 
 def dataset_views(scene_dir: Path) -> DepthViews:
@@ -63,34 +40,29 @@ def dataset_views(scene_dir: Path) -> DepthViews:
     return DepthViews(poses, depth, transforms["fl_x"], transforms["fl_y"], transforms["cx"], transforms["cy"])
 
 
-def surface_report(recorder: RecordingScene, gt: Dict[str, trimesh.Trimesh], views: DepthViews) -> dict:
+def surface_report(stored: StoredSegments, gt: Dict[str, trimesh.Trimesh], views: DepthViews, seed: int) -> dict:
     """The pool's distance to all true surfaces, and each class's coverage by its segmented points."""
-    pool = recorder.scene._pool(recorder.num_rays, recorder.seed)
-    points = pool.points.numpy()
-    if len(points) > MAX_POOL_POINTS:
-        keep = np.random.default_rng(recorder.seed).choice(len(points), MAX_POOL_POINTS, replace=False)
-        points = points[keep]
     everything = trimesh.util.concatenate(list(gt.values()))
-    pool_distances = distances_to_surface(recorder.scene.frame.to_original(points), everything)
+    pool_distances = distances_to_surface(stored.segments.pool, everything)
     per_class = {}
     for class_name, mesh in gt.items():
-        part = recorder.segmented.get(replica_eval.class_query(class_name))
+        part = stored.segments.parts.get(replica_eval.class_query(class_name))
         class_points = np.zeros((0, 3)) if part is None else part.points
-        per_class[class_name] = dataclasses.asdict(class_coverage(mesh, class_points, views, seed=recorder.seed))
+        per_class[class_name] = dataclasses.asdict(class_coverage(mesh, class_points, views, seed=seed))
     return {"pool_distance": distance_summary(pool_distances), "per_class": per_class}
 
 
-def score_room(scene, scene_dir: Path, threshold: float, num_points: int, num_rays: int, pitch: float,
-               radius: float, seed: int, mesh_dir: Path) -> dict:
-    """``o3drf-eval replica``'s scoring of every class of the room, and the surface metrics."""
+def score_room(stored: StoredSegments, scene_dir: Path, threshold: float, pitch: float, radius: float, seed: int,
+               mesh_dir: Path) -> dict:
+    """``o3drf-eval replica``'s scoring of every class of the room from its saved segments, and the surface
+    metrics."""
     gt = ground_truth(scene_dir)
-    classes = replica_eval.select_classes(gt, None)
-    recorder = RecordingScene(scene, num_rays, seed)
-    score = replica_eval.score_scene(recorder, gt, classes, scene_dir.name, threshold, num_points, pitch, radius,
-                                     mesh_folder=mesh_dir)
+    classes = select_classes(gt, None)
+    score = replica_eval.score_scene(stored, gt, classes, scene_dir.name, threshold, pitch=pitch, radius=radius,
+                                     mesh_folder=mesh_dir, seed=seed)
     per_class = {
         c.class_name: {"precision": float(c.precision), "recall": float(c.recall), "f1": float(c.f1),
                        "num_points": c.num_segmented_points, "note": c.note}
         for c in score.classes
     }
-    return {"per_class": per_class, "surface": surface_report(recorder, gt, dataset_views(scene_dir))}
+    return {"per_class": per_class, "surface": surface_report(stored, gt, dataset_views(scene_dir), seed)}

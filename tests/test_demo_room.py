@@ -1,37 +1,50 @@
-"""o3drf-demo --scene room in miniature: the Replica chain, the geometry report, and configs usable from anywhere."""
+"""o3drf-demo --scene room in miniature: the Replica chain, its two halves, and the geometry report's values."""
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
+import numpy as np
+import pytest
+import trimesh
 import yaml
 from PIL import Image
 
 from o3drf_eval.demo import DemoArgs, run
+from o3drf_eval.demo_room import ground_truth, score_room
+from o3drf_eval.demo_segments import MethodSegments, StoredSegments, load_segments, save_segments
+from o3drf_eval.export import Segmented
+from o3drf_eval.replica_eval import class_query
+from o3drf_eval.synthetic.dataset import generate_scene
 from o3drf_eval.synthetic.room import CLASS_NAMES
+
+TINY = dict(steps=3, embedding_dim=16, num_rays=4096, num_points=2000, device="cpu", pitch=0.05, radius=0.1)
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return generate_scene(tmp_path_factory.mktemp("room") / "room", layout="room", seed=0, num_views=16, width=32,
+                          height=18)
 
 
 def test_room_demo_from_a_relative_folder_and_export_from_another(tmp_path, monkeypatch):
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
     monkeypatch.chdir(tmp_path / "a")
-    report = run(DemoArgs(scene="room", out=Path("demo_out"), steps=3, num_views=16, width=32, height=18,
-                          embedding_dim=16, num_rays=4096, num_points=2000, device="cpu", splat=False,
-                          pitch=0.05, radius=0.1))
+    report = run(DemoArgs(scene="room", out=Path("demo_out"), num_views=16, width=32, height=18, splat=False, **TINY))
     out = tmp_path / "a" / "demo_out"
     on_disk = json.loads((out / "report.json").read_text())
     assert on_disk == json.loads(json.dumps(report)) and on_disk["scene"] == "room"
     assert (out / "room" / "habitat" / "mesh_semantic.ply").is_file()
     nerf = on_disk["nerf"]
     assert sorted(nerf["per_class"]) == sorted(CLASS_NAMES)  # one score per Replica class, wall-plug included
-    for score in nerf["per_class"].values():
-        assert 0.0 <= score["f1"] <= 1.0
     assert abs(nerf["mean_f1"] - sum(s["f1"] for s in nerf["per_class"].values()) / len(CLASS_NAMES)) < 1e-9
-    pool = nerf["surface"]["pool_distance"]
-    # Three iterations leave the field nearly transparent: the pool may be empty, and then says so.
-    assert pool["num_points"] >= 0 and (pool["median"] is None) == (pool["num_points"] == 0)
+    # The report's point counts are what the segment half saved, query by query.
+    saved = load_segments(out / "segments_nerf.npz")
+    for name, score in nerf["per_class"].items():
+        assert score["num_points"] == len(saved.parts[class_query(name)].points)
     assert sorted(nerf["surface"]["per_class"]) == sorted(CLASS_NAMES)
-    for coverage in nerf["surface"]["per_class"].values():
-        assert 0.0 <= coverage["coverage"] <= 1.0 and 0.0 < coverage["seen_share"] <= 1.0
     markdown = (out / "report.md").read_text()
     assert "synthetic room" in markdown and "Surface pool:" in markdown and "| wall-plug |" in markdown
     assert [Path(p).name for p in on_disk["relevancy_maps"]] == [
@@ -46,10 +59,93 @@ def test_room_demo_from_a_relative_folder_and_export_from_another(tmp_path, monk
     for path in (config.output_dir, config.pipeline.datamanager.data, config.pipeline.datamanager.dataparser.data):
         assert Path(path).is_absolute()
 
+    # Scoring the saved segments again elsewhere gives the same scores.
+    again = run(DemoArgs(score_only=out, out=tmp_path / "b" / "scored", pitch=0.05, radius=0.1))
+    assert again["nerf"]["per_class"] == report["nerf"]["per_class"]
+    assert again["nerf"]["surface"] == report["nerf"]["surface"]
+
     # From another working directory the run loads and exports.
     from o3drf_eval.export import ExportArgs, main
 
     monkeypatch.chdir(tmp_path / "b")
-    results = main(ExportArgs(load_config=config_path, query="wall", output_dir=Path("exports"), threshold=0.0,
+    results = main(ExportArgs(load_config=config_path, query="wall", output_dir=Path("exports"), threshold=0.01,
                               num_points=100, num_rays=1024))
     assert results[0]["query"] == "wall" and (tmp_path / "b" / Path(results[0]["points"])).is_file()
+
+
+def _segments_of(points_by_query: dict, pool: np.ndarray) -> StoredSegments:
+    parts = {query: Segmented(query, 0.55, p.astype(np.float32), np.zeros_like(p, dtype=np.float32),
+                              np.zeros_like(p, dtype=np.float32) + p.mean(axis=0), None, p.astype(np.float32),
+                              np.zeros_like(p, dtype=np.float32) + p.mean(axis=0))
+             for query, p in points_by_query.items()}
+    return StoredSegments(MethodSegments("nerf", 0.55, parts, pool.astype(np.float32)))
+
+
+def test_room_geometry_report_of_points_on_the_true_surfaces(room: Path, tmp_path: Path) -> None:
+    """Points sampled on each class's true surface: the pool lies on the surfaces (distance 0), every class's
+    surface is covered; the wall's points answering "floor" cover only the floor's strip along the walls."""
+    gt = ground_truth(room)
+    samples = {name: trimesh.sample.sample_surface(mesh, 30000, seed=1)[0] for name, mesh in gt.items()}
+    exact = {class_query(name): points for name, points in samples.items()}
+    pool = np.concatenate(list(samples.values()))
+    scored = score_room(_segments_of(exact, pool), room, 0.55, 0.05, 0.1, 0, tmp_path / "exact")
+    distance = scored["surface"]["pool_distance"]
+    assert distance["num_points"] == len(pool) and distance["median"] < 1e-5 and distance["within_2cm"] == 1.0
+    for name in ("wall", "floor", "ceiling", "table", "sofa", "cabinet"):
+        coverage = scored["surface"]["per_class"][name]
+        assert coverage["coverage"] > 0.97 and coverage["accuracy"] == 1.0, (name, coverage)
+
+    swapped = dict(exact, floor=samples["wall"])
+    scored = score_room(_segments_of(swapped, pool), room, 0.55, 0.05, 0.1, 0, tmp_path / "swapped")
+    floor = scored["surface"]["per_class"]["floor"]
+    # A strip of 5 cm along the room's ~18 m perimeter is about 5% of its ~20 m^2 floor.
+    assert floor["coverage"] < 0.1 and floor["accuracy"] < 0.05, floor
+
+
+def test_segments_file_round_trip_and_damage(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    nerf_points = rng.normal(size=(40, 3)).astype(np.float32)
+    splat_points, splat_samples = rng.normal(size=(30, 3)).astype(np.float32), rng.normal(size=(50, 3)).astype(np.float32)
+    parts = {
+        "wall": Segmented("wall", 0.6, nerf_points, np.full((40, 3), 0.5, np.float32), nerf_points + 1, None,
+                          nerf_points.copy(), nerf_points + 1),
+        "wall plug": Segmented("wall plug", 0.6, splat_points, np.zeros((30, 3), np.float32), splat_points * 0,
+                               None, splat_samples, splat_samples * 2),
+        "vase": Segmented("vase", 0.6, nerf_points[:3], np.zeros((3, 3), np.float32), nerf_points[:3], None),
+    }
+    path = save_segments(tmp_path / "s.npz", MethodSegments("splat", 0.6, parts, nerf_points[:7]))
+    loaded = load_segments(path)
+    assert loaded.method == "splat" and loaded.threshold == 0.6 and list(loaded.parts) == ["wall", "wall plug", "vase"]
+    np.testing.assert_array_equal(loaded.pool, nerf_points[:7])
+    np.testing.assert_array_equal(loaded.parts["wall"].mesh_points, nerf_points)
+    np.testing.assert_array_equal(loaded.parts["wall"].view_points, nerf_points + 1)
+    np.testing.assert_allclose(loaded.parts["wall"].colors, 128 / 255)  # stored as uint8
+    np.testing.assert_array_equal(loaded.parts["wall plug"].mesh_points, splat_samples)
+    np.testing.assert_array_equal(loaded.parts["wall plug"].mesh_view_points, splat_samples * 2)
+    assert loaded.parts["vase"].mesh_points is None  # 3 points: too few for a mesh, scored 0
+    with pytest.raises(ValueError, match="no query"):
+        StoredSegments(loaded).segment_many(["lamp"])
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(ValueError, match="damaged"):
+        load_segments(path)
+    with pytest.raises(FileNotFoundError, match="segment-only"):
+        load_segments(tmp_path / "missing.npz")
+
+
+def test_the_segment_half_runs_without_open3d_libigl_or_embree(room: Path, tmp_path: Path) -> None:
+    """The GPU machines have none of them: --segment-only on a generated room must neither import nor need them."""
+    out = tmp_path / "gpu"
+    code = ("import sys\n"
+            "for name in ('igl', 'open3d', 'embreex', 'pyembree'): sys.modules[name] = None\n"
+            "from pathlib import Path\n"
+            "from o3drf_eval.demo import DemoArgs, run\n"
+            f"run(DemoArgs(scene='room', scene_dir=Path({str(room)!r}), out=Path({str(out)!r}), segment_only=True,"
+            f" outputs_dir=Path({str(tmp_path / 'runs')!r}), splat=False, steps=3, embedding_dim=16,"
+            " num_rays=2048, num_points=500, device='cpu'))\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "relevancy_floor.png", "relevancy_table.png", "relevancy_wall.png", "segments.json", "segments_nerf.npz"]
+    stage = json.loads((out / "segments.json").read_text())
+    assert stage["scene_dir"] == str(room) and Path(stage["config"]).is_relative_to(tmp_path / "runs")
+    assert sorted(load_segments(out / "segments_nerf.npz").parts) == sorted(class_query(n) for n in CLASS_NAMES)

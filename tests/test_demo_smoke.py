@@ -5,6 +5,7 @@ import json
 from PIL import Image
 
 from o3drf_eval.demo import DemoArgs, run
+from o3drf_eval.demo_segments import load_segments
 
 
 def test_short_demo_writes_a_valid_report(tmp_path):
@@ -24,10 +25,22 @@ def test_short_demo_writes_a_valid_report(tmp_path):
         assert abs(on_disk[method]["mean_f1"] - sum(s["f1"] for s in per_class.values()) / len(per_class)) < 1e-9
     assert on_disk["nerf"]["threshold"] == 0.55 and on_disk["splat"]["threshold"] == 0.6
     assert on_disk["splat"]["num_gaussians"] == 400
-    timings = {"scene", "train", "load", "query_mesh_score", "relevancy_maps", "splat_train", "splat_query_mesh_score"}
-    assert timings <= set(on_disk["timings"])
+    timings = {"scene", "train", "load", "query", "relevancy_maps", "splat_train", "splat_query", "mesh_score",
+               "splat_mesh_score"}
+    assert timings == set(on_disk["timings"])
+    # The report's point counts are what the segment half saved for each class's query.
+    for method in ("nerf", "splat"):
+        saved = load_segments(out / f"segments_{method}.npz")
+        assert {name: s["num_points"] for name, s in on_disk[method]["per_class"].items()} == {
+            name: len(saved.parts[name].points) for name in evaluated}
     markdown = (out / "report.md").read_text()
     assert "## o3drf-nerf" in markdown and "## o3drf-splat" in markdown and markdown.count("| **mean** |") == 2
     assert len(on_disk["relevancy_maps"]) == 3
     for png in on_disk["relevancy_maps"]:
         assert Image.open(png).size == (32, 24)
+
+
+def test_the_demos_volume_defaults_are_the_evaluators() -> None:
+    from o3drf_eval import demo, volume
+
+    assert (demo.DemoArgs().pitch, demo.DemoArgs().radius) == (volume.DEFAULT_PITCH, volume.DEFAULT_RADIUS) == (0.01, 0.02)

@@ -1,0 +1,66 @@
+"""``o3drf-demo``'s report: ``report.json`` / ``report.md`` under ``--out`` and the console tables."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Dict, List, Optional
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from o3drf_eval.atomic import write_text_atomic
+
+METHODS = ("nerf", "splat")
+
+
+def section(scored: Dict[str, dict], threshold: float, **extra) -> dict:
+    """One method's report section: its scores, their mean F1 over the classes, its threshold and settings."""
+    mean_f1 = float(np.mean([s["f1"] for s in scored["per_class"].values()]))
+    return {**scored, "mean_f1": mean_f1, "threshold": threshold, **extra}
+
+
+def _number(value: Optional[float], scale: float = 1.0, digits: int = 3) -> str:
+    return "n/a" if value is None else f"{scale * value:.{digits}f}"
+
+
+def _geometry_lines(surface: dict) -> List[str]:
+    pool = surface["pool_distance"]
+    lines = [
+        f"Surface pool: {pool['num_points']} points, median distance to the true surfaces "
+        f"{_number(pool['median'], 100, 1)} cm (share within 2 cm {_number(pool['within_2cm'])}, within 5 cm "
+        f"{_number(pool['within_5cm'])}).", "",
+        "| class | surface covered within 5 cm | seen by the views | seen surface covered | points within 5 cm |",
+        "|---|---|---|---|---|",
+    ]
+    for name, c in surface["per_class"].items():
+        lines.append(f"| {name} | {_number(c['coverage'])} | {_number(c['seen_share'])} | "
+                     f"{_number(c['seen_coverage'])} | {_number(c['accuracy'])} |")
+    return lines + [""]
+
+
+def write_report(report: dict, out: Path) -> None:
+    lines = [f"# o3drf demo: synthetic {report['scene']} (seed {report['seed']})", "",
+             f"Volume F1 at pitch {report['pitch']} m, radius {report['radius']} m.", ""]
+    for method in (m for m in METHODS if m in report):
+        part = report[method]
+        lines += [f"## o3drf-{method} (threshold {part['threshold']})", "",
+                  "| class | precision | recall | F1 | points |", "|---|---|---|---|---|"]
+        for name, s in part["per_class"].items():
+            lines.append(f"| {name} | {s['precision']:.3f} | {s['recall']:.3f} | {s['f1']:.3f} | {s['num_points']} |")
+        lines += [f"| **mean** | | | **{part['mean_f1']:.3f}** | |", ""]
+        if "surface" in part:
+            lines += _geometry_lines(part["surface"])
+    lines += ["Timings (s): " + ", ".join(f"{k} {v}" for k, v in report["timings"].items())]
+    write_text_atomic(out / "report.md", "\n".join(lines) + "\n")
+    write_text_atomic(out / "report.json", json.dumps(report, indent=2))
+
+
+def print_table(part: dict, method: str, console: Console) -> None:
+    table = Table(title=f"o3drf-{method} volume F1 (mean {part['mean_f1']:.3f})")
+    for column in ("class", "precision", "recall", "F1", "points"):
+        table.add_column(column)
+    for name, s in part["per_class"].items():
+        table.add_row(name, f"{s['precision']:.3f}", f"{s['recall']:.3f}", f"{s['f1']:.3f}", str(s["num_points"]))
+    console.print(table)
