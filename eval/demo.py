@@ -84,6 +84,9 @@ class DemoArgs:
     """Image height; default 120 (tabletop), 180 (room)."""
     embedding_dim: int = 64
     """Width of the label encoder's embeddings (CLIP's is 512; the CPU demo needs less)."""
+    depth_loss_mult: float = 0.0
+    """Weight of the depth loss on the scene's depth maps (--pipeline.model.depth-loss-mult: RGB-D input); 0 is
+    the paper's RGB-only training."""
     language_loss: Literal["pointwise", "rendered"] = "pointwise"
     """pointwise: the paper's loss on 3D samples; rendered: LERF's loss on rendered features."""
     threshold: float = 0.55
@@ -213,7 +216,7 @@ def segment(args: DemoArgs, out: Path, device: str) -> dict:
 
         config = synthetic_config(scene_dir, outputs, steps=steps, device=device, small=small,
                                   embedding_dim=args.embedding_dim, language_loss=args.language_loss, seed=args.seed,
-                                  data_format="replica" if room else "nerfstudio")
+                                  data_format="replica" if room else "nerfstudio", depth_loss_mult=args.depth_loss_mult)
         with timer("train"):
             config_path = train(config)
     with timer("load"):
@@ -223,7 +226,8 @@ def segment(args: DemoArgs, out: Path, device: str) -> dict:
     with timer("relevancy_maps"):
         shown = list(ROOM_RELEVANCY_CLASSES) if room else queries[:3]
         pngs = write_relevancy_pngs(scene, shown, out)
-    methods = {"nerf": {"threshold": args.threshold, "language_loss": args.language_loss}}
+    methods = {"nerf": {"threshold": args.threshold, "language_loss": args.language_loss,
+                        "depth_loss_mult": args.depth_loss_mult}}
     if args.splat:
         methods["splat"] = segment_splat(Path(config_path), queries, args, out, outputs, device, small, timer)
     stage = {"scene": args.scene, "seed": args.seed, "device": device, "steps": steps, "num_rays": num_rays,

@@ -26,6 +26,7 @@ from nerfstudio.data.datasets.base_dataset import InputDataset
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from o3drf_nerfstudio.backends import BackendsConfig
+from o3drf_nerfstudio.data.depth_images import check_depth_metadata, depth_image
 from o3drf_nerfstudio.pixel_targets import PixelTargets
 from o3drf_nerfstudio.targets.builder import IMAGE_DECODE_ERRORS
 from o3drf_nerfstudio.targets.dataset_targets import build_dataset_targets
@@ -40,6 +41,9 @@ class O3DRFDataManagerConfig(VanillaDataManagerConfig):
     _target: Type = field(default_factory=lambda: O3DRFDataManager)
     backends: tyro.conf.Suppress[Optional[BackendsConfig]] = None
     """Set by the pipeline from ``--pipeline.backends``; not a flag of its own."""
+    load_depth: bool = False
+    """Put each training image's depth map (the dataparser's depth_filenames) in the batch, as nerfstudio's
+    DepthDataset does; --pipeline.model.depth-loss-mult needs it."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -60,7 +64,15 @@ class O3DRFDataManagerConfig(VanillaDataManagerConfig):
 
 
 class O3DRFInputDataset(InputDataset):
-    """nerfstudio's dataset, naming the training image it cannot decode (PIL's message names no file)."""
+    """nerfstudio's dataset, naming the training image it cannot decode (PIL's message names no file), and with
+    ``load_depth`` each image's depth map as ``depth_image``."""
+
+    load_depth = False
+
+    def get_metadata(self, data: Dict) -> Dict:
+        if not self.load_depth:
+            return {}
+        return {"depth_image": depth_image(self._dataparser_outputs, data["image_idx"])}
 
     def get_numpy_image(self, image_idx: int) -> npt.NDArray[np.uint8]:
         try:
@@ -89,6 +101,13 @@ class O3DRFDataManager(VanillaDataManager[O3DRFInputDataset]):
         super().__init__(config, device, test_mode, world_size, local_rank, **kwargs)
         # The model is built from the dataset's metadata: it needs the widths, never the backends' weights.
         self.train_dataset.metadata[METADATA_KEY] = widths_metadata(self.backends.embedding_dim, self.backends.dense_dim)
+
+    def create_train_dataset(self) -> O3DRFInputDataset:
+        dataset = super().create_train_dataset()
+        if self.config.load_depth:
+            check_depth_metadata(self.train_dataparser_outputs)
+            dataset.load_depth = True
+        return dataset
 
     def setup_train(self):
         super().setup_train()

@@ -11,7 +11,7 @@ from torch.nn import Parameter
 
 from nerfstudio.cameras.rays import RayBundle, RaySamples
 from nerfstudio.field_components.field_heads import FieldHeadNames
-from nerfstudio.model_components.losses import scale_gradients_by_distance_squared
+from nerfstudio.model_components.losses import DepthLossType, depth_loss, scale_gradients_by_distance_squared
 from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
 
 from o3drf_nerfstudio.encoders.base import ImageTextEncoder
@@ -63,6 +63,10 @@ class O3DRFModelConfig(NerfactoModelConfig):
     render the normalised embedding and score it (the reference)."""
     query_chunk_size: int = 1 << 16
     """Points per field evaluation in 3D queries."""
+    depth_loss_mult: float = 0.0
+    """Weight of a depth loss on the dataset's depth maps (nerfstudio's DS-NeRF loss, as depth-nerfacto uses it:
+    sigma 0.01, all samplers' weights). 0, the default, is the paper's RGB-only training; > 0 needs the maps in
+    the batch: --pipeline.datamanager.load-depth True."""
 
 
 class O3DRFModel(QueryViewMixin, NerfactoModel):
@@ -195,6 +199,21 @@ class O3DRFModel(QueryViewMixin, NerfactoModel):
     # ------------------------------------------------------------------------------------------------ loss
     def get_loss_dict(self, outputs, batch, metrics_dict=None):
         loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
+        if self.training and self.config.depth_loss_mult > 0:
+            if "depth_image" not in batch:
+                raise ValueError("--pipeline.model.depth-loss-mult > 0 needs depth maps in the batch: add "
+                                 "--pipeline.datamanager.load-depth True (the dataset must have depth maps)")
+            # depth-nerfacto's DS-NeRF term (nerfstudio 1.1.5 models/depth_nerfacto.py, its default sigma), from
+            # z-depth maps, averaged over the proposal and final samplers.
+            termination = batch["depth_image"].to(self.device)
+            directions_norm = outputs["ray_samples_list"][-1].metadata["directions_norm"][..., 0, :]
+            sigma = torch.tensor([0.01], device=self.device)
+            terms = [
+                depth_loss(weights, samples, termination, outputs["expected_depth"], sigma, directions_norm,
+                           is_euclidean=False, depth_loss_type=DepthLossType.DS_NERF)
+                for weights, samples in zip(outputs["weights_list"], outputs["ray_samples_list"])
+            ]
+            loss_dict["depth_loss"] = self.config.depth_loss_mult * sum(terms) / len(terms)
         if not self.training or "language" not in batch:
             return loss_dict
         valid = batch["language_valid"]

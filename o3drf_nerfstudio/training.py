@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from pathlib import Path
 from typing import Literal, Optional
@@ -11,6 +12,9 @@ from nerfstudio.engine.trainer import TrainerConfig
 from o3drf_nerfstudio.o3drf_config import NERF_METHOD, o3drf_nerf_config, o3drf_nerf_small_config, small_schedule
 
 DataFormat = Literal["nerfstudio", "replica"]
+ROOM_FAR_PLANE = 2 * math.sqrt(3)
+"""replica-data fits the scan into [-1, 1]^3 (scene_bounds depth): from a camera inside that box no surface is
+farther than its diagonal, so rays stop there instead of at nerfacto's 1000 (samples past the walls wasted)."""
 
 
 def synthetic_config(
@@ -24,11 +28,13 @@ def synthetic_config(
     rays_per_batch: Optional[int] = None,
     seed: int = 42,
     data_format: DataFormat = "nerfstudio",
+    depth_loss_mult: float = 0.0,
 ) -> TrainerConfig:
     """o3drf-nerf (``small``: o3drf-nerf-small's recipe) on a synthetic scene with the label backends (no weights).
 
     ``data_format`` picks the dataparser: ``nerfstudio`` reads ``transforms.json``, ``replica`` is
     ``replica-data`` on the room's Replica files (what ``ns-train ... replica-data --data <scene>`` runs).
+    ``depth_loss_mult`` > 0 adds the depth loss on the scene's depth maps (RGB-D input; 0 is the paper's).
     Every path in the config is absolute, so the saved ``config.yml`` works from any working directory.
     """
     data, output_dir = Path(data).resolve(), Path(output_dir).resolve()
@@ -55,6 +61,7 @@ def synthetic_config(
         from o3drf_nerfstudio.data.replica_dataparser import ReplicaDataParserConfig
 
         pipeline.datamanager.dataparser = ReplicaDataParserConfig()
+        pipeline.model.far_plane = ROOM_FAR_PLANE
     pipeline.datamanager.data = data
     pipeline.datamanager.dataparser.data = data
     backends = pipeline.backends
@@ -65,6 +72,8 @@ def synthetic_config(
     model = pipeline.model
     model.language_loss = language_loss  # type: ignore[assignment]
     model.camera_optimizer.mode = "off"  # poses are exact
+    model.depth_loss_mult = depth_loss_mult
+    pipeline.datamanager.load_depth = depth_loss_mult > 0
     if not small:
         model.implementation = "tcnn"
         for group in config.optimizers.values():
