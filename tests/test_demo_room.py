@@ -1,6 +1,7 @@
 """o3drf-demo --scene room in miniature: the Replica chain, its two halves, and the geometry report's values."""
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -19,6 +20,8 @@ from o3drf_eval.replica_eval import class_query
 from o3drf_eval.synthetic.dataset import generate_scene
 from o3drf_eval.synthetic.room import CLASS_NAMES
 
+GPU_ROOM_FILES = ("results", "instances", "traj.txt", "cam_params.json", "labels.json")
+"""What the README's GPU room command copies to the GPU machine."""
 TINY = dict(steps=3, embedding_dim=16, num_rays=4096, num_points=2000, device="cpu", pitch=0.05, radius=0.1)
 
 
@@ -133,8 +136,14 @@ def test_segments_file_round_trip_and_damage(tmp_path: Path) -> None:
 
 
 def test_the_segment_half_runs_without_open3d_libigl_or_embree(room: Path, tmp_path: Path) -> None:
-    """The GPU machines have none of them: --segment-only on a generated room must neither import nor need them."""
-    out = tmp_path / "gpu"
+    """The GPU machines have none of them: --segment-only on a generated room must neither import nor need them,
+    and needs only the files that travel to the GPU machine (GPU_ROOM_FILES: no ground truth, no nerfstudio
+    copy of the frames)."""
+    slim = tmp_path / "room"
+    slim.mkdir()
+    for name in GPU_ROOM_FILES:
+        (shutil.copytree if (room / name).is_dir() else shutil.copy)(room / name, slim / name)
+    room, out = slim, tmp_path / "gpu"
     code = ("import sys\n"
             "for name in ('igl', 'open3d', 'embreex', 'pyembree'): sys.modules[name] = None\n"
             "from pathlib import Path\n"

@@ -82,7 +82,10 @@ def _encoded(extension: str, image: np.ndarray, *options: int) -> bytes:
 def write_replica_frame(out_dir: Path, index: int, view: RenderedView) -> None:
     rgb = cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR)
     write_bytes_atomic(out_dir / frame_image_file(index), _encoded(".jpg", rgb, cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY))
-    write_bytes_atomic(out_dir / frame_depth_file(index), _encoded(".png", depth_png(view.depth)))
+    # Lossless either way; level 9 stores these maps in about a quarter of OpenCV's default (a GPU-sized room
+    # travels to the GPU machine with its call, within a size budget).
+    depth = _encoded(".png", depth_png(view.depth), cv2.IMWRITE_PNG_COMPRESSION, 9)
+    write_bytes_atomic(out_dir / frame_depth_file(index), depth)
 
 
 def trajectory_text(camera_to_world_opengl: Float[np.ndarray, "N 4 4"]) -> str:
