@@ -44,6 +44,8 @@ VOLUME_PITCH = 0.01
 VOLUME_RADIUS = 0.02
 """``o3drf_eval.volume``'s defaults (a test keeps them equal): that module imports libigl, which the segment
 half must not."""
+ROOM_DEPTH_LOSS_MULT = 0.01
+"""The room's default depth-loss weight (RGB-D input)."""
 ROOM_RELEVANCY_CLASSES = ("wall", "floor", "table")
 """The room's classes whose relevancy maps the report shows (the tabletop shows its first three)."""
 
@@ -84,9 +86,10 @@ class DemoArgs:
     """Image height; default 120 (tabletop), 180 (room)."""
     embedding_dim: int = 64
     """Width of the label encoder's embeddings (CLIP's is 512; the CPU demo needs less)."""
-    depth_loss_mult: float = 0.0
+    depth_loss_mult: Optional[float] = None
     """Weight of the depth loss on the scene's depth maps (--pipeline.model.depth-loss-mult: RGB-D input); 0 is
-    the paper's RGB-only training."""
+    the paper's RGB-only training. Default: 0.01 for the room (RGB alone left its surfaces metres off in the CPU
+    config; DESIGN.md, "The room"), 0 for the tabletop."""
     language_loss: Literal["pointwise", "rendered"] = "pointwise"
     """pointwise: the paper's loss on 3D samples; rendered: LERF's loss on rendered features."""
     threshold: float = 0.55
@@ -205,6 +208,9 @@ def segment(args: DemoArgs, out: Path, device: str) -> dict:
     room = args.scene == "room"
     steps = args.steps if args.steps is not None else ((2000 if room else 1200) if small else 5000)
     num_rays = args.num_rays if args.num_rays is not None else (1 << 17 if small else 1 << 20)
+    depth_loss_mult = args.depth_loss_mult
+    if depth_loss_mult is None:
+        depth_loss_mult = ROOM_DEPTH_LOSS_MULT if room else 0.0
     timer = Timer()
     with timer("scene"):
         scene_dir = _scene_folder(args, out)
@@ -216,7 +222,7 @@ def segment(args: DemoArgs, out: Path, device: str) -> dict:
 
         config = synthetic_config(scene_dir, outputs, steps=steps, device=device, small=small,
                                   embedding_dim=args.embedding_dim, language_loss=args.language_loss, seed=args.seed,
-                                  data_format="replica" if room else "nerfstudio", depth_loss_mult=args.depth_loss_mult)
+                                  data_format="replica" if room else "nerfstudio", depth_loss_mult=depth_loss_mult)
         with timer("train"):
             config_path = train(config)
     with timer("load"):
@@ -227,7 +233,7 @@ def segment(args: DemoArgs, out: Path, device: str) -> dict:
         shown = list(ROOM_RELEVANCY_CLASSES) if room else queries[:3]
         pngs = write_relevancy_pngs(scene, shown, out)
     methods = {"nerf": {"threshold": args.threshold, "language_loss": args.language_loss,
-                        "depth_loss_mult": args.depth_loss_mult}}
+                        "depth_loss_mult": depth_loss_mult}}
     if args.splat:
         methods["splat"] = segment_splat(Path(config_path), queries, args, out, outputs, device, small, timer)
     stage = {"scene": args.scene, "seed": args.seed, "device": device, "steps": steps, "num_rays": num_rays,

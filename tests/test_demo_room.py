@@ -108,7 +108,8 @@ def test_room_geometry_report_of_points_on_the_true_surfaces(room: Path, tmp_pat
 def test_segments_file_round_trip_and_damage(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
     nerf_points = rng.normal(size=(40, 3)).astype(np.float32)
-    splat_points, splat_samples = rng.normal(size=(30, 3)).astype(np.float32), rng.normal(size=(50, 3)).astype(np.float32)
+    splat_points = rng.normal(size=(30, 3)).astype(np.float32)
+    splat_samples = rng.normal(size=(50, 3)).astype(np.float32)
     parts = {
         "wall": Segmented("wall", 0.6, nerf_points, np.full((40, 3), 0.5, np.float32), nerf_points + 1, None,
                           nerf_points.copy(), nerf_points + 1),
