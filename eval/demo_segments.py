@@ -10,7 +10,9 @@ these files too: one code path either way.
 cleaned segmented points, dataset frame), ``q<i>_colors`` (uint8), ``q<i>_view_points`` (the camera centre each
 point was seen from, to orient normals), ``q<i>_mesh_points`` / ``q<i>_mesh_view_points`` (what Poisson meshes:
 for a splat, samples on the segmented Gaussians; absent when they are the points themselves, as for a NeRF),
-and ``pool`` (a sample of the query-independent surface pool, for the surface metrics).
+and ``pool`` (a sample of the query-independent surface pool, for the surface metrics). View points are camera
+centres, a few hundred distinct rows: each is stored as ``<name>_table`` (the distinct rows) and
+``<name>_index`` (int32), which keeps a GPU run's 30K points per class well under 16 MiB per file.
 """
 
 from __future__ import annotations
@@ -57,6 +59,15 @@ def pool_sample(pool_points: Float[np.ndarray, "N 3"], seed: int) -> Float[np.nd
     return pool_points[np.sort(keep)]
 
 
+def _store_rows(arrays: Dict[str, np.ndarray], name: str, rows: np.ndarray) -> None:
+    table, index = np.unique(np.asarray(rows, dtype=np.float32).reshape(-1, 3), axis=0, return_inverse=True)
+    arrays[f"{name}_table"], arrays[f"{name}_index"] = table, index.reshape(-1).astype(np.int32)
+
+
+def _stored_rows(arrays: Dict[str, np.ndarray], name: str) -> np.ndarray:
+    return arrays[f"{name}_table"].astype(np.float32).reshape(-1, 3)[arrays[f"{name}_index"]]
+
+
 def save_segments(path: Path, segments: MethodSegments) -> Path:
     """Write ``segments`` to ``path`` (compressed npz, atomically: a killed run leaves no partial file)."""
     queries = list(segments.parts)
@@ -65,10 +76,10 @@ def save_segments(path: Path, segments: MethodSegments) -> Path:
         part = segments.parts[query]
         arrays[f"q{index}_points"] = np.asarray(part.points, dtype=np.float32)
         arrays[f"q{index}_colors"] = np.round(np.clip(part.colors, 0, 1) * 255).astype(np.uint8)
-        arrays[f"q{index}_view_points"] = np.asarray(part.view_points, dtype=np.float32)
+        _store_rows(arrays, f"q{index}_view_points", part.view_points)
         if part.mesh_points is not None and not np.array_equal(part.mesh_points, part.points):
             arrays[f"q{index}_mesh_points"] = np.asarray(part.mesh_points, dtype=np.float32)
-            arrays[f"q{index}_mesh_view_points"] = np.asarray(part.mesh_view_points, dtype=np.float32)
+            _store_rows(arrays, f"q{index}_mesh_view_points", part.mesh_view_points)
     header = {"method": segments.method, "threshold": segments.threshold, "queries": queries}
     arrays["header"] = np.frombuffer(json.dumps(header).encode("utf-8"), dtype=np.uint8)
     buffer = io.BytesIO()
@@ -89,11 +100,11 @@ def load_segments(path: Path) -> MethodSegments:
         parts = {}
         for index, query in enumerate(header["queries"]):
             points = arrays[f"q{index}_points"].astype(np.float32).reshape(-1, 3)
-            view_points = arrays[f"q{index}_view_points"].astype(np.float32).reshape(-1, 3)
+            view_points = _stored_rows(arrays, f"q{index}_view_points")
             mesh_points, mesh_view_points = points, view_points
             if f"q{index}_mesh_points" in arrays:
                 mesh_points = arrays[f"q{index}_mesh_points"].astype(np.float32).reshape(-1, 3)
-                mesh_view_points = arrays[f"q{index}_mesh_view_points"].astype(np.float32).reshape(-1, 3)
+                mesh_view_points = _stored_rows(arrays, f"q{index}_mesh_view_points")
             if len(points) < MIN_MESH_POINTS:
                 mesh_points = mesh_view_points = None
             colors = arrays[f"q{index}_colors"].astype(np.float32).reshape(-1, 3) / 255.0
@@ -101,7 +112,7 @@ def load_segments(path: Path) -> MethodSegments:
                                      mesh_points, mesh_view_points)
         return MethodSegments(header["method"], float(header["threshold"]), parts,
                               arrays["pool"].astype(np.float32).reshape(-1, 3))
-    except (OSError, KeyError, ValueError, zipfile.BadZipFile, UnicodeDecodeError) as error:
+    except (OSError, KeyError, IndexError, ValueError, zipfile.BadZipFile, UnicodeDecodeError) as error:
         raise ValueError(f"{path} is damaged or not an o3drf-demo segments file ({type(error).__name__}: "
                          f"{error}); run the demo's --segment-only stage again") from error
 
