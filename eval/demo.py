@@ -35,6 +35,7 @@ from o3drf_eval.demo_segments import (
     save_segments,
     segments_file,
 )
+from o3drf_eval.reports import MissingInputError
 
 CONSOLE = Console()
 LOGGER = logging.getLogger(__name__)
@@ -354,6 +355,6 @@ def entrypoint() -> None:
     args = tyro.cli(DemoArgs)
     try:
         run(args)
-    except (FileNotFoundError, ValueError) as error:
+    except (FileNotFoundError, ValueError, MissingInputError) as error:
         print(f"o3drf-demo: {error}", file=sys.stderr)
         sys.exit(2)

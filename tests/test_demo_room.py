@@ -134,6 +134,10 @@ def test_segments_file_round_trip_and_damage(tmp_path: Path) -> None:
         load_segments(path)
     with pytest.raises(FileNotFoundError, match="segment-only"):
         load_segments(tmp_path / "missing.npz")
+    with pytest.raises(FileNotFoundError, match="no segments.json"):
+        run(DemoArgs(score_only=tmp_path, out=tmp_path / "scored"))
+    with pytest.raises(ValueError, match="exclude each other"):
+        run(DemoArgs(score_only=tmp_path, segment_only=True))
 
 
 def test_the_segment_half_runs_without_open3d_libigl_or_embree(room: Path, tmp_path: Path) -> None:
