@@ -86,6 +86,9 @@ def test_ns_train_help_of_the_variant() -> None:
 
 def test_synthetic_config_trains_the_small_recipe_with_absolute_paths(tmp_path, monkeypatch) -> None:
     monkeypatch.chdir(tmp_path)
+    # The datamanager checks the dataset as soon as it is set: a folder with nerfstudio's transforms file.
+    (tmp_path / "scene").mkdir()
+    (tmp_path / "scene" / "transforms.json").write_text("{}")
     config = synthetic_config(Path("scene"), Path("outputs"), steps=80, small=True)
     small = o3drf_nerf_small_config()
     for name in ("num_levels", "max_res", "log2_hashmap_size", "hidden_dim", "language_hidden_dim"):
