@@ -299,7 +299,7 @@ def test_replica_data_reads_the_room_and_fits_it_into_the_unit_box(room_dir: Pat
 
 
 def test_o3drf_eval_replica_gt_reads_the_room(room_dir: Path, tmp_path: Path) -> None:
-    from o3drf_eval.replica_eval import ReplicaGroundTruthCommand
+    from o3drf_eval.replica_ground_truth import ReplicaGroundTruthCommand
 
     command = ReplicaGroundTruthCommand(replica_root=room_dir.parent, scene=room_dir.name, out=tmp_path)
     assert command.main() == 0
