@@ -96,8 +96,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     train.add_argument("--model", choices=("full", "small"), default=defaults.model)
     train.add_argument("--implementation", choices=("torch", "tcnn"), default=defaults.implementation)
     train.add_argument("--embedding-dim", type=int, default=defaults.embedding_dim)
-    train.add_argument("--language-bottleneck-dim", type=int, default=defaults.language_bottleneck_dim,
-                       help="o3drf-nerf's --pipeline.model.language-bottleneck-dim (0: the paper's head)")
+    train.add_argument(
+        "--language-bottleneck-dim",
+        type=int,
+        default=defaults.language_bottleneck_dim,
+        help="o3drf-nerf's --pipeline.model.language-bottleneck-dim (0: the paper's head)",
+    )
     train.add_argument("--rays-per-batch", type=int, default=None, help="default 4096 (full) / 1024 (small)")
     train.add_argument("--device", default=defaults.device)
     train.add_argument("--num-rays", type=int, default=defaults.num_rays, help="surface-pool rays per job")

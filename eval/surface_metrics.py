@@ -13,7 +13,6 @@ Two questions, both in metres in the dataset's frame:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, Optional
 
 import numpy as np
 import trimesh
@@ -83,7 +82,7 @@ def seen_by_views(
     view's depth map has there (within ``tolerance`` metres plus 1% of the depth)."""
     seen = np.zeros(len(samples), dtype=bool)
     height, width = views.depth.shape[1:]
-    for pose, depth in zip(views.camera_to_world, views.depth):
+    for pose, depth in zip(views.camera_to_world, views.depth, strict=True):
         local = (samples - pose[:3, 3]) @ pose[:3, :3]
         z = -local[:, 2]
         in_front = z > 1e-6
@@ -103,9 +102,9 @@ class ClassCoverage:
     """Share of the class's surface within ``radius`` of one of its segmented points."""
     seen_share: float
     """Share of the class's surface that some view sees (1.0 when no views were given)."""
-    seen_coverage: Optional[float]
+    seen_coverage: float | None
     """Share of the seen surface within ``radius`` of a segmented point (None when nothing is seen)."""
-    accuracy: Optional[float]
+    accuracy: float | None
     """Share of the segmented points within ``radius`` of the class's surface (None without points)."""
 
 
@@ -130,7 +129,7 @@ def class_coverage(
     )
 
 
-def distance_summary(distances: Float[np.ndarray, " N"]) -> Dict[str, Optional[float]]:
+def distance_summary(distances: Float[np.ndarray, " N"]) -> dict[str, float | None]:
     """Median and mean (metres) and the shares within 2 and 5 cm of a set of point-to-surface distances
     (None for an empty set: a report stays valid JSON)."""
     if len(distances) == 0:

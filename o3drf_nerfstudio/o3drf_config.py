@@ -24,7 +24,7 @@ NERF_METHODS = (NERF_METHOD, SMALL_NERF_METHOD)
 """Method names of o3drf-nerf runs (nerfstudio keys a plugin's methods by their method_name)."""
 
 SMALL_MODEL = dict(
-    # DESIGN.md "Measured facts": ~0.33 s per 1024-ray iteration on the 2-core CPU, against 22 s for the full config.
+    # Sized for the CPU (docs/DESIGN.md, "Measured facts to plan with"; the timings are in BENCHMARKS.md).
     implementation="torch",
     num_proposal_samples_per_ray=(64, 32),
     num_nerf_samples_per_ray=32,
@@ -108,14 +108,18 @@ def o3drf_nerf_config() -> TrainerConfig:
 def small_schedule(config: TrainerConfig, steps: int) -> TrainerConfig:
     """``config`` trained for ``steps``: every learning rate decays over the run and the proposal sampler warms up
     and anneals over its first quarter (nerfacto's 5000 / 1000 steps are most of a short run)."""
-    model = replace(config.pipeline.model, proposal_warmup=max(1, steps // 4),
-                    proposal_weights_anneal_max_num_iters=max(1, steps // 4))
+    model = replace(
+        config.pipeline.model,
+        proposal_warmup=max(1, steps // 4),
+        proposal_weights_anneal_max_num_iters=max(1, steps // 4),
+    )
     optimizers = {
         name: {**group, "scheduler": replace(group["scheduler"], max_steps=steps)}
         for name, group in config.optimizers.items()
     }
-    return replace(config, max_num_iterations=steps, pipeline=replace(config.pipeline, model=model),
-                   optimizers=optimizers)
+    return replace(
+        config, max_num_iterations=steps, pipeline=replace(config.pipeline, model=model), optimizers=optimizers
+    )
 
 
 def o3drf_nerf_small_config() -> TrainerConfig:
@@ -123,11 +127,15 @@ def o3drf_nerf_small_config() -> TrainerConfig:
     ``small_schedule``; everything else as o3drf-nerf. Built with ``dataclasses.replace``, so a misspelt field
     is an error, not a silently ignored setting."""
     default = o3drf_nerf_config()
-    datamanager = replace(default.pipeline.datamanager, train_num_rays_per_batch=SMALL_NUM_RAYS_PER_BATCH,
-                          eval_num_rays_per_batch=SMALL_NUM_RAYS_PER_BATCH)
+    datamanager = replace(
+        default.pipeline.datamanager,
+        train_num_rays_per_batch=SMALL_NUM_RAYS_PER_BATCH,
+        eval_num_rays_per_batch=SMALL_NUM_RAYS_PER_BATCH,
+    )
     model = replace(default.pipeline.model, **SMALL_MODEL)
-    small = replace(default, method_name=SMALL_NERF_METHOD,
-                    pipeline=replace(default.pipeline, datamanager=datamanager, model=model))
+    small = replace(
+        default, method_name=SMALL_NERF_METHOD, pipeline=replace(default.pipeline, datamanager=datamanager, model=model)
+    )
     return small_schedule(small, SMALL_NUM_ITERATIONS)
 
 
@@ -138,5 +146,7 @@ o3drf_nerf_method = MethodSpecification(
 
 o3drf_nerf_small_method = MethodSpecification(
     config=o3drf_nerf_small_config(),
-    description=f"o3drf-nerf at CPU size: small hash grids and MLPs, 1024 rays per batch, {SMALL_NUM_ITERATIONS} iterations",
+    description=(
+        f"o3drf-nerf at CPU size: small hash grids and MLPs, 1024 rays per batch, {SMALL_NUM_ITERATIONS} iterations"
+    ),
 )

@@ -14,13 +14,6 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE_DIRS = {"o3drf_nerfstudio": "o3drf_nerfstudio", "o3drf_splat": "o3drf_splat", "o3drf_eval": "eval"}
 CONFIG_SUFFIXES = ("Config", "Args", "Command")
 
-UNDOCUMENTED_YET = {
-    "o3drf_eval.demo.DemoArgs.language_loss",
-    "o3drf_eval.demo.DemoArgs.pitch",
-    "o3drf_eval.demo.DemoArgs.radius",
-}
-"""Fields of ``eval/demo.py`` that still lack a docstring: document them and empty this set."""
-
 
 def _modules() -> list[str]:
     names = []
@@ -74,4 +67,4 @@ def test_the_scan_sees_the_configs_that_ns_train_shows():
 
 @pytest.mark.parametrize("cls", _config_classes(), ids=lambda cls: cls.__qualname__)
 def test_every_config_field_has_a_docstring(cls):
-    assert set(undocumented_fields(cls)) <= UNDOCUMENTED_YET
+    assert undocumented_fields(cls) == []

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
 
 import tyro
 
@@ -23,11 +22,11 @@ class SynthArgs:
     scanned from inside, also in Replica's formats (replica-data, o3drf-eval replica)."""
     seed: int = 0
     """Scene seed: sizes, colours, textures, positions (and the room's camera path)."""
-    num_views: Optional[int] = None
+    num_views: int | None = None
     """Number of cameras; default 64 (tabletop) or 120 (room)."""
-    width: Optional[int] = None
+    width: int | None = None
     """Image width in pixels; default 160 (tabletop) or 320 (room)."""
-    height: Optional[int] = None
+    height: int | None = None
     """Image height in pixels; default 120 (tabletop) or 180 (room)."""
     overwrite: bool = False
     """Regenerate a scene o3drf-synth wrote in OUT with other parameters, or whose generation did not finish:
@@ -36,8 +35,13 @@ class SynthArgs:
 
 def main(args: SynthArgs) -> Path:
     out = generate_scene(
-        args.out, seed=args.seed, num_views=args.num_views, width=args.width, height=args.height,
-        overwrite=args.overwrite, layout=args.layout,
+        args.out,
+        seed=args.seed,
+        num_views=args.num_views,
+        width=args.width,
+        height=args.height,
+        overwrite=args.overwrite,
+        layout=args.layout,
     )
     print(f"Synthetic {args.layout} (seed {args.seed}) in {out}")
     return out

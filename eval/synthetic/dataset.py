@@ -22,7 +22,7 @@ Frame stems: ``frame_00000`` (tabletop), ``frame000000`` (room: Replica's own nu
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Dict, List, Literal, Optional, Tuple
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -56,7 +56,7 @@ FORMAT_VERSION = 2
 """Bump when the generator's output changes for the same parameters, so old folders are not silently reused."""
 DEPTH_UNIT_SCALE_FACTOR = 0.001
 Layout = Literal["tabletop", "room"]
-LAYOUT_DEFAULTS: Dict[str, Tuple[int, int, int]] = {"tabletop": (64, 160, 120), "room": (120, 320, 180)}
+LAYOUT_DEFAULTS: dict[str, tuple[int, int, int]] = {"tabletop": (64, 160, 120), "room": (120, 320, 180)}
 """Views, width and height of each layout when not given."""
 
 __all__ = ["SceneFolderError", "generate_scene", "LAYOUT_DEFAULTS"]
@@ -77,7 +77,7 @@ def frame_stem(layout: Layout, index: int) -> str:
     return f"frame{index:06d}" if layout == "room" else f"frame_{index:05d}"
 
 
-def _labels(scene: Scene) -> Dict[str, Any]:
+def _labels(scene: Scene) -> dict[str, Any]:
     return {
         "units": "metres",
         "classes": [
@@ -87,7 +87,7 @@ def _labels(scene: Scene) -> Dict[str, Any]:
     }
 
 
-def _transforms(intrinsics: PinholeIntrinsics, poses: np.ndarray, layout: Layout) -> Dict[str, Any]:
+def _transforms(intrinsics: PinholeIntrinsics, poses: np.ndarray, layout: Layout) -> dict[str, Any]:
     frames = []
     for index, pose in enumerate(poses):
         stem = frame_stem(layout, index)
@@ -148,7 +148,7 @@ def _build(layout: Layout, seed: int, num_views: int, width: int, height: int):
     return scene, intrinsics, poses, {**record, "world_up": [0.0, 0.0, 1.0]}
 
 
-def _planned_files(layout: Layout, scene: Scene, num_views: int) -> List[str]:
+def _planned_files(layout: Layout, scene: Scene, num_views: int) -> list[str]:
     files = ["transforms.json", "labels.json"]
     files += [f"meshes/{obj.slug}.ply" for obj in scene.objects]
     for index in range(num_views):
@@ -162,9 +162,9 @@ def _planned_files(layout: Layout, scene: Scene, num_views: int) -> List[str]:
 def generate_scene(
     out_dir: Path | str,
     seed: int = 0,
-    num_views: Optional[int] = None,
-    width: Optional[int] = None,
-    height: Optional[int] = None,
+    num_views: int | None = None,
+    width: int | None = None,
+    height: int | None = None,
     overwrite: bool = False,
     layout: Layout = "tabletop",
 ) -> Path:
@@ -190,8 +190,14 @@ def generate_scene(
     out_dir = Path(out_dir)
     if num_views < 1 or width < 1 or height < 1:
         raise ValueError(f"num_views, width and height must be >= 1, got {num_views}, {width}, {height}")
-    parameters = {"format_version": FORMAT_VERSION, "layout": layout, "seed": seed, "num_views": num_views,
-                  "width": width, "height": height}
+    parameters = {
+        "format_version": FORMAT_VERSION,
+        "layout": layout,
+        "seed": seed,
+        "num_views": num_views,
+        "width": width,
+        "height": height,
+    }
     if out_dir.exists() and not out_dir.is_dir():
         raise SceneFolderError(f"'{out_dir}' exists and is not a folder")
     marker = read_marker(out_dir)

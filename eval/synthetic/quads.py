@@ -9,8 +9,8 @@ inside of the room for its open walls, floor and ceiling.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence, Tuple
 
 import numpy as np
 import trimesh
@@ -75,7 +75,7 @@ def box(extents: Sequence[float], centre: Sequence[float] = (0.0, 0.0, 0.0)) -> 
 
 
 def rectangle(
-    corner: Sequence[float], edge_u: Sequence[float], edge_v: Sequence[float], cells: Tuple[int, int] = (1, 1)
+    corner: Sequence[float], edge_u: Sequence[float], edge_v: Sequence[float], cells: tuple[int, int] = (1, 1)
 ) -> QuadMesh:
     """An open rectangle ``corner + s edge_u + t edge_v`` (s, t in [0, 1]) of ``cells`` quads, facing
     ``cross(edge_u, edge_v)``: single-sided, as Replica's walls, floors and ceilings are."""
@@ -89,9 +89,7 @@ def rectangle(
         + t.reshape(-1, 1) * np.asarray(edge_v, dtype=np.float64)
     )
     index = np.arange((nu + 1) * (nv + 1)).reshape(nu + 1, nv + 1)
-    quads = np.stack(
-        [index[:-1, :-1], index[1:, :-1], index[1:, 1:], index[:-1, 1:]], axis=-1
-    ).reshape(-1, 4)
+    quads = np.stack([index[:-1, :-1], index[1:, :-1], index[1:, 1:], index[:-1, 1:]], axis=-1).reshape(-1, 4)
     return QuadMesh(vertices, quads)
 
 
@@ -103,7 +101,7 @@ def _cap(ring: np.ndarray, facing_up: bool) -> np.ndarray:
     return quads if facing_up else quads[:, ::-1]
 
 
-def revolution(profile: Sequence[Tuple[float, float]], segments: int = 24) -> QuadMesh:
+def revolution(profile: Sequence[tuple[float, float]], segments: int = 24) -> QuadMesh:
     """The closed surface swept by a profile ``[(radius, z), ...]`` (bottom to top, every radius > 0) about +Z.
 
     Consecutive profile points give a band of ``segments`` trapezoids (planar: two circle arcs in parallel

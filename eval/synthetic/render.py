@@ -8,7 +8,7 @@ centres, pixel (col, row) at image coordinates (col + 0.5, row + 0.5).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal, Tuple
+from typing import Literal
 
 import numpy as np
 import trimesh
@@ -17,16 +17,16 @@ from trimesh.ray.ray_pyembree import RayMeshIntersector
 
 from o3drf_eval.synthetic.scene import Scene
 
-BACKGROUND_RGB: Tuple[int, int, int] = (217, 230, 255)
+BACKGROUND_RGB: tuple[int, int, int] = (217, 230, 255)
 """Colour of rays that hit nothing (their instance id is 0 and their depth 0, nerfstudio's 'no depth')."""
-LIGHT_DIRECTION: Tuple[float, float, float] = (0.3, -0.5, 1.0)
+LIGHT_DIRECTION: tuple[float, float, float] = (0.3, -0.5, 1.0)
 """Towards the (directional) light, world frame; normalised where used."""
 AMBIENT = 0.35
 DIFFUSE = 0.65
 HORIZONTAL_FOV_DEG = 60.0
 CAMERA_DISTANCE = 1.5
 """Metres from the scene centre."""
-ELEVATION_RANGE_DEG: Tuple[float, float] = (20.0, 70.0)
+ELEVATION_RANGE_DEG: tuple[float, float] = (20.0, 70.0)
 """Cameras stay well above the floor (20 deg) and away from the pole (70 deg), where look-at degenerates."""
 WORLD_UP = np.array([0.0, 0.0, 1.0])
 
@@ -65,7 +65,7 @@ def hemisphere_poses(
     num_views: int,
     centre: Float[np.ndarray, "3"],
     distance: float = CAMERA_DISTANCE,
-    elevation_range_deg: Tuple[float, float] = ELEVATION_RANGE_DEG,
+    elevation_range_deg: tuple[float, float] = ELEVATION_RANGE_DEG,
 ) -> Float[np.ndarray, "N 4 4"]:
     """Cameras on a spherical band around ``centre``, all looking at it: a Fibonacci spiral, area-uniform in the band.
 
@@ -79,7 +79,7 @@ def hemisphere_poses(
     elevations = np.arcsin(heights)
     azimuths = np.arange(num_views) * np.pi * (3.0 - np.sqrt(5.0))
     poses = []
-    for elevation, azimuth in zip(elevations, azimuths):
+    for elevation, azimuth in zip(elevations, azimuths, strict=True):
         offset = distance * np.array(
             [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]
         )
@@ -89,7 +89,7 @@ def hemisphere_poses(
 
 def pixel_rays(
     camera_to_world: Float[np.ndarray, "4 4"], intrinsics: PinholeIntrinsics
-) -> Tuple[Float[np.ndarray, "HW 3"], Float[np.ndarray, "HW 3"]]:
+) -> tuple[Float[np.ndarray, "HW 3"], Float[np.ndarray, "HW 3"]]:
     """Origins and unit directions of the rays through every pixel centre, row-major."""
     cols, rows = np.meshgrid(np.arange(intrinsics.width) + 0.5, np.arange(intrinsics.height) + 0.5)
     directions_camera = np.stack(
@@ -120,7 +120,7 @@ def first_hits_reference(
     origins: Float[np.ndarray, "N 3"],
     directions: Float[np.ndarray, "N 3"],
     rays_per_chunk: int = 256,
-) -> Tuple[Int[np.ndarray, " N"], Float[np.ndarray, " N"]]:
+) -> tuple[Int[np.ndarray, " N"], Float[np.ndarray, " N"]]:
     """Nearest hit of each ray by brute force (Moller-Trumbore against every triangle, float64): the plain
     reference for the embree path. Returns the face index (-1 on a miss) and the distance along the ray."""
     edge1 = triangles[:, 1] - triangles[:, 0]
@@ -164,7 +164,10 @@ class SceneRayCaster:
         meshes = [obj.mesh for obj in scene.objects]
         self.mesh = trimesh.util.concatenate(meshes)
         self.face_instance = np.concatenate(
-            [np.full(len(m.faces), obj.instance_id, dtype=np.uint16) for obj, m in zip(scene.objects, meshes)]
+            [
+                np.full(len(m.faces), obj.instance_id, dtype=np.uint16)
+                for obj, m in zip(scene.objects, meshes, strict=True)
+            ]
         )
         # Per-face index into scene.objects, for texture lookup.
         self.face_object = np.concatenate([np.full(len(m.faces), i) for i, m in enumerate(meshes)])
@@ -174,7 +177,7 @@ class SceneRayCaster:
 
     def first_hits(
         self, origins: Float[np.ndarray, "N 3"], directions: Float[np.ndarray, "N 3"]
-    ) -> Tuple[Int[np.ndarray, " M"], Int[np.ndarray, " M"], Float[np.ndarray, "M 3"]]:
+    ) -> tuple[Int[np.ndarray, " M"], Int[np.ndarray, " M"], Float[np.ndarray, "M 3"]]:
         """Indices of the rays that hit, the face each hits first, and the hit points."""
         if self.method == "embree":
             locations, ray_index, face_index = self.intersector.intersects_location(

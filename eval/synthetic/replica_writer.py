@@ -21,7 +21,7 @@ from __future__ import annotations
 import io
 import json
 from pathlib import Path
-from typing import Any, Dict, List
+from typing import Any
 
 import cv2
 import numpy as np
@@ -50,25 +50,32 @@ def frame_depth_file(index: int) -> str:
     return f"results/depth{index:06d}.png"
 
 
-def replica_files(num_views: int) -> List[str]:
+def replica_files(num_views: int) -> list[str]:
     """Every file ``write_replica_frame`` and ``write_replica_scene`` write, relative to the scene folder."""
     frames = [name for i in range(num_views) for name in (frame_image_file(i), frame_depth_file(i))]
     return frames + [TRAJECTORY_FILE, CAM_PARAMS_FILE, SEMANTIC_MESH_FILE, INFO_SEMANTIC_FILE]
 
 
-def nice_slam_camera(intrinsics: PinholeIntrinsics) -> Dict[str, float]:
+def nice_slam_camera(intrinsics: PinholeIntrinsics) -> dict[str, float]:
     """``cam_params.json``'s camera: the principal point in NICE-SLAM's integer-pixel-centre convention."""
     return {
-        "w": intrinsics.width, "h": intrinsics.height, "fx": intrinsics.fx, "fy": intrinsics.fy,
-        "cx": intrinsics.cx - 0.5, "cy": intrinsics.cy - 0.5, "scale": DEPTH_SCALE,
+        "w": intrinsics.width,
+        "h": intrinsics.height,
+        "fx": intrinsics.fx,
+        "fy": intrinsics.fy,
+        "cx": intrinsics.cx - 0.5,
+        "cy": intrinsics.cy - 0.5,
+        "scale": DEPTH_SCALE,
     }
 
 
 def depth_png(depth: Float[np.ndarray, "H W"]) -> np.ndarray:
     units = np.round(depth * DEPTH_SCALE)
     if units.max(initial=0) > np.iinfo(np.uint16).max:
-        raise ValueError(f"depth {depth.max():.3f} m exceeds the {np.iinfo(np.uint16).max / DEPTH_SCALE:.1f} m a "
-                         "Replica depth PNG holds")
+        raise ValueError(
+            f"depth {depth.max():.3f} m exceeds the {np.iinfo(np.uint16).max / DEPTH_SCALE:.1f} m a "
+            "Replica depth PNG holds"
+        )
     return units.astype(np.uint16)
 
 
@@ -82,7 +89,10 @@ def _encoded(extension: str, image: np.ndarray, *options: int) -> bytes:
 def write_replica_frame(out_dir: Path, index: int, view: RenderedView) -> None:
     rgb = cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR)
     write_bytes_atomic(out_dir / frame_image_file(index), _encoded(".jpg", rgb, cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY))
-    write_bytes_atomic(out_dir / frame_depth_file(index), _encoded(".png", depth_png(view.depth)))
+    # Lossless either way; level 9 stores these maps in about a quarter of OpenCV's default (a GPU-sized room
+    # travels to the GPU machine with its call, within a size budget).
+    depth = _encoded(".png", depth_png(view.depth), cv2.IMWRITE_PNG_COMPRESSION, 9)
+    write_bytes_atomic(out_dir / frame_depth_file(index), depth)
 
 
 def trajectory_text(camera_to_world_opengl: Float[np.ndarray, "N 4 4"]) -> str:
@@ -100,15 +110,17 @@ def semantic_mesh_bytes(scene: Scene) -> bytes:
     missing = [obj.name for obj in scene.objects if obj.quads is None]
     if missing:
         raise ValueError(f"Replica's semantic mesh stores quads; objects {missing} were built from triangles only")
-    vertex_dtype = [(axis, "f4") for axis in ("x", "y", "z", "nx", "ny", "nz")] + [(c, "u1") for c in ("red", "green", "blue")]
+    vertex_dtype = [(axis, "f4") for axis in ("x", "y", "z", "nx", "ny", "nz")] + [
+        (c, "u1") for c in ("red", "green", "blue")
+    ]
     vertices, faces, offset = [], [], 0
     for obj in scene.objects:
         part = np.zeros(len(obj.quads.vertices), dtype=vertex_dtype)
-        for axis, column in zip(("x", "y", "z"), obj.quads.vertices.T):
+        for axis, column in zip(("x", "y", "z"), obj.quads.vertices.T, strict=True):
             part[axis] = column
-        for axis, column in zip(("nx", "ny", "nz"), np.asarray(obj.mesh.vertex_normals).T):
+        for axis, column in zip(("nx", "ny", "nz"), np.asarray(obj.mesh.vertex_normals).T, strict=True):
             part[axis] = column
-        for channel, value in zip(("red", "green", "blue"), obj.albedo):
+        for channel, value in zip(("red", "green", "blue"), obj.albedo, strict=True):
             part[channel] = int(round(value * 255))
         quads = np.zeros(len(obj.quads.quads), dtype=[("vertex_indices", "i4", (4,)), ("object_id", "i4")])
         quads["vertex_indices"] = obj.quads.quads + offset
@@ -118,8 +130,9 @@ def semantic_mesh_bytes(scene: Scene) -> bytes:
         offset += len(part)
     elements = [
         PlyElement.describe(np.concatenate(vertices), "vertex"),
-        PlyElement.describe(np.concatenate(faces), "face", len_types={"vertex_indices": "u1"},
-                            val_types={"vertex_indices": "i4"}),
+        PlyElement.describe(
+            np.concatenate(faces), "face", len_types={"vertex_indices": "u1"}, val_types={"vertex_indices": "i4"}
+        ),
     ]
     # In memory first, so that the file itself is written atomically.
     stream = io.BytesIO()
@@ -127,7 +140,7 @@ def semantic_mesh_bytes(scene: Scene) -> bytes:
     return stream.getvalue()
 
 
-def info_semantic(scene: Scene) -> Dict[str, Any]:
+def info_semantic(scene: Scene) -> dict[str, Any]:
     """``habitat/info_semantic.json``: one class per distinct name (ids 1, 2, ... in order of first use), one
     object per instance, and ``id_to_label`` (object id -> class id, 0 where no object has that id)."""
     class_ids = {name: index for index, name in enumerate(scene.class_names(), start=1)}
@@ -149,6 +162,8 @@ def write_replica_scene(
 ) -> None:
     """Everything but the frames: trajectory, camera parameters, the semantic quad mesh and its object table."""
     write_bytes_atomic(out_dir / TRAJECTORY_FILE, trajectory_text(camera_to_world_opengl).encode("utf-8"))
-    write_bytes_atomic(out_dir / CAM_PARAMS_FILE, (json.dumps({"camera": nice_slam_camera(intrinsics)}, indent=2) + "\n").encode())
+    write_bytes_atomic(
+        out_dir / CAM_PARAMS_FILE, (json.dumps({"camera": nice_slam_camera(intrinsics)}, indent=2) + "\n").encode()
+    )
     write_bytes_atomic(out_dir / SEMANTIC_MESH_FILE, semantic_mesh_bytes(scene))
     write_bytes_atomic(out_dir / INFO_SEMANTIC_FILE, (json.dumps(info_semantic(scene), indent=2) + "\n").encode())

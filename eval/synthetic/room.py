@@ -16,8 +16,8 @@ surface is seen from many views; they are lifted where needed to keep clear of t
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import List, Sequence, Tuple
 
 import numpy as np
 from jaxtyping import Float
@@ -51,7 +51,17 @@ TABLE_VIEW_EVERY = 6
 HORIZONTAL_FOV_DEG = 90.0
 """Replica's NICE-SLAM renders: 1200 x 680 pixels at fx = 600."""
 CLASS_NAMES = (
-    "wall", "floor", "ceiling", "table", "chair", "sofa", "cabinet", "lamp", "book", "vase", "wall-plug",
+    "wall",
+    "floor",
+    "ceiling",
+    "table",
+    "chair",
+    "sofa",
+    "cabinet",
+    "lamp",
+    "book",
+    "vase",
+    "wall-plug",
 )
 """Every class of the room, in Replica's spelling (the order of their first instance ids)."""
 
@@ -60,8 +70,8 @@ CLASS_NAMES = (
 class RoomLayout:
     """What the cameras need to know besides the meshes."""
 
-    size: Tuple[float, float, float]
-    table_top_centre: Tuple[float, float, float]
+    size: tuple[float, float, float]
+    table_top_centre: tuple[float, float, float]
 
 
 def _quantised(rng: np.random.Generator, nominal: float, spread: float) -> float:
@@ -74,7 +84,7 @@ def _cells(length: float) -> int:
     return max(1, int(round(length / SHELL_QUAD)))
 
 
-def _shell(size: Tuple[float, float, float]) -> Tuple[QuadMesh, QuadMesh, QuadMesh]:
+def _shell(size: tuple[float, float, float]) -> tuple[QuadMesh, QuadMesh, QuadMesh]:
     """Walls, floor and ceiling, each quad facing into the room."""
     w, d, h = size
     floor = quads.rectangle((0, 0, 0), (w, 0, 0), (0, d, 0), (_cells(w), _cells(d)))
@@ -95,7 +105,7 @@ def _box_on(extents: Sequence[float], x: float, y: float, z: float) -> QuadMesh:
     return quads.box(extents, (x, y, z + extents[2] / 2))
 
 
-def _table(rng: np.random.Generator, x: float, y: float) -> Tuple[QuadMesh, Tuple[float, float, float], np.ndarray]:
+def _table(rng: np.random.Generator, x: float, y: float) -> tuple[QuadMesh, tuple[float, float, float], np.ndarray]:
     """Top and four legs; returns the mesh, the top's centre and its half extents (x, y)."""
     length, width = 1.2 * rng.uniform(0.92, 1.08), 0.8 * rng.uniform(0.92, 1.08)
     height, thickness, leg, inset = 0.75 * rng.uniform(0.98, 1.02), 0.04, 0.05, 0.06
@@ -114,7 +124,9 @@ def _chair(rng: np.random.Generator, x: float, y: float, back_towards: int) -> Q
     parts = [_box_on((seat, seat, thickness), x, y, seat_height - thickness)]
     for sx in (-1, 1):
         for sy in (-1, 1):
-            parts.append(_box_on((leg, leg, seat_height - thickness), x + sx * (seat - leg) / 2, y + sy * (seat - leg) / 2, 0.0))
+            parts.append(
+                _box_on((leg, leg, seat_height - thickness), x + sx * (seat - leg) / 2, y + sy * (seat - leg) / 2, 0.0)
+            )
     parts.append(_box_on((thickness, seat, back_height), x + back_towards * (seat - thickness) / 2, y, seat_height))
     return quads.concatenate(parts)
 
@@ -138,8 +150,14 @@ def _lamp(rng: np.random.Generator) -> QuadMesh:
     """A standing lamp, one closed surface of revolution: base, pole, shade."""
     base, pole, shade_low, shade_high = 0.15, 0.015, 0.18, 0.12
     shade_bottom, top = 1.35 * rng.uniform(0.97, 1.03), 1.6 * rng.uniform(0.97, 1.03)
-    profile = [(base, 0.0), (base, 0.03), (pole, 0.03), (pole, shade_bottom), (shade_low, shade_bottom),
-               (shade_high, top)]
+    profile = [
+        (base, 0.0),
+        (base, 0.03),
+        (pole, 0.03),
+        (pole, shade_bottom),
+        (shade_low, shade_bottom),
+        (shade_high, top),
+    ]
     return quads.revolution(profile, segments=24)
 
 
@@ -149,14 +167,16 @@ def _vase(rng: np.random.Generator) -> QuadMesh:
     return quads.revolution([(r * scale, z * scale) for r, z in profile], segments=16)
 
 
-def _jittered_albedo(rng: np.random.Generator, albedo: Tuple[float, float, float]) -> Tuple[float, float, float]:
+def _jittered_albedo(rng: np.random.Generator, albedo: tuple[float, float, float]) -> tuple[float, float, float]:
     return tuple(float(np.clip(v + rng.uniform(-0.04, 0.04), 0.0, 1.0)) for v in albedo)  # type: ignore[return-value]
 
 
 def _object_texture(rng: np.random.Generator, cell: float) -> Texture:
     return CheckerTexture(
-        cell=cell * rng.uniform(0.9, 1.1), dark_factor=0.6,
-        offset=tuple(float(v) for v in rng.uniform(0.0, cell, size=3)), planar=False,  # type: ignore[arg-type]
+        cell=cell * rng.uniform(0.9, 1.1),
+        dark_factor=0.6,
+        offset=tuple(float(v) for v in rng.uniform(0.0, cell, size=3)),
+        planar=False,  # type: ignore[arg-type]
     )
 
 
@@ -166,7 +186,7 @@ def _shell_texture(rng: np.random.Generator, low: float) -> CellNoiseTexture:
     return CellNoiseTexture(SHELL_CELL, low, (SHELL_CELL / 2,) * 3, int(rng.integers(1 << 31)))
 
 
-def build_room(seed: int) -> Tuple[Scene, RoomLayout]:
+def build_room(seed: int) -> tuple[Scene, RoomLayout]:
     """The room of one seed (deterministic in ``seed``) and what its cameras need to know."""
     rng = np.random.default_rng(seed)
     w = _quantised(rng, ROOM_SIZE[0], 0.04)
@@ -198,10 +218,15 @@ def build_room(seed: int) -> Tuple[Scene, RoomLayout]:
     plug = quads.box(plug_size, (rng.uniform(0.8, w - 1.2), plug_size[1] / 2, 0.3))
 
     shell_grey = rng.uniform(-0.03, 0.03)
-    specs: List[Tuple[str, QuadMesh, Tuple[float, float, float], Texture, bool]] = [
+    specs: list[tuple[str, QuadMesh, tuple[float, float, float], Texture, bool]] = [
         ("wall", walls, (0.84 + shell_grey, 0.80 + shell_grey, 0.72 + shell_grey), _shell_texture(rng, 0.55), False),
-        ("floor", floor, (0.62, 0.43, 0.26),
-         ProductTexture((CheckerTexture(0.3, 0.75, (0.15, 0.15, 0.0), planar=True), _shell_texture(rng, 0.6))), False),
+        (
+            "floor",
+            floor,
+            (0.62, 0.43, 0.26),
+            ProductTexture((CheckerTexture(0.3, 0.75, (0.15, 0.15, 0.0), planar=True), _shell_texture(rng, 0.6))),
+            False,
+        ),
         ("ceiling", ceiling, (0.93, 0.93, 0.95), _shell_texture(rng, 0.6), False),
         ("table", table, (0.45, 0.28, 0.15), _object_texture(rng, 0.04), True),
         ("chair", chairs[0], (0.72, 0.20, 0.16), _object_texture(rng, 0.03), True),
@@ -218,8 +243,14 @@ def build_room(seed: int) -> Tuple[Scene, RoomLayout]:
         mesh = mesh.as_float32()
         objects.append(
             SceneObject(
-                name=name, instance_id=instance_id, mesh=mesh.to_trimesh(), albedo=_jittered_albedo(rng, albedo),
-                texture=texture, evaluate=True, quads=mesh, closed=closed,
+                name=name,
+                instance_id=instance_id,
+                mesh=mesh.to_trimesh(),
+                albedo=_jittered_albedo(rng, albedo),
+                texture=texture,
+                evaluate=True,
+                quads=mesh,
+                closed=closed,
             )
         )
     scene = Scene(seed=seed, objects=tuple(objects), centre=(w / 2, d / 2, h / 2))
@@ -263,9 +294,7 @@ def room_trajectory(scene: Scene, layout: RoomLayout, num_views: int) -> Float[n
     smoothed = np.convolve(np.concatenate([lifted[-2:], lifted, lifted[:2]]), kernel, mode="valid")
     height = np.maximum(smoothed[:num_views], required)
     if np.any(height > high + 1e-9):
-        raise RuntimeError(
-            f"room seed {scene.seed}: a camera would have to fly above {high} m to clear the furniture"
-        )
+        raise RuntimeError(f"room seed {scene.seed}: a camera would have to fly above {high} m to clear the furniture")
     yaw = theta + np.pi + np.radians(70.0) * np.sin(6 * np.pi * t + phase[2])
     pitch = np.radians(-7.5 + 32.5 * np.sin(10 * np.pi * t + phase[3]))
     table = np.asarray(layout.table_top_centre)

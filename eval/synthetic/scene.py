@@ -14,8 +14,8 @@ rendered geometry and the stored ground truth are then the same numbers.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 import trimesh
@@ -32,7 +32,7 @@ PLACEMENT_HALF_EXTENT = 0.55
 """Object footprint centres are drawn from [-h, h]^2, which keeps every footprint on the floor."""
 FOOTPRINT_GAP = 0.02
 """Minimum clearance between two objects' floor footprints (metres)."""
-SCENE_CENTRE: Tuple[float, float, float] = (0.0, 0.0, 0.06)
+SCENE_CENTRE: tuple[float, float, float] = (0.0, 0.0, 0.06)
 """The point every camera looks at."""
 FLOOR_NAME = "floor"
 
@@ -49,7 +49,7 @@ class CheckerTexture:
     """Side of one square (metres)."""
     dark_factor: float
     """Albedo multiplier of the dark squares (the light squares keep the albedo)."""
-    offset: Tuple[float, float, float]
+    offset: tuple[float, float, float]
     """Shifts the board so objects of one scene do not share square boundaries."""
     planar: bool
 
@@ -76,7 +76,7 @@ class CellNoiseTexture:
     """Side of one cell (metres)."""
     low: float
     """Darkest multiplier; brightnesses are uniform in [low, 1]."""
-    offset: Tuple[float, float, float]
+    offset: tuple[float, float, float]
     """Shifts the cells; the room puts its walls, floor and ceiling half a cell away from every cell boundary."""
     seed: int
 
@@ -101,7 +101,7 @@ class CellNoiseTexture:
 class ProductTexture:
     """Several textures at once (e.g. floor tiles times a fine grain): the product of their factors."""
 
-    parts: Tuple[Union[CheckerTexture, CellNoiseTexture], ...]
+    parts: tuple[CheckerTexture | CellNoiseTexture, ...]
 
     def factor(self, points: Float[np.ndarray, "N 3"]) -> Float[np.ndarray, " N"]:
         result = np.ones(len(points))
@@ -110,7 +110,7 @@ class ProductTexture:
         return result
 
 
-Texture = Union[CheckerTexture, CellNoiseTexture, ProductTexture]
+Texture = CheckerTexture | CellNoiseTexture | ProductTexture
 
 
 @dataclass(frozen=True)
@@ -123,12 +123,12 @@ class SceneObject:
     """Value of its pixels in the instance maps (0 is background); unique per object."""
     mesh: trimesh.Trimesh
     """World frame, metres: watertight when ``closed``, else a single-sided open surface."""
-    albedo: Tuple[float, float, float]
+    albedo: tuple[float, float, float]
     """Linear RGB in [0, 1] before texture and shading."""
     texture: Texture
     evaluate: bool
     """Whether the 3D evaluation scores it (the floor is labelled, so its pixels get targets, but not scored)."""
-    quads: Optional[QuadMesh] = None
+    quads: QuadMesh | None = None
     """The native quads ``mesh`` was triangulated from (the room, for Replica's quad mesh); None: triangles only."""
     closed: bool = True
     """False for the room's walls, floor and ceiling: open surfaces, as Replica's scans are."""
@@ -141,16 +141,16 @@ class SceneObject:
 @dataclass(frozen=True)
 class Scene:
     seed: int
-    objects: Tuple[SceneObject, ...]
+    objects: tuple[SceneObject, ...]
     """Instance ids 1, 2, ... in order (the tabletop: the floor first, then the objects)."""
-    centre: Tuple[float, float, float]
+    centre: tuple[float, float, float]
     """Look-at point of the tabletop's cameras; the middle of the room."""
 
-    def class_names(self) -> List[str]:
+    def class_names(self) -> list[str]:
         """Distinct class names in instance-id order."""
         return list(dict.fromkeys(obj.name for obj in self.objects))
 
-    def class_meshes(self) -> Dict[str, trimesh.Trimesh]:
+    def class_meshes(self) -> dict[str, trimesh.Trimesh]:
         """One mesh per class: its instances' meshes together (the ground truth of a class query)."""
         meshes = {}
         for name in self.class_names():
@@ -164,7 +164,7 @@ class _Blueprint:
     """How to build one object class before it is placed."""
 
     name: str
-    albedo: Tuple[float, float, float]
+    albedo: tuple[float, float, float]
     checker_cell: float
     make_mesh: Callable[[np.random.Generator], trimesh.Trimesh]
     """Mesh centred on the origin in x, y, at its final orientation except the random yaw."""
@@ -180,51 +180,69 @@ def _lying_along_x(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     return mesh
 
 
-def _blueprints() -> List[_Blueprint]:
+def _blueprints() -> list[_Blueprint]:
     # Order fixes the instance ids and the draw order from the generator, hence the scene of a seed.
     c = trimesh.creation
     return [
         _Blueprint(
-            "red box", (0.85, 0.15, 0.12), 0.04,
+            "red box",
+            (0.85, 0.15, 0.12),
+            0.04,
             lambda r: c.box((_jitter(r, 0.16), _jitter(r, 0.12), _jitter(r, 0.10))),
         ),
         _Blueprint(
-            "blue sphere", (0.15, 0.30, 0.85), 0.035,
+            "blue sphere",
+            (0.15, 0.30, 0.85),
+            0.035,
             lambda r: c.icosphere(subdivisions=3, radius=_jitter(r, 0.08)),
         ),
         _Blueprint(
-            "green cylinder", (0.15, 0.70, 0.25), 0.04,
+            "green cylinder",
+            (0.15, 0.70, 0.25),
+            0.04,
             lambda r: c.cylinder(radius=_jitter(r, 0.05), height=_jitter(r, 0.24), sections=32),
         ),
         _Blueprint(
-            "yellow torus", (0.92, 0.82, 0.15), 0.03,
+            "yellow torus",
+            (0.92, 0.82, 0.15),
+            0.03,
             lambda r: c.torus(
                 major_radius=_jitter(r, 0.08), minor_radius=_jitter(r, 0.025), major_sections=48, minor_sections=16
             ),
         ),
         # Thin: about 2 pixels wide at the default resolution and camera distance.
         _Blueprint(
-            "pencil", (0.35, 0.25, 0.18), 0.03,
+            "pencil",
+            (0.35, 0.25, 0.18),
+            0.03,
             lambda r: _lying_along_x(
                 c.cylinder(radius=_jitter(r, 0.01, 0.1), height=_jitter(r, 0.30, 0.1), sections=12)
             ),
         ),
         # Small: about 4 pixels across.
         _Blueprint(
-            "marble", (0.55, 0.85, 0.95), 0.015,
+            "marble",
+            (0.55, 0.85, 0.95),
+            0.015,
             lambda r: c.icosphere(subdivisions=2, radius=_jitter(r, 0.022, 0.1)),
         ),
         _Blueprint(
-            "purple cone", (0.55, 0.20, 0.70), 0.035,
+            "purple cone",
+            (0.55, 0.20, 0.70),
+            0.035,
             lambda r: c.cone(radius=_jitter(r, 0.06), height=_jitter(r, 0.16), sections=32),
         ),
         _Blueprint(
-            "orange capsule", (0.95, 0.50, 0.10), 0.03,
+            "orange capsule",
+            (0.95, 0.50, 0.10),
+            0.03,
             lambda r: _lying_along_x(c.capsule(height=_jitter(r, 0.11), radius=_jitter(r, 0.035), count=[16, 16])),
         ),
         # Tall and narrow: hides parts of other objects from many views.
         _Blueprint(
-            "grey pillar", (0.60, 0.60, 0.62), 0.05,
+            "grey pillar",
+            (0.60, 0.60, 0.62),
+            0.05,
             lambda r: c.box((_jitter(r, 0.07), _jitter(r, 0.07), _jitter(r, 0.40))),
         ),
     ]
@@ -257,8 +275,8 @@ def _footprint_radius(mesh: trimesh.Trimesh) -> float:
 def build_scene(seed: int, max_placement_tries: int = 2000) -> Scene:
     """The scene of one seed: the floor plus nine objects of distinct classes (deterministic in ``seed``)."""
     rng = np.random.default_rng(seed)
-    objects: List[SceneObject] = [_floor(rng)]
-    placed: List[Tuple[np.ndarray, float]] = []
+    objects: list[SceneObject] = [_floor(rng)]
+    placed: list[tuple[np.ndarray, float]] = []
     for instance_id, blueprint in enumerate(_blueprints(), start=2):
         mesh = blueprint.make_mesh(rng)
         mesh.apply_transform(trimesh.transformations.rotation_matrix(rng.uniform(0.0, 2 * np.pi), [0.0, 0.0, 1.0]))

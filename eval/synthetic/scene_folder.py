@@ -10,8 +10,9 @@ holds (a user's images, meshes or notes, the target cache) is touched.
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path, PurePosixPath
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any
 
 from o3drf_eval.atomic import write_bytes_atomic
 
@@ -27,7 +28,7 @@ def json_bytes(content: Any) -> bytes:
     return (json.dumps(content, indent=2) + "\n").encode("utf-8")
 
 
-def read_marker(out_dir: Path) -> Optional[Dict[str, Any]]:
+def read_marker(out_dir: Path) -> dict[str, Any] | None:
     """The folder's marker, None when it has none; an error when it is unreadable or not the generator's."""
     path = Path(out_dir) / MARKER_FILE
     if not path.exists():
@@ -40,14 +41,16 @@ def read_marker(out_dir: Path) -> Optional[Dict[str, Any]]:
         marker = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError) as error:
         raise SceneFolderError(f"'{path}' is unreadable ({error}). {not_ours}") from error
-    if not isinstance(marker, dict) or marker.get("generator") != GENERATOR or not isinstance(
-        marker.get("parameters"), dict
+    if (
+        not isinstance(marker, dict)
+        or marker.get("generator") != GENERATOR
+        or not isinstance(marker.get("parameters"), dict)
     ):
         raise SceneFolderError(f"'{path}' is not a {GENERATOR} marker. {not_ours}")
     return marker
 
 
-def _legacy_own_files(out_dir: Path) -> List[str]:
+def _legacy_own_files(out_dir: Path) -> list[str]:
     """Markers of format 1 list no files: the generator's own are the ones its transforms.json and labels.json
     name, plus those two and the marker."""
     transforms = json.loads((out_dir / "transforms.json").read_text())
@@ -58,7 +61,7 @@ def _legacy_own_files(out_dir: Path) -> List[str]:
     return files + [entry["mesh"] for entry in labels["classes"]]
 
 
-def own_files(out_dir: Path, marker: Dict[str, Any]) -> List[Path]:
+def own_files(out_dir: Path, marker: dict[str, Any]) -> list[Path]:
     """The files the marker says the generator wrote (each checked to lie inside ``out_dir``)."""
     out_dir = Path(out_dir)
     try:
@@ -80,20 +83,20 @@ def own_files(out_dir: Path, marker: Dict[str, Any]) -> List[Path]:
     return paths
 
 
-def missing_files(out_dir: Path, marker: Dict[str, Any]) -> List[str]:
+def missing_files(out_dir: Path, marker: dict[str, Any]) -> list[str]:
     return [str(path) for path in own_files(out_dir, marker) if not path.is_file()]
 
 
-def _finished(marker: Dict[str, Any]) -> bool:
+def _finished(marker: dict[str, Any]) -> bool:
     return bool(marker.get("complete", "files" not in marker))  # format 1 wrote its marker last
 
 
-def is_reusable(out_dir: Path, marker: Dict[str, Any], parameters: Dict[str, Any]) -> bool:
+def is_reusable(out_dir: Path, marker: dict[str, Any], parameters: dict[str, Any]) -> bool:
     """Whether the folder holds a complete scene generated with ``parameters``, every listed file present."""
     return marker["parameters"] == parameters and _finished(marker) and not missing_files(out_dir, marker)
 
 
-def describe_mismatch(out_dir: Path, marker: Dict[str, Any], parameters: Dict[str, Any]) -> str:
+def describe_mismatch(out_dir: Path, marker: dict[str, Any], parameters: dict[str, Any]) -> str:
     how = "pass --overwrite (overwrite=True) to regenerate it (only the generator's own files are replaced)"
     if marker["parameters"] != parameters:
         return (
@@ -108,7 +111,7 @@ def describe_mismatch(out_dir: Path, marker: Dict[str, Any], parameters: Dict[st
     return f"the synthetic scene in '{out_dir}' is incomplete ({detail}); {how}"
 
 
-def remove_own_files(out_dir: Path, marker: Dict[str, Any]) -> None:
+def remove_own_files(out_dir: Path, marker: dict[str, Any]) -> None:
     """Delete the files the marker lists, then the marker, then the folders this left empty; nothing else."""
     out_dir = Path(out_dir)
     paths = own_files(out_dir, marker)
@@ -132,6 +135,6 @@ def refuse_foreign_folder(out_dir: Path) -> None:
         )
 
 
-def write_marker(out_dir: Path, record: Dict[str, Any], files: Sequence[str], complete: bool) -> None:
+def write_marker(out_dir: Path, record: dict[str, Any], files: Sequence[str], complete: bool) -> None:
     marker = {"generator": GENERATOR, "complete": complete, **record, "files": sorted(files)}
     write_bytes_atomic(Path(out_dir) / MARKER_FILE, json_bytes(marker))

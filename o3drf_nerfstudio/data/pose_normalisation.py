@@ -6,20 +6,21 @@ The recorded ``(transform, scale)`` follows nerfstudio's convention (``x_dp = sc
 
 Besides nerfstudio's fit of the camera centres, a scan with depth can be fitted by what the cameras SEE: the
 bounding box of the back-projected depth maps (``depth_points``, ``fit_box``), so that a room scanned from inside
-lies in the unit box instead of far outside the cameras' cube (docs/DESIGN.md, "Replica's scene bounds").
+lies in the unit box instead of far outside the cameras' cube
+(docs/DESIGN.md, "The room: a Replica-style scan from inside").
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Optional, Sequence
+from typing import Literal
 
 import cv2
 import numpy as np
 import torch
 from jaxtyping import Float, Int
-
 from nerfstudio.cameras import camera_utils
 from nerfstudio.data.utils.dataparsers_utils import get_train_eval_split_all, get_train_eval_split_interval
 
@@ -48,7 +49,7 @@ def normalise_poses(
     center_method: CenterMethod,
     auto_scale_poses: bool,
     scale_factor: float,
-    fit: Optional[FitBox] = None,
+    fit: FitBox | None = None,
 ) -> NormalisedPoses:
     """nerfstudio's ``auto_orient_and_center_poses``, then the scale that fits the camera centres in [-1, 1]
     (``auto_scale_poses``) times ``scale_factor``, exactly as its nerfstudio-format parser does.
@@ -60,7 +61,9 @@ def normalise_poses(
     poses = torch.from_numpy(np.asarray(camera_to_world, dtype=np.float32))
     if fit is not None:
         if orientation_method != "none":
-            raise ValueError("fitting a box needs orientation_method 'none' (the box is axis-aligned in the original frame)")
+            raise ValueError(
+                "fitting a box needs orientation_method 'none' (the box is axis-aligned in the original frame)"
+            )
         transform = torch.eye(4, dtype=torch.float32)[:3]
         transform[:, 3] = -torch.from_numpy(np.asarray(fit.centre, dtype=np.float32))
         poses = transform @ poses
@@ -100,7 +103,7 @@ def depth_points(
     if len(depth_files) != len(camera_to_world):
         raise ValueError(f"{len(depth_files)} depth maps for {len(camera_to_world)} poses")
     points = []
-    for pose, path in zip(np.asarray(camera_to_world, dtype=np.float64), depth_files):
+    for pose, path in zip(np.asarray(camera_to_world, dtype=np.float64), depth_files, strict=True):
         depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if depth is None or depth.ndim != 2:
             raise ValueError(f"{path} is not a single-channel depth image")

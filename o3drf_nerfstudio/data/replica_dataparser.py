@@ -8,24 +8,25 @@ ground-truth mesh differ by a translation and a scale alone.
 Replica is scanned from inside its rooms: fitting the camera centres into [-1, 1] (nerfstudio's default) leaves
 the walls and most furniture far outside that cube, in nerfacto's contracted space. By default the scene is
 therefore fitted by its depth maps instead (``scene_bounds depth``): the bounding box of the back-projected
-depth becomes the scene box, centred and scaled into [-1, 1] (docs/DESIGN.md, "Replica's scene bounds").
+depth becomes the scene box, centred and scaled into [-1, 1]
+(docs/DESIGN.md, "The room: a Replica-style scan from inside").
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Optional, Type
+from typing import Literal
 
 import numpy as np
 import torch
-from PIL import Image
-
 from nerfstudio.cameras.cameras import Cameras, CameraType
 from nerfstudio.data.dataparsers.base_dataparser import DataParser, DataParserConfig, DataparserOutputs
 from nerfstudio.data.scene_box import SceneBox
 from nerfstudio.plugins.registry_dataparser import DataParserSpecification
 from nerfstudio.utils.rich_utils import CONSOLE
+from PIL import Image
+
 from o3drf_nerfstudio.data.pose_normalisation import (
     CenterMethod,
     FitBox,
@@ -52,10 +53,10 @@ from o3drf_nerfstudio.data.replica_format import (
 class ReplicaDataParserConfig(DataParserConfig):
     """A scene folder of the NICE-SLAM Replica release (``results/``, ``traj.txt``)."""
 
-    _target: Type = field(default_factory=lambda: ReplicaDataParser)
+    _target: type = field(default_factory=lambda: ReplicaDataParser)
     data: Path = Path("data/Replica/office0")
     """Scene folder holding results/frame*.jpg, results/depth*.png and traj.txt."""
-    cam_params: Optional[Path] = None
+    cam_params: Path | None = None
     """cam_params.json to use; by default <data>/cam_params.json, then <data>/../cam_params.json, then the
     release's camera (1200x680, fx = fy = 600, cx = 599.5, cy = 339.5, depth scale 6553.5)."""
     num_frames: int = 200
@@ -101,7 +102,7 @@ class ReplicaDataParser(DataParser):
             return DEFAULT_REPLICA_CAMERA
         return read_cam_params(path)
 
-    def _depth_box(self, camera_to_world: np.ndarray, depth_files: Optional[list], camera: ReplicaCamera) -> Optional[FitBox]:
+    def _depth_box(self, camera_to_world: np.ndarray, depth_files: list | None, camera: ReplicaCamera) -> FitBox | None:
         """The box ``scene_bounds depth`` fits (the same for every split: all chosen frames), or None."""
         if self.config.scene_bounds == "cameras":
             return None
@@ -111,8 +112,16 @@ class ReplicaDataParser(DataParser):
                 "centres instead (scene_bounds cameras)"
             )
             return None
-        points = depth_points(camera_to_world, depth_files, camera.fx, camera.fy, camera.cx, camera.cy,
-                              camera.depth_scale, self.config.depth_stride)
+        points = depth_points(
+            camera_to_world,
+            depth_files,
+            camera.fx,
+            camera.fy,
+            camera.cx,
+            camera.cy,
+            camera.depth_scale,
+            self.config.depth_stride,
+        )
         return fit_box(points, self.config.bounds_margin)
 
     def _generate_dataparser_outputs(self, split: str = "train", **kwargs) -> DataparserOutputs:
