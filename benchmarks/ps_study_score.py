@@ -20,8 +20,8 @@ from ps_study_jobs import LOSSES, SUPERVISIONS, check_fingerprint, evaluated_cla
 from ps_study_storage import JobPoints
 from scipy.spatial import cKDTree
 
+from o3drf_eval.demo_segments import MethodSegments, StoredSegments
 from o3drf_eval.export import MIN_MESH_POINTS, Segmented
-from o3drf_eval.meshing import poisson_mesh
 
 CLEANUP_MODES = ("off", "on")
 SURFACE_SPACING = 0.004
@@ -48,48 +48,26 @@ def cleanup_keep_mask(points: np.ndarray) -> np.ndarray:
     return keep
 
 
-class StoredScene:
-    """One job's stored points as the ``SegmentingScene`` that ``replica_eval.score_scene`` segments."""
-
-    method = "nerf"
+class StoredScene(StoredSegments):
+    """One job's stored points as the ``SegmentingScene`` that ``replica_eval.score_scene`` segments: cleaned here
+    when built with ``cleanup`` (the score stage's mode), then meshed as the demo's saved segments are."""
 
     def __init__(self, points: JobPoints, cleanup: bool) -> None:
         from o3drf_eval.replica_eval import class_query
 
-        self.points = points
-        self.cleanup = cleanup
-        self.class_of_query = {class_query(name): name for name in points.points}
-        self.class_of_query.update({name: name for name in points.points})
+        parts: dict[str, Segmented] = {}
         self.kept: dict[str, int] = {}
-
-    def segment_many(
-        self,
-        queries: Sequence[str],
-        threshold: float | None = None,
-        num_points: int = 0,
-        num_rays: int = 0,
-        seed: int = 0,
-        mesh: bool = True,
-        cleanup: bool = True,
-    ) -> dict[str, Segmented]:
-        """The stored points of each query, cleaned when this scene was built with ``cleanup`` (the stage's mode;
-        the caller's ``cleanup`` flag is the evaluator's default and is ignored), Poisson-meshed when ``mesh``.
-        The threshold, point cap, rays and seed were applied on the GPU machine when the points were selected."""
-        del threshold, num_points, num_rays, seed, cleanup
-        result = {}
-        for query in queries:
-            name = self.class_of_query[query]
-            points, views = self.points.points[name], self.points.view_points(name)
-            if self.cleanup and len(points):
-                keep = cleanup_keep_mask(points)
-                points, views = points[keep], views[keep]
-            self.kept[name] = int(len(points))
-            meshed = None
-            if mesh and len(points) >= MIN_MESH_POINTS:
-                meshed = poisson_mesh(points, view_points=views)
-            result[query] = Segmented(query=query, threshold=math.nan, points=points,
-                                      colors=np.zeros_like(points), view_points=views, mesh=meshed)  # fmt: skip
-        return result
+        for name, class_points in points.points.items():
+            views = points.view_points(name)
+            if cleanup and len(class_points):
+                keep = cleanup_keep_mask(class_points)
+                class_points, views = class_points[keep], views[keep]
+            self.kept[name] = int(len(class_points))
+            meshable = len(class_points) >= MIN_MESH_POINTS
+            query = class_query(name)
+            parts[query] = Segmented(query, math.nan, class_points, np.zeros_like(class_points), views, None,
+                                     class_points if meshable else None, views if meshable else None)  # fmt: skip
+        super().__init__(MethodSegments("nerf", math.nan, parts, np.zeros((0, 3), dtype=np.float32)))
 
 
 def ground_truth(scene: Path) -> dict[str, trimesh.Trimesh]:

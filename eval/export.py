@@ -88,6 +88,21 @@ class Segmented:
     """[M, 3] the camera centre each of ``mesh_points`` was seen from (orients the Poisson normals)."""
 
 
+def check_method_registered(method_name: str) -> None:
+    """RunConfigError unless nerfstudio knows ``method_name``: its eval_setup (1.1.5) looks the run's method up in
+    the registry it fills from installed packages' entry points, and raises a bare KeyError when o3drf's code is
+    importable (on PYTHONPATH) but the package is not installed."""
+    from nerfstudio.configs.method_configs import all_methods
+
+    if method_name not in all_methods:
+        raise RunConfigError(
+            f"nerfstudio does not know the method {method_name!r} of this run: the o3drf package is not installed "
+            "in this environment (nerfstudio finds methods through installed entry points, not through PYTHONPATH); "
+            "run `pip install -e .` (or `pip install --no-deps --no-build-isolation -e .` offline) in the o3drf "
+            "checkout"
+        )
+
+
 def read_run_config(load_config: Path):
     """The nerfstudio ``TrainerConfig`` of an o3drf run, checked before anything is built: a readable YAML
     file, an o3drf method, a checkpoint to load. Raises ``RunConfigError`` saying what is wrong."""
@@ -118,6 +133,7 @@ def read_run_config(load_config: Path):
             f"{load_config} is a {config.method_name} run, not o3drf-nerf or o3drf-splat: train one with "
             "ns-train o3drf-nerf (or o3drf-splat --load-nerf ...) to query it in 3D"
         )
+    check_method_registered(config.method_name)
     checkpoint_dir = config.get_checkpoint_dir()  # where eval_setup loads from; it sys.exit()s when absent
     if not any(Path(checkpoint_dir).glob("step-*.ckpt")):
         raise RunConfigError(

@@ -194,6 +194,24 @@ def test_run_configs_are_checked_before_a_model_is_built(tmp_path):
     assert read_run_config(config_path).method_name == "o3drf-nerf"
 
 
+def test_a_run_is_refused_with_a_message_where_o3drf_is_importable_but_not_installed(monkeypatch, tmp_path):
+    # Code on PYTHONPATH without `pip install`: nerfstudio's registry (filled from entry points) lacks the method,
+    # and its eval_setup would raise a bare KeyError after every training job of a benchmark.
+    from nerfstudio.configs import method_configs
+
+    from o3drf_nerfstudio.model import O3DRFModelConfig
+
+    o3drf = _trainer_config("o3drf-nerf", O3DRFModelConfig(), tmp_path / "outputs")
+    o3drf.set_timestamp()
+    config_path = _dump(o3drf, tmp_path / "o3drf" / "config.yml")
+    o3drf.get_checkpoint_dir().mkdir(parents=True)
+    (o3drf.get_checkpoint_dir() / "step-000000009.ckpt").write_bytes(b"")
+    assert "o3drf-nerf" in method_configs.all_methods  # installed here: the registry knows it
+    monkeypatch.delitem(method_configs.all_methods, "o3drf-nerf")
+    with pytest.raises(MissingInputError, match=r"the o3drf package is not installed .*pip install -e \."):
+        read_run_config(config_path)
+
+
 def test_fake_scene_takes_what_loaded_scene_takes():
     """The fake must not drift from the real signature (a drifted fake hid a crash once)."""
     import inspect
