@@ -12,13 +12,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from nerfstudio.configs.base_config import ViewerConfig
-from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanagerConfig
+from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanager, FullImageDatamanagerConfig
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
 from nerfstudio.engine.optimizers import AdamOptimizerConfig
 from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
 from nerfstudio.engine.trainer import Trainer, TrainerConfig
 from nerfstudio.plugins.types import MethodSpecification
 
+from o3drf_nerfstudio.datamanager import O3DRFInputDataset
 from o3drf_splat.model import O3DRFSplatModelConfig
 from o3drf_splat.nerf_source import attach_nerf
 from o3drf_splat.pipeline import O3DRFSplatPipelineConfig
@@ -55,6 +56,8 @@ def o3drf_splat_config() -> O3DRFSplatTrainerConfig:
         mixed_precision=False,
         pipeline=O3DRFSplatPipelineConfig(
             datamanager=FullImageDatamanagerConfig(
+                # splatfacto's datamanager over the dataset that names an image it cannot decode
+                _target=FullImageDatamanager[O3DRFInputDataset],
                 dataparser=NerfstudioDataParserConfig(),  # replaced by the NeRF's own by --load-nerf
                 cache_images_type="uint8",
             ),

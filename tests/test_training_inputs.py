@@ -138,6 +138,23 @@ def test_a_truncated_training_image_is_named_by_the_datamanager(tmp_path):
     assert "damaged or incomplete" in message and "transforms.json" in message  # what to do
 
 
+def test_a_truncated_training_image_is_named_by_the_splats_datamanager(tmp_path):
+    from dataclasses import replace
+
+    from o3drf_splat.splat_config import o3drf_splat_config
+
+    paths = write_dataset(tmp_path / "scene")
+    truncate(paths[1])
+    datamanager = o3drf_splat_config().pipeline.datamanager
+    config = replace(
+        datamanager, dataparser=NerfstudioDataParserConfig(data=tmp_path / "scene", train_split_fraction=1.0)
+    )
+    manager = config.setup(device="cpu", test_mode="val")
+    with pytest.raises(TrainingImageError) as error:  # splatfacto's datamanager decodes every image at its first batch
+        manager.next_train(0)
+    assert str(paths[1]) in str(error.value) and "damaged or incomplete" in str(error.value)
+
+
 def test_a_truncated_image_is_named_by_the_target_builder(tmp_path):
     folder = tmp_path / "images"
     folder.mkdir()
