@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import logging
+import multiprocessing
 import sys
 import time
 from collections.abc import Iterator
@@ -405,13 +406,52 @@ def run(args: DemoArgs) -> dict:
     if args.segment_only:
         CONSOLE.print(f"[bold green]segments: {out / STAGE_FILE}; score them with o3drf-demo --score-only {out}")
         return stage
-    return score(stage, out, Path(stage["scene_dir"]), args, out)
+    return score_in_own_process(stage, out, Path(stage["scene_dir"]), args, out)
+
+
+EXPECTED_ERRORS = (FileNotFoundError, ValueError, MissingInputError)
+"""What the command reports as a message instead of a traceback."""
+
+
+class ScoringStopped(RuntimeError):
+    """The score half's process ended without a report."""
+
+
+def _score_child(stage: dict, segments_dir: Path, scene_dir: Path, args: DemoArgs, out: Path) -> None:
+    import faulthandler
+
+    faulthandler.enable()  # a crash in native meshing code prints where it happened
+    try:
+        score(stage, segments_dir, scene_dir, args, out)
+    except EXPECTED_ERRORS as error:
+        print(f"o3drf-demo: {error}", file=sys.stderr)
+        sys.exit(2)
+
+
+def score_in_own_process(stage: dict, segments_dir: Path, scene_dir: Path, args: DemoArgs, out: Path) -> dict:
+    """``score`` in a fresh (spawned) process, which has trained nothing: one demo run died of a segmentation
+    fault inside the meshing, in the process that had trained (BENCHMARKS.md; open3d and libigl bring OpenMP
+    runtimes of their own). The saved segments are complete by then, so a crash there loses nothing, prints where
+    it happened, and the message says how to finish."""
+    report_file = out / "report.json"
+    report_file.unlink(missing_ok=True)
+    child = multiprocessing.get_context("spawn").Process(
+        target=_score_child, args=(stage, segments_dir, scene_dir, args, out), name="o3drf-demo score"
+    )
+    child.start()
+    child.join()
+    if child.exitcode != 0 or not report_file.is_file():
+        raise ScoringStopped(
+            f"the scoring half stopped (exit code {child.exitcode}) before writing {report_file}; the segments are "
+            f"saved: finish with o3drf-demo --score-only {segments_dir} --out {out}"
+        )
+    return json.loads(report_file.read_text())
 
 
 def entrypoint() -> None:
     args = tyro.cli(DemoArgs)
     try:
         run(args)
-    except (FileNotFoundError, ValueError, MissingInputError) as error:
+    except (*EXPECTED_ERRORS, ScoringStopped) as error:
         print(f"o3drf-demo: {error}", file=sys.stderr)
         sys.exit(2)

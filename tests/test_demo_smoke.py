@@ -72,3 +72,17 @@ def test_the_demos_volume_defaults_are_the_evaluators() -> None:
     assert (
         (demo.DemoArgs().pitch, demo.DemoArgs().radius) == (volume.DEFAULT_PITCH, volume.DEFAULT_RADIUS) == (0.01, 0.02)
     )
+
+
+def test_a_scoring_half_that_dies_says_how_to_finish(tmp_path):
+    """The score half runs in a process of its own; when it ends without a report the command says so and how to
+    finish from the saved segments (here its stage record lacks every method's entry, so it raises)."""
+    from o3drf_eval.demo import ScoringStopped, score_in_own_process
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "report.json").write_text("{}")  # a previous run's report must not pass for this one's
+    stage = {"timings": {}, "scene": "tabletop", "seed": 0, "device": "cpu", "steps": 1, "config": {}}
+    with pytest.raises(ScoringStopped, match=r"exit code 1\b.*finish with o3drf-demo --score-only .*--out"):
+        score_in_own_process(stage, out, tmp_path / "no_scene", DemoArgs(out=out), out)
+    assert not (out / "report.json").exists()
