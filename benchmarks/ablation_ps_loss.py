@@ -140,8 +140,9 @@ def run_train(args: argparse.Namespace) -> dict[str, Any]:
             print(f"{k:3d} {job.name}")
         return {"stage": "train", "jobs": [job.name for job in jobs]}
     from o3drf_eval.export import check_method_registered
+    from o3drf_nerfstudio.o3drf_config import NERF_METHOD
 
-    check_method_registered("o3drf-nerf")  # each job loads its run after training: fail before, not after, it
+    check_method_registered(NERF_METHOD)  # each job loads its run after training: fail before, not after, it
     settings = TrainSettings(
         work_dir=args.work_dir, steps=args.steps, model=args.model, implementation=args.implementation,
         embedding_dim=args.embedding_dim, language_bottleneck_dim=args.language_bottleneck_dim,

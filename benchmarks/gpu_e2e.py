@@ -140,8 +140,9 @@ def camera_centres(scene) -> np.ndarray:
 
 def run(args: argparse.Namespace) -> dict:
     from o3drf_eval.export import LoadedScene, check_method_registered
+    from o3drf_nerfstudio.o3drf_config import NERF_METHOD
 
-    check_method_registered("o3drf-nerf")  # the runs are loaded after training: fail before it
+    check_method_registered(NERF_METHOD)  # the runs are loaded after training: fail before it
 
     device = resolve_device(args.device)
     classes = list(evaluated_classes(args.scene))

@@ -70,11 +70,8 @@ class TrainSettings:
 def _raw_segmentation(scene, queries: Sequence[str], settings: TrainSettings, seed: int) -> dict[str, object]:
     """``LoadedScene.segment_many`` without meshing and without the per-query cleanup (the score stage applies
     it, on and off), on one surface pool for every query."""
-    import inspect
-
-    extra = {"cleanup": False} if "cleanup" in inspect.signature(scene.segment_many).parameters else {}
     return scene.segment_many(list(queries), threshold=settings.threshold, num_points=settings.num_points,
-                              num_rays=settings.num_rays, seed=seed, mesh=False, **extra)  # fmt: skip
+                              num_rays=settings.num_rays, seed=seed, mesh=False, cleanup=False)  # fmt: skip
 
 
 def _heldout_views(scene, scene_root: Path, names: dict[int, str], limit: int) -> list[object]:
