@@ -34,6 +34,7 @@ from o3drf_eval.volume import (
     coarsest_resolving_pitch,
     volume_f1,
 )
+from o3drf_eval.volume_mode import ShellMode, uses_shell
 
 
 class EvalCommand(Protocol):
@@ -54,9 +55,10 @@ class VolumeF1Command:
     """Grid spacing in scene units (1 cm for metric scenes); at most a quarter of the ground truth's longest side."""
     radius: float = DEFAULT_RADIUS
     """Match radius in scene units (2 cm for metric scenes)."""
-    shell: bool = True
-    """Count the grid points within 0.9 pitch of each surface as its volume too (open scans such as
-    walls have no inside); --no-shell: the winding-number volume only."""
+    shell: ShellMode = "auto"
+    """auto: count the grid points within 0.9 pitch of each surface as its volume too only when the ground truth
+    encloses no volume (an open scan such as a wall); always: for every ground truth; never: the winding-number
+    volume only (the paper's protocol)."""
     max_grid_points: int = DEFAULT_MAX_GRID_POINTS
     """Refuse a grid that would test more points than this (memory and time); the message says what pitch fits."""
     json_path: Annotated[Path | None, tyro.conf.arg(name="json")] = None
@@ -100,6 +102,7 @@ class VolumeF1Command:
                 "pitch": self.pitch,
                 "radius": self.radius,
                 "shell": self.shell,
+                "shell_counted": uses_shell(self.shell, *gt),
                 "note": note,
             }
             record.update(result._asdict())

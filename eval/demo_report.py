@@ -10,6 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from o3drf_eval.atomic import write_text_atomic
+from o3drf_eval.volume_mode import VOLUME_NAMES
 
 METHODS = ("nerf", "splat")
 
@@ -46,7 +47,8 @@ def write_report(report: dict, out: Path) -> None:
     lines = [
         f"# o3drf demo: synthetic {report['scene']} (seed {report['seed']})",
         "",
-        f"Volume F1 at pitch {report['pitch']} m, radius {report['radius']} m.",
+        f"Volume F1 at pitch {report['pitch']} m, radius {report['radius']} m; volume: "
+        f"{VOLUME_NAMES[report.get('shell', 'auto')]}.",
         "",
     ]
     for method in (m for m in METHODS if m in report):

@@ -52,6 +52,7 @@ from o3drf_eval.volume import (
     coarsest_resolving_pitch,
     volume_f1,
 )
+from o3drf_eval.volume_mode import ShellMode, uses_shell
 from o3drf_nerfstudio.paper_constants import PAPER_NUM_POINTS, paper_threshold
 
 """Points the paper exports per query for the NeRF meshes."""
@@ -103,6 +104,8 @@ class ClassScore:
     num_gt_inside: int
     num_segmented_points: int
     note: str = ""
+    shell: bool = False
+    """Whether both volumes counted the surface shell (the ground truth encloses nothing, or ``shell`` always)."""
 
 
 @dataclass(frozen=True)
@@ -117,7 +120,7 @@ class SceneScore:
     num_rays: int = DEFAULT_NUM_RAYS
     seed: int = 0
     cleanup: bool = True
-    shell: bool = True
+    shell: ShellMode = "auto"
     complete: bool = True
     """False in the reports written while the classes are being scored."""
 
@@ -156,7 +159,7 @@ def score_scene(
     num_rays: int = DEFAULT_NUM_RAYS,
     seed: int = 0,
     cleanup: bool = True,
-    shell: bool = True,
+    shell: ShellMode = "auto",
     max_grid_points: int = DEFAULT_MAX_GRID_POINTS,
     on_class_scored: Callable[[SceneScore], None] | None = None,
 ) -> SceneScore:
@@ -224,7 +227,7 @@ def _score_class(
     gt_mesh: trimesh.Trimesh,
     pitch: float,
     radius: float,
-    shell: bool,
+    shell: ShellMode,
     max_grid_points: int,
     scene_bounds: tuple[np.ndarray, np.ndarray],
 ) -> ClassScore:
@@ -237,13 +240,16 @@ def _score_class(
         notes.append("nothing segmented")
     elif _outside_scene(mesh, *scene_bounds):
         notes.append("mesh outside the ground-truth scene bounds: not in the dataset frame?")
+    shell_counted = uses_shell(shell, gt_mesh.vertices, gt_mesh.faces)
     coarsest = coarsest_resolving_pitch(gt_mesh)
     if coarsest is not None and pitch > coarsest:
         notes.append(f"the ground truth spans fewer than {MIN_STEPS_ACROSS} grid steps: a coarse score")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", EmptyVolumeWarning)
-            result = volume_f1(mesh, gt_mesh, pitch=pitch, radius=radius, shell=shell, max_grid_points=max_grid_points)
+            result = volume_f1(
+                mesh, gt_mesh, pitch=pitch, radius=radius, shell=shell_counted, max_grid_points=max_grid_points
+            )
     except (GridTooLargeError, MeshInputError) as error:
         notes.append(f"predicted mesh not scored, F1 0: {error}")
         result = VolumeF1(0.0, 0.0, 0.0, 0, 0)
@@ -259,6 +265,7 @@ def _score_class(
         num_gt_inside=result.num_gt,
         num_segmented_points=int(len(part.points)),
         note="; ".join(notes),
+        shell=shell_counted,
     )
 
 
@@ -283,9 +290,10 @@ class _ReplicaScoringOptions(ReplicaGroundTruthOptions):
     """Volume-F1 grid spacing in metres."""
     radius: float = DEFAULT_RADIUS
     """Volume-F1 match radius in metres."""
-    shell: bool = True
-    """Count the grid points within 0.9 pitch of each surface too (Replica's open scans);
-    --no-shell: the winding-number volume only."""
+    shell: ShellMode = "auto"
+    """auto: count the grid points within 0.9 pitch of each surface as its volume too where the ground truth
+    encloses no volume (Replica's open scans), the winding-number inside elsewhere; always / never: for every
+    class / for none (the paper's protocol)."""
     max_grid_points: int = DEFAULT_MAX_GRID_POINTS
     """Grid points one class's volume F1 may test (memory and time); a larger class is refused or noted."""
     save_meshes: bool = True
@@ -311,7 +319,8 @@ class _ReplicaScoringOptions(ReplicaGroundTruthOptions):
             )
         for name in classes:
             try:
-                check_grid_budget([ground_truth[name]], self.pitch, self.max_grid_points, self.shell)
+                shell = uses_shell(self.shell, ground_truth[name].vertices, ground_truth[name].faces)
+                check_grid_budget([ground_truth[name]], self.pitch, self.max_grid_points, shell)
             except GridTooLargeError as error:
                 raise MissingInputError(f"ground-truth class {name!r}: {error}") from error
 

@@ -11,13 +11,14 @@ import numpy as np
 
 from o3drf_eval.paper_results import BACKBONE_NAMES, METHOD_NAMES, REPLICA_F1
 from o3drf_eval.reports import format_number, markdown_table
+from o3drf_eval.volume_mode import VOLUME_NAMES
 
 if TYPE_CHECKING:
     from o3drf_eval.replica_eval import SceneScore
 
 
 def scene_markdown(score: SceneScore, load_config: Path) -> str:
-    headers = ["class", "query", "precision", "recall", "F1", "pred inside", "gt inside", "note"]
+    headers = ["class", "query", "precision", "recall", "F1", "pred inside", "gt inside", "volume", "note"]
     rows = [
         [
             c.class_name,
@@ -27,6 +28,7 @@ def scene_markdown(score: SceneScore, load_config: Path) -> str:
             format_number(c.f1),
             str(c.num_pred_inside),
             str(c.num_gt_inside),
+            "winding + shell" if c.shell else "winding",
             c.note,
         ]
         for c in score.classes
@@ -41,6 +43,7 @@ def scene_markdown(score: SceneScore, load_config: Path) -> str:
             "",
             "",
             "",
+            "",
         ]
     )
     status = (
@@ -52,7 +55,7 @@ def scene_markdown(score: SceneScore, load_config: Path) -> str:
         f"# Replica {score.scene}: volume F1 ({METHOD_NAMES.get(score.method, score.method)})\n\n{status}"
         f"model `{load_config}`; relevancy threshold {score.threshold:g}; {score.num_points} points per query; "
         f"{score.num_rays} rays (seed {score.seed}); cleanup {'on' if score.cleanup else 'off'}; grid pitch "
-        f"{score.pitch:g} m, match radius {score.radius:g} m, volume {'winding + shell' if score.shell else 'winding'}"
+        f"{score.pitch:g} m, match radius {score.radius:g} m, volume {VOLUME_NAMES[score.shell]}"
         "\n\n" + markdown_table(headers, rows)
     )
 

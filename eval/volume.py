@@ -3,9 +3,11 @@
 Both volumes are approximated by the points of one regular grid (``o3drf_eval.lattice``) that belong to each
 mesh. A grid point belongs to a mesh when its generalized winding number exceeds 0.5 (inside; meaningful for
 the non-watertight meshes Poisson trimming produces: a mesh with a hole still encloses most of its interior)
-OR when it lies within 0.9 pitch of the surface (the shell, ``o3drf_eval.surface_shell``): open,
-single-sided scans such as Replica's walls, floor and ceiling enclose nothing, and without the shell they would
-score 0 whatever the prediction. ``shell=False`` is the winding-only volume. Precision is the share of
+OR, where the ground truth encloses nothing, when it lies within 0.9 pitch of the surface (the shell,
+``o3drf_eval.surface_shell``): open, single-sided scans such as Replica's walls, floor and ceiling enclose
+nothing, and without the shell they would score 0 whatever the prediction. Against a closed ground truth both
+volumes are the winding-number inside, the paper's protocol (``shell="auto"``, ``o3drf_eval.volume_mode``);
+``shell="always"`` / ``"never"`` force either volume. Precision is the share of
 predicted points that have a ground-truth point within ``radius``; recall is the same the other way round; F1
 is their harmonic mean. Matching is decided on integer lattice distances (``o3drf_eval.lattice``).
 
@@ -36,6 +38,7 @@ from scipy.spatial import cKDTree
 
 from o3drf_eval.lattice import RegularGrid, max_squared_steps, share_within_steps, volume_grid
 from o3drf_eval.surface_shell import estimate_shell_candidates, shell_indices, shell_reach_cells
+from o3drf_eval.volume_mode import ShellMode, uses_shell
 
 DEFAULT_PITCH = 0.01
 """Grid spacing in scene units; 1 cm for metric scenes (Replica, the synthetic scene)."""
@@ -327,21 +330,23 @@ def volume_f1(
     pitch: float = DEFAULT_PITCH,
     radius: float = DEFAULT_RADIUS,
     chunk_size: int = DEFAULT_CHUNK_SIZE,
-    shell: bool = True,
+    shell: bool | ShellMode = "auto",
     max_grid_points: int | None = DEFAULT_MAX_GRID_POINTS,
 ) -> VolumeF1:
     """Volume precision / recall / F1 of a predicted mesh against a ground-truth mesh.
 
-    The grid spans the union of both bounding boxes (grown by the shell's reach); each volume is its mesh's
-    :func:`volume_grid_indices`; a grid point matches when the other volume has a grid point within ``radius``
-    (integer lattice distances, ties included). Returns zeros with an :class:`EmptyVolumeWarning` when either
-    volume is empty; raises :class:`GridTooLargeError` before computing when the grid exceeds
-    ``max_grid_points`` (None: no limit).
+    ``shell`` "auto" counts the shell for both meshes exactly when the ground truth encloses no volume
+    (``o3drf_eval.volume_mode``). The grid spans the union of both bounding boxes (grown by the shell's reach
+    when counted); each volume is its mesh's :func:`volume_grid_indices`; a grid point matches when the other
+    volume has a grid point within ``radius`` (integer lattice distances, ties included). Returns zeros with
+    an :class:`EmptyVolumeWarning` when either volume is empty; raises :class:`GridTooLargeError` before
+    computing when the grid exceeds ``max_grid_points`` (None: no limit).
     """
     _check_positive_finite("pitch", pitch)
     _check_radius(radius)
     pred = as_vertices_faces(pred_mesh)
     gt = as_vertices_faces(gt_mesh)
+    shell = uses_shell(shell, *gt)
     grid = protocol_grid([pred, gt], pitch, shell)
     if grid is None:
         warnings.warn("both meshes have no faces: volume F1 is 0", EmptyVolumeWarning, stacklevel=2)

@@ -41,15 +41,21 @@ def test_f1_json_equals_the_library_call(monkeypatch, capsys, tmp_path, box_and_
     record = json.loads(out.read_text())
     expected = volume_f1(pred, gt, pitch=0.1, radius=0.05)
     assert {key: record[key] for key in expected._fields} == expected._asdict()
-    # And the numbers themselves: at pitch 0.1 the half box's volume (with its shell) is 12 x 12 x 12 grid
-    # points, the box's 22 x 12 x 12, the first inside the second; a radius below the pitch matches equal
-    # points only: precision 1, recall 12 / 22, F1 = 2 (6/11) / (17/11) = 12/17.
-    assert (record["precision"], record["num_pred"], record["num_gt"]) == (1.0, 1728, 3168)
-    assert record["recall"] == pytest.approx(12 / 22, abs=1e-15)
+    # And the numbers themselves: the ground truth is closed, so (--shell auto) both volumes are the grid points
+    # inside: at pitch 0.1 the half box holds 10 x 10 x 10 cell centres, the box 20 x 10 x 10, the first inside
+    # the second; a radius below the pitch matches equal points only: precision 1, recall 1/2, F1 2/3.
+    assert (record["precision"], record["num_pred"], record["num_gt"]) == (1.0, 1000, 2000)
+    assert record["recall"] == pytest.approx(0.5, abs=1e-15)
     assert (record["pred"], record["gt"], record["pitch"], record["radius"]) == (str(pred), str(gt), 0.1, 0.05)
-    assert record["shell"] is True and record["note"] == ""
+    assert record["shell"] == "auto" and record["shell_counted"] is False and record["note"] == ""
     printed = capsys.readouterr().out
-    assert "precision" in printed and f"{12 / 17:.4f}" in printed
+    assert "precision" in printed and f"{2 / 3:.4f}" in printed
+    # --shell always counts each surface's shell too: the half box has 12 x 12 x 12 points, the box 22 x 12 x 12:
+    # recall 12 / 22.
+    assert _run_in_process(monkeypatch, "f1", *arguments, "--shell", "always") == 0
+    record = json.loads(out.read_text())
+    assert (record["num_pred"], record["num_gt"], record["shell_counted"]) == (1728, 3168, True)
+    assert record["recall"] == pytest.approx(12 / 22, abs=1e-15)
 
 
 def test_missing_file_exits_non_zero_naming_it(monkeypatch, capsys, box_and_half, tmp_path):

@@ -126,8 +126,11 @@ def test_disjoint_distant_meshes_in_a_room_sized_grid_give_zero():
     far = _box([4.9, 4.9, 4.9], [5.0, 5.0, 5.0])
     result = volume_f1(near, far, pitch=DEFAULT_PITCH, radius=DEFAULT_RADIUS, shell=False)
     assert result == VolumeF1(0.0, 0.0, 0.0, 1000, 1000)
-    # With the shell each cube gains the layer of grid points around it (faces on cell boundaries): 12^3.
-    assert volume_f1(near, far, pitch=DEFAULT_PITCH, radius=DEFAULT_RADIUS) == VolumeF1(0.0, 0.0, 0.0, 1728, 1728)
+    # With the shell each cube gains the layer of grid points around it (faces on cell boundaries): 12^3. Against
+    # a closed ground truth the default counts no shell (o3drf_eval.volume_mode).
+    with_shell = volume_f1(near, far, pitch=DEFAULT_PITCH, radius=DEFAULT_RADIUS, shell="always")
+    assert with_shell == VolumeF1(0.0, 0.0, 0.0, 1728, 1728)
+    assert volume_f1(near, far, pitch=DEFAULT_PITCH, radius=DEFAULT_RADIUS) == result
 
 
 def test_half_box_against_box_has_precision_one_and_recall_half():

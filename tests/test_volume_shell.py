@@ -152,7 +152,7 @@ def test_grid_budget_refuses_before_computing_and_names_a_pitch_that_fits():
     started = time.perf_counter()
     expected = r"1\.6\de\+10 grid points.*use a pitch of ([0-9.e-]+) or coarser"
     with pytest.raises(GridTooLargeError, match=expected) as info:
-        volume_f1(cube, shifted, pitch=1e-4, max_grid_points=10_000_000)
+        volume_f1(cube, shifted, pitch=1e-4, max_grid_points=10_000_000, shell="always")
     assert time.perf_counter() - started < 5.0
     fitting = float(str(info.value).split("use a pitch of ")[1].split(" ")[0])
     assert estimate_grid_points([cube, shifted], fitting) <= 10_000_000
