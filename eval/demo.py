@@ -13,7 +13,6 @@ geometry in the report.
 from __future__ import annotations
 
 import json
-import logging
 import multiprocessing
 import sys
 import time
@@ -37,11 +36,12 @@ from o3drf_eval.demo_segments import (
     save_segments,
     segments_file,
 )
+from o3drf_eval.demo_tabletop import SceneBoxCrop, crops_to_scene_box, scene_box_crop, score_classes
 from o3drf_eval.reports import MissingInputError
+from o3drf_eval.volume_mode import ShellMode
 from o3drf_nerfstudio.paper_constants import PAPER_NERF_THRESHOLD, PAPER_NUM_POINTS, PAPER_SPLAT_THRESHOLD
 
 CONSOLE = Console()
-LOGGER = logging.getLogger(__name__)
 STAGE_FILE = "segments.json"
 """What the segment half did (settings, files, timings); the score half reads it."""
 VOLUME_PITCH = 0.01
@@ -102,10 +102,18 @@ class DemoArgs:
     """At most this many segmented points per class (the paper exports 30K)."""
     num_rays: int | None = None
     """Rays for the surface-point pool; default 2^17 on the CPU, 2^20 on a GPU."""
+    scene_box_crop: SceneBoxCrop = "auto"
+    """Bound both methods' 3D query by the dataparser's scene box. auto: on for the tabletop (captured from
+    outside: all there is to segment lies inside the box, the NeRF's sky geometry beyond it), off for the room
+    (captured from inside: its walls lie beyond the cameras)."""
     pitch: float = VOLUME_PITCH
     """Volume-F1 grid spacing in metres."""
     radius: float = VOLUME_RADIUS
     """Volume-F1 match radius in metres."""
+    shell: ShellMode = "auto"
+    """Which volume F1 counts: auto, the winding-number inside where the ground truth is closed (every tabletop
+    object: the paper's protocol) and that plus the surface shell where it encloses nothing (the room's walls,
+    floor, ceiling); always / never: the shell for every class / for none."""
     load_config: Path | None = None
     """Skip training and score this trained o3drf-nerf run instead."""
     splat: bool = True
@@ -204,11 +212,19 @@ def write_relevancy_pngs(scene, queries: list[str], out: Path) -> list[str]:
 
 
 def segment_method(scene, queries: list[str], args: DemoArgs, num_rays: int, threshold: float) -> MethodSegments:
-    """The 3D query of every class in one batched call (cleaned up, not meshed), and a sample of the pool."""
+    """The 3D query of every class in one batched call (cleaned up, not meshed, inside the scene box where
+    ``--scene-box-crop`` says so), and a sample of the pool."""
+    crop = scene_box_crop(scene.model) if crops_to_scene_box(args.scene_box_crop, args.scene) else None
     parts = scene.segment_many(
-        queries, threshold=threshold, num_points=args.num_points, num_rays=num_rays, seed=args.seed, mesh=False
+        queries,
+        threshold=threshold,
+        num_points=args.num_points,
+        num_rays=num_rays,
+        seed=args.seed,
+        mesh=False,
+        crop=crop,
     )
-    pool = scene._to_original(scene._pool(num_rays, args.seed).points.numpy())
+    pool = scene._to_original(scene._pool(num_rays, args.seed, crop).points.numpy())
     return MethodSegments(scene.method, threshold, parts, pool_sample(pool, args.seed))
 
 
@@ -264,6 +280,7 @@ def segment(args: DemoArgs, out: Path, device: str) -> dict:
         "device": device,
         "steps": steps,
         "num_rays": num_rays,
+        "scene_box_crop": crops_to_scene_box(args.scene_box_crop, args.scene),
         "config": str(config_path),
         "scene_dir": str(scene_dir),
         "methods": methods,
@@ -315,32 +332,6 @@ def segment_splat(
 # ---------------------------------------------------------------------------------------- the score half
 
 
-def score_classes(
-    stored: StoredSegments, classes: dict[str, Path], mesh_dir: Path, pitch: float, radius: float
-) -> dict[str, dict]:
-    """Mesh every class's saved points, write them, and score each against its GT mesh (the tabletop)."""
-    from o3drf_eval.export import write_segmented
-    from o3drf_eval.replica_eval import class_query
-    from o3drf_eval.volume import volume_f1
-
-    queries = {name: class_query(name) for name in classes}
-    segmented = stored.segment_many(list(dict.fromkeys(queries.values())))
-    per_class = {}
-    for name, gt_mesh in classes.items():
-        part = segmented[queries[name]]
-        written = write_segmented(part, mesh_dir)
-        if part.mesh is None:
-            LOGGER.warning(
-                "'%s': %d points above %.2f, too few for a mesh; F1 = 0", name, len(part.points), part.threshold
-            )
-            score = {"precision": 0.0, "recall": 0.0, "f1": 0.0}
-        else:
-            result = volume_f1(part.mesh, gt_mesh, pitch=pitch, radius=radius)
-            score = {"precision": float(result.precision), "recall": float(result.recall), "f1": float(result.f1)}
-        per_class[name] = {**score, "num_points": written["num_points"]}
-    return per_class
-
-
 def score(stage: dict, segments_dir: Path, scene_dir: Path, args: DemoArgs, out: Path) -> dict:
     """Mesh and score every method's saved segments; writes ``report.json`` / ``report.md`` under ``out``."""
     timer = Timer(stage["timings"])
@@ -348,6 +339,7 @@ def score(stage: dict, segments_dir: Path, scene_dir: Path, args: DemoArgs, out:
     report.update(
         pitch=args.pitch,
         radius=args.radius,
+        shell=args.shell,
         relevancy_maps=[str(segments_dir / name) for name in stage["relevancy_maps"]],
     )
     for method, settings in stage["methods"].items():
@@ -358,11 +350,20 @@ def score(stage: dict, segments_dir: Path, scene_dir: Path, args: DemoArgs, out:
                 from o3drf_eval.demo_room import score_room
 
                 scored = score_room(
-                    stored, scene_dir, settings["threshold"], args.pitch, args.radius, stage["seed"], mesh_dir
+                    stored,
+                    scene_dir,
+                    settings["threshold"],
+                    args.pitch,
+                    args.radius,
+                    stage["seed"],
+                    mesh_dir,
+                    args.shell,
                 )
             else:
                 scored = {
-                    "per_class": score_classes(stored, evaluated_classes(scene_dir), mesh_dir, args.pitch, args.radius)
+                    "per_class": score_classes(
+                        stored, evaluated_classes(scene_dir), mesh_dir, args.pitch, args.radius, args.shell
+                    )
                 }
         report[method] = section(scored, **settings)
     report["timings"] = timer.seconds

@@ -20,6 +20,7 @@ from o3drf_eval import replica_eval
 from o3drf_eval.demo_segments import StoredSegments
 from o3drf_eval.replica_ground_truth import load_ground_truth, resolve_ground_truth, select_classes
 from o3drf_eval.surface_metrics import DepthViews, class_coverage, distance_summary, distances_to_surface
+from o3drf_eval.volume_mode import ShellMode
 
 
 def ground_truth(scene_dir: Path) -> dict[str, trimesh.Trimesh]:
@@ -54,14 +55,30 @@ def surface_report(stored: StoredSegments, gt: dict[str, trimesh.Trimesh], views
 
 
 def score_room(
-    stored: StoredSegments, scene_dir: Path, threshold: float, pitch: float, radius: float, seed: int, mesh_dir: Path
+    stored: StoredSegments,
+    scene_dir: Path,
+    threshold: float,
+    pitch: float,
+    radius: float,
+    seed: int,
+    mesh_dir: Path,
+    shell: ShellMode = "auto",
 ) -> dict:
     """``o3drf-eval replica``'s scoring of every class of the room from its saved segments, and the surface
     metrics."""
     gt = ground_truth(scene_dir)
     classes = select_classes(gt, None)
     score = replica_eval.score_scene(
-        stored, gt, classes, scene_dir.name, threshold, pitch=pitch, radius=radius, mesh_folder=mesh_dir, seed=seed
+        stored,
+        gt,
+        classes,
+        scene_dir.name,
+        threshold,
+        pitch=pitch,
+        radius=radius,
+        mesh_folder=mesh_dir,
+        seed=seed,
+        shell=shell,
     )
     per_class = {
         c.class_name: {
@@ -70,6 +87,7 @@ def score_room(
             "f1": float(c.f1),
             "num_points": c.num_segmented_points,
             "note": c.note,
+            "shell": c.shell,
         }
         for c in score.classes
     }

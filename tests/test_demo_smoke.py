@@ -40,6 +40,10 @@ def test_short_demo_writes_a_valid_report(tmp_path):
             assert 0.0 <= score["precision"] <= 1.0 and 0.0 <= score["recall"] <= 1.0
         assert abs(on_disk[method]["mean_f1"] - sum(s["f1"] for s in per_class.values()) / len(per_class)) < 1e-9
     assert on_disk["nerf"]["threshold"] == 0.55 and on_disk["splat"]["threshold"] == 0.6
+    # The tabletop's query is bounded by the scene box, and its closed objects are scored by their inside alone.
+    assert json.loads((out / "segments.json").read_text())["scene_box_crop"] is True
+    assert on_disk["shell"] == "auto"
+    assert not any(s["shell"] for method in ("nerf", "splat") for s in on_disk[method]["per_class"].values())
     assert on_disk["splat"]["num_gaussians"] == 400
     timings = {
         "scene",
