@@ -398,6 +398,10 @@ def test_replica_class_with_too_few_points_scores_zero_with_a_note(tmp_path, mon
     assert plug["num_segmented_points"] == 5 and "fewer than the 16 a mesh needs" in plug["note"]
     assert plug["num_gt_inside"] == volume_f1(predictions()["wall plug"], GT_PLUG, pitch=PITCH).num_gt
     assert record["complete"] is True and record["mean"]["f1"] == pytest.approx(box["f1"] / 2)
+    # Both cubes are closed: scored by their inside alone, as the report says per class.
+    assert record["shell"] == "auto" and box["shell"] is False and plug["shell"] is False
+    markdown = (tmp_path / "run" / "eval" / "replica_office0_nerf.md").read_text()
+    assert "| winding |" in markdown and "+ shell where the ground truth encloses nothing" in markdown
     saved = json.loads((tmp_path / "run" / "eval" / "replica_office0_nerf_meshes" / "classes.json").read_text())
     assert sorted(saved) == ["box"]
 
