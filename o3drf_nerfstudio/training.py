@@ -45,16 +45,8 @@ def synthetic_config(
     else:
         config = o3drf_nerf_config()
     config.data = None
-    config.output_dir = output_dir
+    configure_scripted_run(config, output_dir, steps, device, seed)
     config.experiment_name = data.name
-    config.max_num_iterations = steps
-    config.steps_per_save = steps
-    config.steps_per_eval_batch = steps + 1
-    config.steps_per_eval_image = steps + 1
-    config.steps_per_eval_all_images = steps + 1
-    config.vis = "tensorboard"
-    config.machine.device_type = device
-    config.machine.seed = seed
     config.load_scheduler = False
     pipeline = config.pipeline
     if data_format == "replica":
@@ -84,8 +76,26 @@ def synthetic_config(
     return config
 
 
+def configure_scripted_run(config: TrainerConfig, output_dir: Path, steps: int, device: str, seed: int) -> None:
+    """What a run started from Python (either method) asks of ``ns-train``: ``steps`` iterations on ``device`` with
+    ``seed``, saved once at the end, no evaluation during the run, no viewer.
+
+    nerfstudio's ``step_check`` fires at multiples of an interval, never at step 0, and the steps of a run are
+    ``0 .. steps - 1``: an interval of ``steps + 1`` never fires, and the trainer saves after the last step anyway.
+    """
+    config.output_dir = Path(output_dir)
+    config.max_num_iterations = steps
+    config.steps_per_save = steps
+    config.steps_per_eval_batch = steps + 1
+    config.steps_per_eval_image = steps + 1
+    config.steps_per_eval_all_images = steps + 1
+    config.vis = "tensorboard"
+    config.machine.device_type = device
+    config.machine.seed = seed
+
+
 def train(config: TrainerConfig) -> Path:
-    """Run ``ns-train``'s main on ``config``; return the saved ``config.yml``."""
+    """Run ``ns-train``'s main on ``config`` (o3drf-nerf or o3drf-splat); return the saved ``config.yml``."""
     from nerfstudio.scripts.train import main
 
     main(config)

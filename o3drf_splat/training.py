@@ -6,6 +6,7 @@ import copy
 import dataclasses
 from pathlib import Path
 
+from o3drf_nerfstudio.training import configure_scripted_run, train
 from o3drf_splat.pipeline import InitMethod
 from o3drf_splat.splat_config import O3DRFSplatTrainerConfig, o3drf_splat_config
 
@@ -22,24 +23,13 @@ def splat_config_from_nerf(
 ) -> O3DRFSplatTrainerConfig:
     """``ns-train o3drf-splat --load-nerf nerf_config`` with the given size, no viewer, one save at the end."""
     config = dataclasses.replace(copy.deepcopy(o3drf_splat_config()), load_nerf=Path(nerf_config))
-    config.output_dir = Path(output_dir)
-    config.max_num_iterations = steps
-    config.steps_per_save = steps
-    config.steps_per_eval_batch = 0
-    config.steps_per_eval_image = steps + 1
-    config.steps_per_eval_all_images = steps + 1
-    config.vis = "tensorboard"
-    config.machine.device_type = device
-    config.machine.seed = seed
+    configure_scripted_run(config, output_dir, steps, device, seed)
     config.pipeline.num_gaussians = num_gaussians
     config.pipeline.init_max_rays = init_max_rays
     config.pipeline.init_method = init_method
     return config
 
 
-def train_splat(config: O3DRFSplatTrainerConfig) -> Path:
-    """Run ``ns-train``'s main on ``config``; return the saved ``config.yml``."""
-    from nerfstudio.scripts.train import main
-
-    main(config)
-    return config.get_base_dir() / "config.yml"
+train_splat = train
+"""``ns-train``'s main is the same call for both methods; the splat's callers (the demo, the GPU benchmark) name it
+so."""

@@ -128,3 +128,27 @@ def test_synthetic_config_trains_the_small_recipe_with_absolute_paths(tmp_path, 
     for path in (config.output_dir, config.pipeline.datamanager.data, config.pipeline.datamanager.dataparser.data):
         assert path.is_absolute() and path.parent == tmp_path
     assert os.path.isabs(config.get_base_dir())
+
+
+def test_scripted_runs_of_both_methods_save_at_the_end_and_never_evaluate(tmp_path, monkeypatch) -> None:
+    from nerfstudio.utils.misc import step_check
+
+    from o3drf_nerfstudio.training import configure_scripted_run
+    from o3drf_splat.splat_config import o3drf_splat_config
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "scene").mkdir()
+    (tmp_path / "scene" / "transforms.json").write_text("{}")
+    steps = 7
+    nerf = synthetic_config(Path("scene"), Path("outputs"), steps=steps, device="cpu", seed=3)
+    splat = o3drf_splat_config()
+    configure_scripted_run(splat, Path("splat_out"), steps, "cpu", seed=5)
+    for config, seed, output_dir in ((nerf, 3, tmp_path / "outputs"), (splat, 5, Path("splat_out"))):
+        assert config.max_num_iterations == steps and config.vis == "tensorboard"
+        assert config.machine.device_type == "cpu" and config.machine.seed == seed
+        assert config.output_dir == output_dir
+        # The trainer's own check, at every step the trainer runs (0 .. steps - 1): nothing is evaluated, and the
+        # only save is the one after the last step.
+        for interval in (config.steps_per_eval_batch, config.steps_per_eval_image, config.steps_per_eval_all_images):
+            assert not any(step_check(step, interval) for step in range(steps))
+        assert not any(step_check(step, config.steps_per_save) for step in range(steps))
