@@ -8,7 +8,6 @@ that returns the exit status. To add one (e.g. ``replica``), define its dataclas
 from __future__ import annotations
 
 import json
-import math
 import sys
 import warnings
 from dataclasses import dataclass
@@ -21,7 +20,7 @@ from rich.table import Table
 
 from o3drf_eval import eval2d, replica_eval, replica_ground_truth
 from o3drf_eval.atomic import write_text_atomic
-from o3drf_eval.reports import MissingInputError, check_output_file, fail, require_file
+from o3drf_eval.reports import MissingInputError, check_grid_numbers, check_output_file, fail, require_file
 from o3drf_eval.volume import (
     DEFAULT_MAX_GRID_POINTS,
     DEFAULT_PITCH,
@@ -110,12 +109,7 @@ class VolumeF1Command:
         """Both meshes, read, after every check that needs no computing (numbers, --json, resolution)."""
         require_file(self.pred, "predicted mesh file")
         require_file(self.gt, "ground-truth mesh file")
-        if not (math.isfinite(self.pitch) and self.pitch > 0):
-            raise MissingInputError(f"--pitch must be a positive finite number, got {self.pitch}")
-        if not (math.isfinite(self.radius) and self.radius >= 0):
-            raise MissingInputError(f"--radius must be a finite number >= 0, got {self.radius}")
-        if self.max_grid_points < 1:
-            raise MissingInputError(f"--max-grid-points must be >= 1, got {self.max_grid_points}")
+        check_grid_numbers(self.pitch, self.radius, self.max_grid_points)
         if self.json_path is not None:
             check_output_file(self.json_path, "--json")
         pred, gt = as_vertices_faces(self.pred), as_vertices_faces(self.gt)

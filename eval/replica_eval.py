@@ -30,6 +30,7 @@ from o3drf_eval.replica_ground_truth import ReplicaGroundTruthOptions, select_cl
 from o3drf_eval.replica_reports import scene_markdown, summary_tables
 from o3drf_eval.reports import (
     MissingInputError,
+    check_grid_numbers,
     check_output_dir,
     check_segmentation_numbers,
     fail,
@@ -293,12 +294,7 @@ class _ReplicaScoringOptions(ReplicaGroundTruthOptions):
 
     def check_numbers(self) -> None:
         check_segmentation_numbers(self.threshold, self.num_points, self.num_rays)
-        if not (math.isfinite(self.pitch) and self.pitch > 0):
-            raise MissingInputError(f"--pitch must be a positive number, got {self.pitch}")
-        if not (math.isfinite(self.radius) and self.radius >= 0):
-            raise MissingInputError(f"--radius must be >= 0, got {self.radius}")
-        if self.max_grid_points < 1:
-            raise MissingInputError(f"--max-grid-points must be >= 1, got {self.max_grid_points}")
+        check_grid_numbers(self.pitch, self.radius, self.max_grid_points)
 
     def check_grid(self, ground_truth: dict[str, trimesh.Trimesh], classes: Sequence[str]) -> None:
         """Before any model is loaded: the pitch resolves some class, and every class fits the grid budget."""

@@ -57,6 +57,17 @@ def check_segmentation_numbers(threshold: float | None, num_points: int, num_ray
         raise MissingInputError(f"--num-rays must be >= 1 (rays cast for the NeRF's surface points), got {num_rays}")
 
 
+def check_grid_numbers(pitch: float, radius: float, max_grid_points: int) -> None:
+    """Refuse out-of-range volume-F1 grid settings (``--pitch``, ``--radius``, ``--max-grid-points``) before anything
+    is read or loaded."""
+    if not (math.isfinite(pitch) and pitch > 0):
+        raise MissingInputError(f"--pitch must be a positive finite number, got {pitch}")
+    if not (math.isfinite(radius) and radius >= 0):
+        raise MissingInputError(f"--radius must be a finite number >= 0, got {radius}")
+    if max_grid_points < 1:
+        raise MissingInputError(f"--max-grid-points must be >= 1, got {max_grid_points}")
+
+
 def check_output_dir(path: Path, what: str) -> Path:
     """Refuse, before any computing, an output folder that cannot be created or written."""
     path = Path(path)

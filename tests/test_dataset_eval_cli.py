@@ -432,6 +432,9 @@ def test_replica_report_keeps_the_classes_scored_before_a_failure(tmp_path, monk
         (("--num-points", "-5"), "--num-points must be >= 1"),
         (("--pitch", "1.0"), "--pitch 1 is coarse against every ground-truth class"),
         (("--pitch", "1e-5"), "use a pitch of"),
+        (("--pitch", "nan"), "--pitch must be a positive finite number, got nan"),
+        (("--radius", "-0.5"), "--radius must be a finite number >= 0, got -0.5"),
+        (("--max-grid-points", "0"), "--max-grid-points must be >= 1, got 0"),
     ],
 )
 def test_replica_bad_numbers_are_refused_before_loading(tmp_path, monkeypatch, capsys, flags, message):

@@ -68,7 +68,11 @@ def test_point_cloud_and_bad_pitch_exit_non_zero(monkeypatch, capsys, box_and_ha
     assert _run_in_process(monkeypatch, "f1", "--pred", str(cloud), "--gt", str(gt)) != 0
     assert "point cloud" in capsys.readouterr().err
     assert _run_in_process(monkeypatch, "f1", "--pred", str(pred), "--gt", str(gt), "--pitch", "0") != 0
-    assert "--pitch" in capsys.readouterr().err
+    assert "--pitch must be a positive finite number, got 0" in capsys.readouterr().err
+    assert _run_in_process(monkeypatch, "f1", "--pred", str(pred), "--gt", str(gt), "--radius", "inf") != 0
+    assert "--radius must be a finite number >= 0, got inf" in capsys.readouterr().err
+    assert _run_in_process(monkeypatch, "f1", "--pred", str(pred), "--gt", str(gt), "--max-grid-points", "0") != 0
+    assert "--max-grid-points must be >= 1, got 0" in capsys.readouterr().err
 
 
 def test_missing_file_in_a_real_process_prints_no_traceback(box_and_half, tmp_path):
