@@ -76,13 +76,10 @@ def pca_basis(features: Float[torch.Tensor, "N D"], k: int) -> Float[torch.Tenso
 def project(
     features: Float[torch.Tensor, "*batch D"], basis: Float[torch.Tensor, "D k"]
 ) -> Float[torch.Tensor, "*batch k"]:
-    """Coefficients ``z = U^T phi``: what gets baked into, and rendered from, the Gaussians instead of ``phi``."""
+    """Coefficients ``z = U^T phi``: what gets baked into, and rendered from, the Gaussians instead of ``phi``.
+
+    Texts are projected the same way: ``<U z, t> = <z, U^T t>`` holds for any ``t``, in the span or not."""
     return features.to(basis.dtype) @ basis
-
-
-def project_texts(texts: Float[torch.Tensor, "Q D"], basis: Float[torch.Tensor, "D k"]) -> Float[torch.Tensor, "Q k"]:
-    """``U^T t`` per text: ``<U z, t> = <z, U^T t>`` holds for any ``t``, in the span or not."""
-    return project(texts, basis)
 
 
 def relevancy_from_coefficients(
@@ -102,8 +99,8 @@ def relevancy_from_coefficients(
         raise ValueError(f"coefficients have {coefficients.shape[-1]} channels, the basis has k={basis.shape[1]}")
     return relevancy(
         F.normalize(coefficients, dim=-1),
-        project_texts(positives, basis),
-        project_texts(negatives, basis),
+        project(positives, basis),
+        project(negatives, basis),
         temperature,
     )
 

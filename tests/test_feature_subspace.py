@@ -12,7 +12,6 @@ from o3drf_splat.feature_subspace import (
     explained_energy,
     pca_basis,
     project,
-    project_texts,
     relevancy_from_coefficients,
 )
 from o3drf_splat.reference_rasterizer import rasterize_reference
@@ -47,7 +46,7 @@ def test_exact_span_basis_preserves_dot_products_and_norms():
     texts = unit_texts(9, seed=2)
     coefficients = project(features, basis)
     torch.testing.assert_close(coefficients.norm(dim=-1), torch.ones(200), atol=1e-5, rtol=0)
-    torch.testing.assert_close(coefficients @ project_texts(texts, basis).T, features @ texts.T, atol=1e-5, rtol=0)
+    torch.testing.assert_close(coefficients @ project(texts, basis).T, features @ texts.T, atol=1e-5, rtol=0)
 
 
 def test_pca_basis_is_exact_at_the_feature_rank_and_reports_the_singular_value_energy():
