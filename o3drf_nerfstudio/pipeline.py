@@ -54,14 +54,7 @@ class O3DRFPipeline(VanillaPipeline):
         seed_points = (metadata["points3D_xyz"], metadata["points3D_rgb"]) if "points3D_xyz" in metadata else None
         self.datamanager.to(device)
         assert self.datamanager.train_dataset is not None, "Missing input dataset"
-        self._model = config.model.setup(
-            scene_box=self.datamanager.train_dataset.scene_box,
-            num_train_data=len(self.datamanager.train_dataset),
-            metadata=self.datamanager.train_dataset.metadata,
-            device=device,
-            grad_scaler=grad_scaler,
-            seed_points=seed_points,
-        )
+        setup_model(self, config, device, grad_scaler, seed_points=seed_points)
         self.model.to(device)
         distribute_model(self, device, world_size, local_rank)
         self.model.set_text_encoder_factory(partial(config.backends.make_image_text_encoder, str(device)))
@@ -82,6 +75,26 @@ def start_pipeline(
     pipeline.test_mode = test_mode
     pipeline.datamanager = config.datamanager.setup(
         device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank
+    )
+
+
+def setup_model(
+    pipeline: VanillaPipeline,
+    config: VanillaPipelineConfig,
+    device: str,
+    grad_scaler: GradScaler | None,
+    **method_inputs,
+) -> None:
+    """The model step of nerfstudio 1.1.5's ``VanillaPipeline.__init__``: the model sized by the training dataset,
+    plus what the method adds (the NeRF's seed points; the splat's Gaussians and its NeRF)."""
+    dataset = pipeline.datamanager.train_dataset
+    pipeline._model = config.model.setup(
+        scene_box=dataset.scene_box,
+        num_train_data=len(dataset),
+        metadata=dataset.metadata,
+        device=device,
+        grad_scaler=grad_scaler,
+        **method_inputs,
     )
 
 

@@ -18,7 +18,7 @@ from nerfstudio.utils.rich_utils import CONSOLE
 from torch.cuda.amp.grad_scaler import GradScaler
 
 from o3drf_nerfstudio.backends import BackendsConfig
-from o3drf_nerfstudio.pipeline import distribute_model, start_pipeline
+from o3drf_nerfstudio.pipeline import distribute_model, setup_model, start_pipeline
 from o3drf_splat.density_init import densest_points
 from o3drf_splat.init_points import InitialGaussians, exported_point_cloud
 from o3drf_splat.nerf_source import NeRFSource, check_same_frame
@@ -78,15 +78,7 @@ class O3DRFSplatPipeline(VanillaPipeline):
             initial_gaussians = initial_gaussians_from_nerf(
                 config, nerf_source.model(), self.datamanager.train_dataset.cameras
             )
-        self._model = config.model.setup(
-            scene_box=self.datamanager.train_dataset.scene_box,
-            num_train_data=len(self.datamanager.train_dataset),
-            metadata=self.datamanager.train_dataset.metadata,
-            device=device,
-            grad_scaler=grad_scaler,
-            initial_gaussians=initial_gaussians,
-            nerf_source=nerf_source,
-        )
+        setup_model(self, config, device, grad_scaler, initial_gaussians=initial_gaussians, nerf_source=nerf_source)
         nerf_source.release()  # built and baked: the NeRF is no longer needed
         self.model.to(device)
         self.model.set_text_encoder_factory(partial(config.backends.make_image_text_encoder, str(device)))
