@@ -11,7 +11,6 @@ both losses of a seed next to each other.
 from __future__ import annotations
 
 import hashlib
-import inspect
 import json
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -23,10 +22,6 @@ LAYOUTS = ("tabletop", "room")
 SUPERVISIONS = ("clean", "realistic")
 LOSSES = ("pointwise", "rendered")
 SEEDS = (0, 1, 2)
-
-
-class LayoutUnavailable(RuntimeError):
-    """The synthetic scene generator of this checkout cannot write the requested layout."""
 
 
 @dataclass(frozen=True)
@@ -94,20 +89,12 @@ def scene_dir(work_dir: Path, layout: str, seed: int) -> Path:
 
 
 def generate_layout(layout: str, out_dir: Path, seed: int, num_views: int, width: int, height: int) -> Path:
-    """The synthetic scene of ``layout``: the tabletop is ``generate_scene``'s default; other layouts need its
-    ``layout`` argument (the room scene), and a checkout without it says so instead of writing a tabletop."""
+    """The synthetic scene of ``layout`` (the tabletop or the room), through ``generate_scene``'s ``layout``."""
     from o3drf_eval.synthetic import generate_scene
 
     if layout not in LAYOUTS:
         raise ValueError(f"unknown layout {layout!r}; choose from {LAYOUTS}")
-    takes_layout = "layout" in inspect.signature(generate_scene).parameters
-    if layout != "tabletop" and not takes_layout:
-        raise LayoutUnavailable(
-            f"the '{layout}' layout needs o3drf_eval.synthetic.generate_scene(..., layout='{layout}'), which this "
-            "checkout does not have; run the study with --layouts tabletop"
-        )
-    extra = {"layout": layout} if takes_layout else {}
-    return generate_scene(out_dir, seed=seed, num_views=num_views, width=width, height=height, **extra)
+    return generate_scene(out_dir, seed=seed, num_views=num_views, width=width, height=height, layout=layout)
 
 
 def sha256_of(path: Path) -> str:

@@ -22,6 +22,7 @@ from scipy.spatial import cKDTree
 
 from o3drf_eval.demo_segments import MethodSegments, StoredSegments
 from o3drf_eval.export import MIN_MESH_POINTS, Segmented
+from o3drf_nerfstudio.point_cleanup import clean_points
 
 CLEANUP_MODES = ("off", "on")
 SURFACE_SPACING = 0.004
@@ -29,19 +30,8 @@ SURFACE_SPACING = 0.004
 MAX_SURFACE_SAMPLES = 2_000_000
 
 
-class CleanupUnavailable(RuntimeError):
-    """The per-query cleanup is not in this checkout."""
-
-
 def cleanup_keep_mask(points: np.ndarray) -> np.ndarray:
     """The per-query cleanup's keep mask (``o3drf_nerfstudio.point_cleanup.clean_points``, its defaults)."""
-    try:
-        from o3drf_nerfstudio.point_cleanup import clean_points
-    except ImportError as error:
-        raise CleanupUnavailable(
-            "the per-query cleanup (o3drf_nerfstudio.point_cleanup.clean_points) is not in this checkout: score "
-            "with --cleanup off, or on a checkout that has it"
-        ) from error
     keep = np.asarray(clean_points(points), dtype=bool).reshape(-1)
     if keep.shape[0] != len(points):
         raise ValueError(f"clean_points returned {keep.shape[0]} flags for {len(points)} points")

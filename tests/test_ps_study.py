@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import math
 import sys
-import types
 from pathlib import Path
 
 import cv2
@@ -24,7 +23,7 @@ import ps_study_jobs as jobs_module  # noqa: E402
 import ps_study_score  # noqa: E402
 import ps_study_storage as storage  # noqa: E402
 from ps_study_diagnostic import surface_distance  # noqa: E402
-from ps_study_jobs import Job, LayoutUnavailable, generate_layout, select_jobs, study_jobs  # noqa: E402
+from ps_study_jobs import Job, generate_layout, select_jobs, study_jobs  # noqa: E402
 from ps_study_train import TrainSettings, run_jobs  # noqa: E402
 
 from o3drf_eval.synthetic import generate_scene  # noqa: E402
@@ -72,15 +71,8 @@ def test_jobs_come_in_priority_order_with_paired_losses() -> None:
         study_jobs(layouts=["garden"])
 
 
-def test_room_layout_goes_through_the_generators_layout_argument(tmp_path: Path, monkeypatch) -> None:
+def test_each_layout_goes_through_the_generators_layout_argument(tmp_path: Path, monkeypatch) -> None:
     import o3drf_eval.synthetic as synthetic
-
-    def without_layout(out_dir, seed=0, num_views=64, width=160, height=120, overwrite=False):
-        raise AssertionError("the room must not be written as a tabletop")
-
-    monkeypatch.setattr(synthetic, "generate_scene", without_layout)
-    with pytest.raises(LayoutUnavailable, match="--layouts tabletop"):
-        generate_layout("room", tmp_path / "room", 0, 4, 32, 24)
 
     calls = []
 
@@ -188,17 +180,13 @@ def test_scoring_finds_exact_points_and_the_cleanup_hook_removes_strays(scene: P
     record = _fake_record(scene, "pointwise", 0, 0.5)
     work_dir = scene.parent.parent
 
-    with pytest.raises(ps_study_score.CleanupUnavailable, match="--cleanup off"):
-        monkeypatch.setitem(sys.modules, "o3drf_nerfstudio.point_cleanup", None)
-        ps_study_score.score_job(record, job_points, work_dir, ["on"], 0.01, 0.02)
-
     kept_sizes = []
 
     def clean_points(values):  # a stand-in with a hand-checkable answer: drop everything above z = 0.5
         kept_sizes.append(len(values))
         return values[:, 2] < 0.5
 
-    monkeypatch.setitem(sys.modules, "o3drf_nerfstudio.point_cleanup", types.SimpleNamespace(clean_points=clean_points))
+    monkeypatch.setattr(ps_study_score, "clean_points", clean_points)
     scored = ps_study_score.score_job(record, job_points, work_dir, ["off", "on"], 0.01, 0.02)
     off, on = scored["cleanup_off"]["per_class"], scored["cleanup_on"]["per_class"]
     assert on["red box"]["points"] == 3000 and off["red box"]["points"] == 3060
