@@ -55,6 +55,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--pitch", type=float, default=0.01, help="--score: volume F1 grid spacing (m)")
     parser.add_argument("--radius", type=float, default=0.02, help="--score: volume F1 match radius (m)")
     parser.add_argument("--out", type=Path, help="write the results as JSON to this path")
+    parser.add_argument("--scene-box-crop", choices=("on", "off"), default="on",
+                        help="bound both methods' 3D query by the dataparser's scene box, as o3drf-demo does for the "
+                             "tabletop (docs/DESIGN.md, \"The tabletop demo's query box\"); off: a room")  # fmt: skip
     return parser.parse_args(argv)
 
 
@@ -87,11 +90,14 @@ def train_splat(args: argparse.Namespace, nerf_config: Path, init: str, device: 
 # ------------------------------------------------------------------------------------------------ queries
 def query_classes(scene, classes: list[str], args: argparse.Namespace) -> tuple[dict, dict[str, ClassPoints]]:
     """Per class: how many pool points the query selects (before cleanup and cap) and what segment_many keeps."""
+    from o3drf_eval.demo_tabletop import scene_box_crop
+
     model = scene.model
     threshold = scene.default_threshold
     cameras = scene.pipeline.datamanager.train_dataset.cameras
+    crop = scene_box_crop(model) if args.scene_box_crop == "on" else None
     start = time.perf_counter()
-    segmented = scene.segment_many(classes, num_points=args.num_points, num_rays=args.num_rays, mesh=False)
+    segmented = scene.segment_many(classes, num_points=args.num_points, num_rays=args.num_rays, mesh=False, crop=crop)
     query_ms = (time.perf_counter() - start) * 1e3
     pool = model.query_pool(cameras, num_rays=args.num_rays, seed=0)
     raw = model.segment_queries(pool, classes, threshold=threshold, num_points=len(pool) + 1, cleanup=None)
@@ -156,6 +162,7 @@ def run(args: argparse.Namespace) -> dict:
     cameras = camera_centres(nerf)
     del nerf
     result["configs"] = {"nerf": str(nerf_config)}
+    save_so_far(args, result, cameras, methods)
     for init in args.init:
         start = time.perf_counter()
         splat_config = train_splat(args, nerf_config, init, device)
@@ -166,12 +173,19 @@ def run(args: argparse.Namespace) -> dict:
         result[name]["timings"] = splat_timings(splat, classes, args.repeats, device)
         result["configs"][name] = str(splat_config)
         del splat
-    if args.points_out is not None:
-        meta = {"scene": str(args.scene), "thresholds": {m: result[m]["threshold"] for m in methods}}
-        result["points_file_bytes"] = write_points_file(args.points_out, cameras, methods, meta)
+        save_so_far(args, result, cameras, methods)
     rows = [[name] + [result[m]["per_class"][name]["selected"] for m in methods] for name in classes]
     print_table("points selected per class (before cleanup and the cap)", ["class", *methods], rows)
     return result
+
+
+def save_so_far(args: argparse.Namespace, result: dict, cameras: np.ndarray, methods: dict) -> None:
+    """Write the points and the results of the methods done so far (a GPU call cut at its time limit keeps them)."""
+    if args.points_out is not None:
+        meta = {"scene": str(args.scene), "thresholds": {m: result[m]["threshold"] for m in methods}}
+        result["points_file_bytes"] = write_points_file(args.points_out, cameras, methods, meta)
+    if args.out is not None:
+        write_json(args.out, result)
 
 
 # -------------------------------------------------------------------------------------------------- score
