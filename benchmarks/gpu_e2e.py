@@ -79,12 +79,12 @@ def train_nerf(args: argparse.Namespace, device: torch.device) -> Path:
 
 
 def train_splat(args: argparse.Namespace, nerf_config: Path, init: str, device: torch.device) -> Path:
+    from o3drf_nerfstudio.training import train
     from o3drf_splat.training import splat_config_from_nerf
-    from o3drf_splat.training import train_splat as run
 
     config = splat_config_from_nerf(nerf_config, args.work / f"splat_{init}", args.splat_steps, args.num_gaussians,
                                     init_max_rays=args.init_max_rays, device=device.type, init_method=init)  # fmt: skip
-    return run(config)
+    return train(config)
 
 
 # ------------------------------------------------------------------------------------------------ queries

@@ -303,7 +303,8 @@ def segment_splat(
 ) -> dict:
     """o3drf-splat from the trained NeRF, queried the same way."""
     from o3drf_eval.export import LoadedScene
-    from o3drf_splat.training import splat_config_from_nerf, train_splat
+    from o3drf_nerfstudio.training import train
+    from o3drf_splat.training import splat_config_from_nerf
 
     steps = args.splat_steps if args.splat_steps is not None else (100 if small else 5000)
     num_gaussians = args.num_gaussians if args.num_gaussians is not None else (20_000 if small else 300_000)
@@ -317,7 +318,7 @@ def segment_splat(
         seed=args.seed,
     )
     with timer("splat_train"):
-        splat_config = train_splat(config)
+        splat_config = train(config)
     with timer("splat_query"):
         segments = segment_method(LoadedScene.load(splat_config), queries, args, 0, args.splat_threshold)
         save_segments(segments_file(out, "splat"), segments)

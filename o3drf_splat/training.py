@@ -6,7 +6,7 @@ import copy
 import dataclasses
 from pathlib import Path
 
-from o3drf_nerfstudio.training import configure_scripted_run, train
+from o3drf_nerfstudio.training import configure_scripted_run
 from o3drf_splat.pipeline import InitMethod
 from o3drf_splat.splat_config import O3DRFSplatTrainerConfig, o3drf_splat_config
 
@@ -28,8 +28,3 @@ def splat_config_from_nerf(
     config.pipeline.init_max_rays = init_max_rays
     config.pipeline.init_method = init_method
     return config
-
-
-train_splat = train
-"""``ns-train``'s main is the same call for both methods; the splat's callers (the demo, the GPU benchmark) name it
-so."""
