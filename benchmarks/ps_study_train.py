@@ -67,11 +67,17 @@ class TrainSettings:
     """Keep each job's nerfstudio run folder (checkpoints) under ``work_dir/runs``."""
 
 
-def _raw_segmentation(scene, queries: Sequence[str], settings: TrainSettings, seed: int) -> dict[str, object]:
+def _raw_segmentation(
+    scene, queries: Sequence[str], settings: TrainSettings, seed: int, layout: str
+) -> dict[str, object]:
     """``LoadedScene.segment_many`` without meshing and without the per-query cleanup (the score stage applies
-    it, on and off), on one surface pool for every query."""
+    it, on and off), on one surface pool for every query; the tabletop's query inside the scene box, as
+    ``o3drf-demo`` bounds it (``o3drf_eval.demo_tabletop``), the room's unbounded."""
+    from o3drf_eval.demo_tabletop import crops_to_scene_box, scene_box_crop
+
+    crop = scene_box_crop(scene.model) if crops_to_scene_box("auto", layout) else None
     return scene.segment_many(list(queries), threshold=settings.threshold, num_points=settings.num_points,
-                              num_rays=settings.num_rays, seed=seed, mesh=False, cleanup=False)  # fmt: skip
+                              num_rays=settings.num_rays, seed=seed, mesh=False, cleanup=False, crop=crop)  # fmt: skip
 
 
 def _heldout_views(scene, scene_root: Path, names: dict[int, str], limit: int) -> list[object]:
@@ -178,7 +184,7 @@ def run_job(job: Job, settings: TrainSettings, deadline: float) -> tuple:
         phase = time.perf_counter()
         scene = LoadedScene.load(config_path)
         classes = list(evaluated_classes(root))
-        segmented = _raw_segmentation(scene, classes, settings, job.seed)
+        segmented = _raw_segmentation(scene, classes, settings, job.seed, job.layout)
         timings["segment_s"] = time.perf_counter() - phase
         points = JobPoints.from_view_points({q: s.points for q, s in segmented.items()},
                                             {q: s.view_points for q, s in segmented.items()})  # fmt: skip

@@ -321,3 +321,27 @@ def test_every_stage_runs_on_the_cpu(scene: Path, tmp_path: Path) -> None:
     assert row["ratio_pointwise_over_rendered"] is None
     assert json.loads((tmp_path / "study.json").read_text()) == result
     assert "| tabletop / realistic / cleanup off |" in (tmp_path / "study.md").read_text()
+
+
+def test_the_tabletop_query_is_bounded_by_the_scene_box_and_the_room_query_is_not() -> None:
+    """As o3drf-demo bounds them: the crop handed to segment_many is the model's aabb (centre and sides worked from
+    its corners here), for the tabletop only, and nothing is cleaned or meshed."""
+    import types
+
+    from ps_study_train import _raw_segmentation
+
+    calls = []
+    scene = types.SimpleNamespace(
+        model=types.SimpleNamespace(
+            scene_box=types.SimpleNamespace(aabb=torch.tensor([[-1.0, -2.0, 0.0], [3.0, 2.0, 1.0]]))
+        ),
+        segment_many=lambda queries, **kwargs: calls.append(kwargs) or {},
+    )
+    settings = TrainSettings(work_dir=Path("unused"))
+    _raw_segmentation(scene, ["red box"], settings, 0, "tabletop")
+    _raw_segmentation(scene, ["wall"], settings, 0, "room")
+    tabletop, room = calls
+    assert tabletop["crop"].center == (1.0, 0.0, 0.5) and tabletop["crop"].scale == (4.0, 4.0, 1.0)
+    assert tabletop["crop"].rotation == (0.0, 0.0, 0.0)
+    assert room["crop"] is None
+    assert tabletop["cleanup"] is False and tabletop["mesh"] is False
