@@ -94,12 +94,11 @@ def query_classes(scene, classes: list[str], args: argparse.Namespace) -> tuple[
 
     model = scene.model
     threshold = scene.default_threshold
-    cameras = scene.pipeline.datamanager.train_dataset.cameras
     crop = scene_box_crop(model) if args.scene_box_crop == "on" else None
     start = time.perf_counter()
     segmented = scene.segment_many(classes, num_points=args.num_points, num_rays=args.num_rays, mesh=False, crop=crop)
     query_ms = (time.perf_counter() - start) * 1e3
-    pool = model.query_pool(cameras, num_rays=args.num_rays, seed=0)
+    pool = scene._pool(args.num_rays, 0, crop)  # the pool segment_many just used (computed once, same crop)
     raw = model.segment_queries(pool, classes, threshold=threshold, num_points=len(pool) + 1, cleanup=None)
     counts = {name: {"selected": len(raw[name]), "kept": len(segmented[name].points),
                      "meshed": 0 if segmented[name].mesh_points is None else len(segmented[name].mesh_points)}
