@@ -17,7 +17,7 @@ import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Literal, Protocol
+from typing import ClassVar, Literal, Protocol
 
 import numpy as np
 from jaxtyping import Bool, Float
@@ -240,78 +240,90 @@ def _evaluate(
     return Scene2DScore(title, scene, model.method, threshold, samples), write(samples, complete=True)
 
 
-def _evaluate_and_summarise(
-    dataset: Literal["lerf", "3dovs"],
-    title: str,
-    scene: str,
-    command: LerfCommand | OVS3DCommand,
-    views: Sequence[LabelledView],
-    paper: dict[str, dict[str, tuple[float, float]]],
-) -> int:
-    """A 2D command's scoring and printed summary; its exit status (2 with the message on bad input)."""
-    try:
-        score, report = _evaluate(dataset, title, scene, command.load_config, views, command.threshold, command.out)
-    except MissingInputError as error:
-        return fail(str(error))
-    _print_summary(score, paper, report)
-    return 0
-
-
 @dataclass(kw_only=True)
-class LerfCommand:
-    """mIoU / mAP of a trained model on one LERF scene, against LERF-OVS (LangSplat format) masks."""
+class _Command2D:
+    """What both 2D commands share: the run, the report's scene name, the threshold and the report folder; ``main``
+    checks the run, reads the dataset's labelled views (``_views``), scores them and prints the summary."""
 
     load_config: Path
     """config.yml of the run trained on the scene."""
-    labels_root: Path
-    """The scene's label folder: label/<scene>/frame_XXXXX.json (the frame names are the image stems)."""
     scene: str | None = None
-    """Scene name for the report (default: the label folder's name)."""
+    """Scene name for the report (default: the name of the dataset folder given)."""
     threshold: float | None = None
-    """Relevancy threshold in (0, 1); default: the paper's for LERF (0.6 for both o3drf models)."""
+    """Relevancy threshold in (0, 1); default: the paper's for the dataset (LERF 0.6, 3D-OVS 0.55)."""
     out: Path | None = None
     """Report folder (default: <run folder>/eval)."""
 
+    dataset: ClassVar[Literal["lerf", "3dovs"]]
+    title: ClassVar[str]
+    paper: ClassVar[dict[str, dict[str, tuple[float, float]]]]
+
+    def _dataset_root(self) -> Path:
+        raise NotImplementedError
+
+    def _views(self) -> list[LabelledView]:
+        """The labelled views; raises ``MissingInputError``, ``FileNotFoundError`` or ``ValueError`` on bad input."""
+        raise NotImplementedError
+
     def main(self) -> int:
+        """The exit status: 0, or 2 with the message on bad input."""
         try:
             require_file(self.load_config, "nerfstudio config (--load-config)")
-            require_dir(self.labels_root, "LERF-OVS label folder (--labels-root, label/<scene>/)")
-            frames = read_lerf_labels(self.labels_root)
+            views = self._views()
         except (MissingInputError, FileNotFoundError, ValueError) as error:
             return fail(str(error))
-        views = [LabelledView(frame.image_name, frame.masks) for frame in frames if frame.masks]
         if not views:
-            return fail(f"the label files in {self.labels_root} hold no objects")
-        scene = self.scene or self.labels_root.name
-        return _evaluate_and_summarise("lerf", "LERF", scene, self, views, LERF_MIOU_MAP)
+            return fail(f"the labels in {self._dataset_root()} hold no objects")
+        scene = self.scene or self._dataset_root().name
+        try:
+            score, report = _evaluate(
+                self.dataset, self.title, scene, self.load_config, views, self.threshold, self.out
+            )
+        except MissingInputError as error:
+            return fail(str(error))
+        _print_summary(score, self.paper, report)
+        return 0
 
 
 @dataclass(kw_only=True)
-class OVS3DCommand:
-    """mIoU / mAP of a trained model on one 3D-OVS scene (segmentations/<view>/<class>.png)."""
+class LerfCommand(_Command2D):
+    """mIoU / mAP of a trained model on one LERF scene, against LERF-OVS (LangSplat format) masks."""
 
-    load_config: Path
-    """config.yml of the run trained on the scene (ovs3d-data holds the labelled views out by default)."""
+    labels_root: Path
+    """The scene's label folder: label/<scene>/frame_XXXXX.json (the frame names are the image stems)."""
+
+    dataset = "lerf"
+    title = "LERF"
+    paper = LERF_MIOU_MAP
+
+    def _dataset_root(self) -> Path:
+        return self.labels_root
+
+    def _views(self) -> list[LabelledView]:
+        require_dir(self.labels_root, "LERF-OVS label folder (--labels-root, label/<scene>/)")
+        frames = read_lerf_labels(self.labels_root)
+        return [LabelledView(frame.image_name, frame.masks) for frame in frames if frame.masks]
+
+
+@dataclass(kw_only=True)
+class OVS3DCommand(_Command2D):
+    """mIoU / mAP of a trained model on one 3D-OVS scene (segmentations/<view>/<class>.png); ovs3d-data holds the
+    labelled views out of training by default."""
+
     scene_root: Path
     """The scene folder: images/, poses_bounds.npy, segmentations/classes.txt and segmentations/<view>/."""
     images_folder: str = "images"
     """Image folder whose sorted list the view numbers index (the one the model was trained on)."""
-    scene: str | None = None
-    """Scene name for the report (default: the scene folder's name)."""
-    threshold: float | None = None
-    """Relevancy threshold in (0, 1); default: the paper's for 3D-OVS (0.55 for both o3drf models)."""
-    out: Path | None = None
-    """Report folder (default: <run folder>/eval)."""
 
-    def main(self) -> int:
-        try:
-            require_file(self.load_config, "nerfstudio config (--load-config)")
-            require_dir(self.scene_root, "3D-OVS scene folder (--scene-root)")
-            views = [
-                LabelledView(view.image_name, view.masks)
-                for view in read_ovs3d_views(self.scene_root, self.images_folder)
-            ]
-        except (MissingInputError, FileNotFoundError, ValueError) as error:
-            return fail(str(error))
-        scene = self.scene or self.scene_root.name
-        return _evaluate_and_summarise("3dovs", "3D-OVS", scene, self, views, OVS3D_MIOU_MAP)
+    dataset = "3dovs"
+    title = "3D-OVS"
+    paper = OVS3D_MIOU_MAP
+
+    def _dataset_root(self) -> Path:
+        return self.scene_root
+
+    def _views(self) -> list[LabelledView]:
+        require_dir(self.scene_root, "3D-OVS scene folder (--scene-root)")
+        return [
+            LabelledView(view.image_name, view.masks) for view in read_ovs3d_views(self.scene_root, self.images_folder)
+        ]

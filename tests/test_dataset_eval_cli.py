@@ -18,7 +18,7 @@ from o3drf_eval.cli import COMMANDS
 from o3drf_eval.export import LoadedScene, Segmented
 from o3drf_eval.volume import volume_f1
 from tests.fakes import assert_same_parameters
-from tests.test_datasets_2d import write_lerf_fixture, write_ovs3d_fixture
+from tests.test_datasets_2d import lerf_label, write_lerf_fixture, write_ovs3d_fixture
 from tests.test_datasets_replica import write_semantic_ply
 
 PITCH, RADIUS = 0.02, 0.02
@@ -365,6 +365,17 @@ def test_2d_missing_inputs_are_clear_errors(tmp_path, monkeypatch, capsys):
 
     assert run_cli("3dovs", "--load-config", str(tmp_path / "nope.yml"), "--scene-root", str(tmp_path / "bed")) == 2
     assert "nerfstudio config (--load-config) not found" in capsys.readouterr().err
+
+
+def test_2d_labels_without_objects_are_refused_before_loading(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(eval2d, "load_scene", lambda path: pytest.fail("must not load a model"))
+    config = touch(tmp_path / "run" / "config.yml")
+    labels = tmp_path / "label" / "empty"
+    labels.mkdir(parents=True)
+    (labels / "frame_00001.json").write_text(json.dumps(lerf_label("frame_00001.jpg", [])))
+
+    assert run_cli("lerf", "--load-config", str(config), "--labels-root", str(labels)) == 2
+    assert f"the labels in {labels} hold no objects" in capsys.readouterr().err
 
 
 def test_replica_empty_and_misplaced_predictions_score_zero_with_a_note(tmp_path, monkeypatch):
