@@ -258,23 +258,21 @@ class _Command2D:
     title: ClassVar[str]
     paper: ClassVar[dict[str, dict[str, tuple[float, float]]]]
 
-    def _dataset_root(self) -> Path:
-        raise NotImplementedError
-
-    def _views(self) -> list[LabelledView]:
-        """The labelled views; raises ``MissingInputError``, ``FileNotFoundError`` or ``ValueError`` on bad input."""
+    def _views(self) -> tuple[Path, list[LabelledView]]:
+        """The dataset folder given and its labelled views; raises ``MissingInputError``, ``FileNotFoundError`` or
+        ``ValueError`` on bad input."""
         raise NotImplementedError
 
     def main(self) -> int:
         """The exit status: 0, or 2 with the message on bad input."""
         try:
             require_file(self.load_config, "nerfstudio config (--load-config)")
-            views = self._views()
+            root, views = self._views()
         except (MissingInputError, FileNotFoundError, ValueError) as error:
             return fail(str(error))
         if not views:
-            return fail(f"the labels in {self._dataset_root()} hold no objects")
-        scene = self.scene or self._dataset_root().name
+            return fail(f"the labels in {root} hold no objects")
+        scene = self.scene or root.name
         try:
             score, report = _evaluate(
                 self.dataset, self.title, scene, self.load_config, views, self.threshold, self.out
@@ -296,13 +294,10 @@ class LerfCommand(_Command2D):
     title = "LERF"
     paper = LERF_MIOU_MAP
 
-    def _dataset_root(self) -> Path:
-        return self.labels_root
-
-    def _views(self) -> list[LabelledView]:
+    def _views(self) -> tuple[Path, list[LabelledView]]:
         require_dir(self.labels_root, "LERF-OVS label folder (--labels-root, label/<scene>/)")
         frames = read_lerf_labels(self.labels_root)
-        return [LabelledView(frame.image_name, frame.masks) for frame in frames if frame.masks]
+        return self.labels_root, [LabelledView(frame.image_name, frame.masks) for frame in frames if frame.masks]
 
 
 @dataclass(kw_only=True)
@@ -319,11 +314,7 @@ class OVS3DCommand(_Command2D):
     title = "3D-OVS"
     paper = OVS3D_MIOU_MAP
 
-    def _dataset_root(self) -> Path:
-        return self.scene_root
-
-    def _views(self) -> list[LabelledView]:
+    def _views(self) -> tuple[Path, list[LabelledView]]:
         require_dir(self.scene_root, "3D-OVS scene folder (--scene-root)")
-        return [
-            LabelledView(view.image_name, view.masks) for view in read_ovs3d_views(self.scene_root, self.images_folder)
-        ]
+        views = read_ovs3d_views(self.scene_root, self.images_folder)
+        return self.scene_root, [LabelledView(view.image_name, view.masks) for view in views]
