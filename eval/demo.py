@@ -94,6 +94,9 @@ class DemoArgs:
     """Weight of the depth loss on the scene's depth maps (--pipeline.model.depth-loss-mult: RGB-D input); 0 is
     the paper's RGB-only training. Default: 0.01 for the room (RGB alone left its surfaces metres off in the CPU
     config; DESIGN.md, "The room"), 0 for the tabletop."""
+    background_label: str | None = None
+    """Label the background (what no object covers: the tabletop's sky) as one more class with this name, as SAM +
+    CLIP would (--pipeline.backends.label-segmenter.background-label); None leaves it without a target."""
     language_loss: Literal["pointwise", "rendered"] = "pointwise"
     """pointwise: the paper's loss on 3D samples; rendered: LERF's loss on rendered features."""
     threshold: float = PAPER_NERF_THRESHOLD
@@ -259,6 +262,7 @@ def segment(args: DemoArgs, out: Path, device: str) -> dict:
             seed=args.seed,
             data_format="replica" if room else "nerfstudio",
             depth_loss_mult=depth_loss_mult,
+            background_label=args.background_label,
         )
         with timer("train"):
             config_path = train(config)

@@ -29,12 +29,14 @@ def synthetic_config(
     seed: int = 42,
     data_format: DataFormat = "nerfstudio",
     depth_loss_mult: float = 0.0,
+    background_label: str | None = None,
 ) -> TrainerConfig:
     """o3drf-nerf (``small``: o3drf-nerf-small's recipe) on a synthetic scene with the label backends (no weights).
 
     ``data_format`` picks the dataparser: ``nerfstudio`` reads ``transforms.json``, ``replica`` is
     ``replica-data`` on the room's Replica files (what ``ns-train ... replica-data --data <scene>`` runs).
     ``depth_loss_mult`` > 0 adds the depth loss on the scene's depth maps (RGB-D input; 0 is the paper's).
+    ``background_label`` names the background's mask (``LabelSegmenterConfig.background_label``; None: no mask).
     Every path in the config is absolute, so the saved ``config.yml`` works from any working directory.
     """
     data, output_dir = Path(data).resolve(), Path(output_dir).resolve()
@@ -61,6 +63,7 @@ def synthetic_config(
     backends.image_text_encoder = "labels"
     backends.dense_features = "none"
     backends.label_encoder.embedding_dim = embedding_dim
+    backends.label_segmenter.background_label = background_label
     model = pipeline.model
     model.language_loss = language_loss  # type: ignore[assignment]
     model.camera_optimizer.mode = "off"  # poses are exact

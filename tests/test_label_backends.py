@@ -123,6 +123,26 @@ def test_segmenter_returns_one_mask_per_present_id_with_its_name(tmp_path: Path)
     assert np.array_equal(segmentation.masks, np.stack([expected_box, expected_marble]))
 
 
+def test_segmenter_background_label_adds_the_uncovered_pixels_last_and_keys_the_cache(tmp_path: Path) -> None:
+    instance = np.array([[0, 0, 2, 2, 2], [5, 0, 2, 2, 2], [5, 5, 0, 0, 0], [0, 0, 0, 0, 5]], dtype=np.uint16)
+    image_path = _write_hand_made_scene(tmp_path / "scene", instance)
+    plain = LabelSegmenterConfig(scene_root=tmp_path / "scene").setup()
+    sky = LabelSegmenterConfig(scene_root=tmp_path / "scene", background_label="sky").setup()
+    segmentation = sky.segment(np.zeros((4, 5, 3), dtype=np.uint8), image_path)
+    assert segmentation.labels == ["red box", "marble", "sky"]
+    expected_sky = np.array([[1, 1, 0, 0, 0], [0, 1, 0, 0, 0], [0, 0, 1, 1, 1], [1, 1, 1, 1, 0]], dtype=bool)
+    assert np.array_equal(segmentation.masks[2], expected_sky)
+    assert "background_label" not in plain.settings()  # unset: the key of runs before the option is unchanged
+    assert sky.cache_key() != plain.cache_key()
+    # A map every pixel of which is an object has no background mask.
+    cv2.imwrite(str(tmp_path / "scene" / "instances" / "frame_00000.png"), np.full((4, 5), 2, dtype=np.uint16))
+    assert sky.segment(np.zeros((4, 5, 3), dtype=np.uint8), image_path).labels == ["red box"]
+    clash = LabelSegmenterConfig(scene_root=tmp_path / "scene", background_label="Red-Box").setup()
+    cv2.imwrite(str(tmp_path / "scene" / "instances" / "frame_00000.png"), instance)
+    with pytest.raises(ValueError, match="also a class"):
+        clash.segment(np.zeros((4, 5, 3), dtype=np.uint8), image_path)
+
+
 def test_segmenter_settings_hash_the_labels(tmp_path: Path) -> None:
     root = tmp_path / "scene"
     _write_hand_made_scene(root, np.zeros((2, 2), dtype=np.uint16))

@@ -118,6 +118,10 @@ class LabelSegmenterConfig(InstantiateConfig):
     """Realistic supervision: chance that an object also gets a part mask in a view (a smaller, extra mask)."""
     part_area_fraction: tuple[float, float] = (0.2, 0.5)
     """Realistic supervision: a part mask holds this share of its object's pixels, drawn uniformly."""
+    background_label: str | None = None
+    """Give the background (instance id 0: what no object covers, e.g. the tabletop's sky) one more mask with this
+    class name, as SAM's automatic generator masks background regions too and CLIP embeds them. None: background
+    pixels carry no target, and the language field is unsupervised on whatever geometry the NeRF builds there."""
 
     def mask_errors(self) -> MaskErrors:
         return MaskErrors(
@@ -135,8 +139,9 @@ class LabelSegmenter(Segmenter):
     """Reads the rendered instance map of an image and returns one mask per instance id present, with its name.
 
     A ground-truth stand-in for SAM on synthetic data, not a vision model: the masks are exact, one per object,
-    background (id 0) excluded. Masks are ordered by instance id. With realistic supervision they then get
-    SAM-like errors (``label_masks.imperfect_masks``) and merged or part masks carry a ``RegionLabel`` text.
+    background (id 0) excluded unless ``background_label`` names it. Masks are ordered by instance id, the background's
+    last. With realistic supervision they then get SAM-like errors (``label_masks.imperfect_masks``) and merged or
+    part masks carry a ``RegionLabel`` text.
     """
 
     def __init__(self, config: LabelSegmenterConfig, device: str = "cpu") -> None:
@@ -171,6 +176,8 @@ class LabelSegmenter(Segmenter):
         else:
             settings["instances_sha256"] = _sha256_of_folder(root / INSTANCES_FOLDER)
         settings["supervision"] = "realistic" if self.realistic else "clean"
+        if self.config.background_label is not None:  # absent when unset: the caches of earlier runs stay valid
+            settings["background_label"] = normalise_class_name(self.config.background_label)
         if self.realistic:
             settings["seed"] = self.config.seed
             settings["errors"] = asdict(self.errors)
@@ -211,6 +218,14 @@ class LabelSegmenter(Segmenter):
             raise ValueError(f"instance ids {unknown} in '{instance_path}' are not in '{root / LABELS_FILE}'")
         masks = np.stack([instance == i for i in ids]) if ids else np.zeros((0, *instance.shape), dtype=bool)
         labels = [names[i] for i in ids]
+        background = instance == 0
+        if self.config.background_label is not None and background.any():
+            if normalise_class_name(self.config.background_label) in {normalise_class_name(n) for n in names.values()}:
+                raise ValueError(
+                    f"background label {self.config.background_label!r} is also a class in '{root / LABELS_FILE}'"
+                )
+            masks = np.concatenate([masks, background[None]])
+            labels.append(self.config.background_label)
         if not self.realistic:
             return Segmentation(masks=masks, labels=labels)
         rng = image_rng(self.config.seed, image, "label-segmenter")
