@@ -94,9 +94,10 @@ class DemoArgs:
     """Weight of the depth loss on the scene's depth maps (--pipeline.model.depth-loss-mult: RGB-D input); 0 is
     the paper's RGB-only training. Default: 0.01 for the room (RGB alone left its surfaces metres off in the CPU
     config; DESIGN.md, "The room"), 0 for the tabletop."""
-    background_label: str | None = None
-    """Label the background (what no object covers: the tabletop's sky) as one more class with this name, as SAM +
-    CLIP would (--pipeline.backends.label-segmenter.background-label); None leaves it without a target."""
+    background_label: str | None = "sky"
+    """Label the background (what no object covers: the tabletop's sky; the room's views have none) as one more class
+    with this name, as SAM + CLIP would (--pipeline.backends.label-segmenter.background-label). It keeps the objects'
+    labels off the opaque sky the NeRF builds (BENCHMARKS.md, "The background label"). None: no target there."""
     language_loss: Literal["pointwise", "rendered"] = "pointwise"
     """pointwise: the paper's loss on 3D samples; rendered: LERF's loss on rendered features."""
     threshold: float = PAPER_NERF_THRESHOLD

@@ -128,6 +128,9 @@ def test_synthetic_config_trains_the_small_recipe_with_absolute_paths(tmp_path, 
     for path in (config.output_dir, config.pipeline.datamanager.data, config.pipeline.datamanager.dataparser.data):
         assert path.is_absolute() and path.parent == tmp_path
     assert os.path.isabs(config.get_base_dir())
+    assert config.pipeline.backends.label_segmenter.background_label is None  # the plain ground-truth stand-in
+    sky = synthetic_config(Path("scene"), Path("outputs"), steps=80, background_label="sky")
+    assert sky.pipeline.backends.label_segmenter.background_label == "sky"
 
 
 def test_scripted_runs_of_both_methods_save_at_the_end_and_never_evaluate(tmp_path, monkeypatch) -> None:
