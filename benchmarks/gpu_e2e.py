@@ -47,6 +47,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--num-rays", type=int, default=1 << 20, help="rays of the NeRF's 3D-query pool")
     parser.add_argument("--num-points", type=int, default=PAPER_NUM_POINTS, help="at most this many points per class")
     parser.add_argument("--embedding-dim", type=int, default=512, help="label embedding width (CLIP's: 512)")
+    parser.add_argument("--background-label", default="sky",
+                        help="the background's class name, as o3drf-demo's (None: no background mask)")  # fmt: skip
     parser.add_argument("--bottleneck", type=int, default=31,
                         help="language_bottleneck_dim of the NeRF (31: the exact subspace is 32-d, one gsplat pass; "
                              "0: the paper's head)")  # fmt: skip
@@ -71,8 +73,9 @@ def train_nerf(args: argparse.Namespace, device: torch.device) -> Path:
     from o3drf_nerfstudio.training import synthetic_config, train
 
     small = device.type == "cpu"
+    background = None if args.background_label == "None" else args.background_label
     config = synthetic_config(args.scene, args.work / "nerf", steps=args.nerf_steps, device=device.type, small=small,
-                              embedding_dim=args.embedding_dim)  # fmt: skip
+                              embedding_dim=args.embedding_dim, background_label=background)  # fmt: skip
     config.pipeline.model.implementation = "torch"
     config.pipeline.model.language_bottleneck_dim = args.bottleneck
     return train(config)

@@ -56,6 +56,8 @@ class TrainSettings:
     language_bottleneck_dim: int = 0
     """The language head's bottleneck (0: the paper's head); a run per width, scored as its own study."""
     rays_per_batch: int | None = None
+    background_label: str | None = "sky"
+    """The background's mask (``LabelSegmenterConfig.background_label``), as the demo labels it; None: no target."""
     device: str = "cuda"
     num_rays: int = 1 << 19
     """Rays of the surface pool the 3D query scores."""
@@ -167,7 +169,8 @@ def run_job(job: Job, settings: TrainSettings, deadline: float) -> tuple:
         config = synthetic_config(root, run_dir, steps=settings.steps, device=settings.device, small=small,
                                   embedding_dim=settings.embedding_dim, language_loss=job.loss,
                                   rays_per_batch=settings.rays_per_batch, seed=job.seed,
-                                  data_format="replica" if job.layout == "room" else "nerfstudio")  # fmt: skip
+                                  data_format="replica" if job.layout == "room" else "nerfstudio",
+                                  background_label=settings.background_label)  # fmt: skip
         config.pipeline.model.implementation = settings.implementation  # type: ignore[assignment]
         config.pipeline.model.language_bottleneck_dim = settings.language_bottleneck_dim
         backends = config.pipeline.backends
