@@ -15,6 +15,7 @@ import multiprocessing
 import os
 import shutil
 import sys
+import tempfile
 import time
 import traceback
 from collections.abc import Sequence
@@ -66,7 +67,16 @@ class TrainSettings:
     diagnostic_rays: int = 4096
     max_heldout_views: int = 16
     keep_runs: bool = False
-    """Keep each job's nerfstudio run folder (checkpoints) under ``work_dir/runs``."""
+    """Keep each job's nerfstudio run folder (checkpoints) under ``work_dir/runs`` (its path in the job's record)."""
+
+
+def job_run_dir(work_dir: Path, job_name: str) -> Path:
+    """A new folder under ``work_dir/runs`` for one job's nerfstudio run, unique to this call: two ``train`` calls
+    on one work dir (say the paper head and a bottleneck, started together) run jobs of the same name, and with a
+    shared folder nerfstudio's second-resolution timestamps collide and one call's cleanup deletes the other's run."""
+    runs = Path(work_dir) / "runs"
+    runs.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=f"{job_name}-", dir=runs))
 
 
 def _raw_segmentation(
@@ -149,6 +159,7 @@ def run_job(job: Job, settings: TrainSettings, deadline: float) -> tuple:
         return {**record, "status": "skipped", "reason": "not started before the deadline"}, None
     start = time.perf_counter()
     timings: dict[str, float] = {}
+    run_dir: Path | None = None
     try:
         import torch
 
@@ -165,7 +176,8 @@ def run_job(job: Job, settings: TrainSettings, deadline: float) -> tuple:
         if not (root / "scene.json").is_file():
             raise FileNotFoundError(f"no scene at '{root}': run the study's `prepare` stage with the same --work-dir")
         small = settings.model == "small"
-        run_dir = Path(settings.work_dir) / "runs" / job.name
+        run_dir = job_run_dir(settings.work_dir, job.name)
+        record["run_dir"] = str(run_dir)
         config = synthetic_config(root, run_dir, steps=settings.steps, device=settings.device, small=small,
                                   embedding_dim=settings.embedding_dim, language_loss=job.loss,
                                   rays_per_batch=settings.rays_per_batch, seed=job.seed,
@@ -215,8 +227,8 @@ def run_job(job: Job, settings: TrainSettings, deadline: float) -> tuple:
         points = None
     finally:
         _close_nerfstudio_writers()
-        if not settings.keep_runs:
-            shutil.rmtree(Path(settings.work_dir) / "runs" / job.name, ignore_errors=True)
+        if not settings.keep_runs and run_dir is not None:
+            shutil.rmtree(run_dir, ignore_errors=True)
     timings["total_s"] = time.perf_counter() - start
     record["timings"] = timings
     return as_json_ready(record), (points if record["status"] == "done" else None)

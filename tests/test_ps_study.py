@@ -24,7 +24,7 @@ import ps_study_score  # noqa: E402
 import ps_study_storage as storage  # noqa: E402
 from ps_study_diagnostic import surface_distance  # noqa: E402
 from ps_study_jobs import Job, generate_layout, select_jobs, study_jobs  # noqa: E402
-from ps_study_train import TrainSettings, run_jobs  # noqa: E402
+from ps_study_train import TrainSettings, job_run_dir, run_jobs  # noqa: E402
 
 from o3drf_eval.synthetic import generate_scene  # noqa: E402
 
@@ -249,6 +249,15 @@ def test_jobs_not_started_before_the_deadline_are_recorded_as_skipped(tmp_path: 
     assert [j["status"] for j in summary["jobs"]] == ["skipped", "skipped"]
 
 
+def test_two_train_calls_on_one_work_dir_get_separate_run_folders(tmp_path: Path) -> None:
+    """Seen on the GPU: a paper-head and a bottleneck call started together ran jobs of one name in one folder; the
+    nerfstudio timestamps collided and one call's cleanup deleted the other's run (FileNotFoundError)."""
+    first, second = (job_run_dir(tmp_path, "tabletop-clean-pointwise-seed2") for _ in range(2))
+    assert first != second and first.is_dir() and second.is_dir()
+    assert first.parent == second.parent == tmp_path / "runs"
+    assert first.name.startswith("tabletop-clean-pointwise-seed2-")
+
+
 def test_every_stage_runs_on_the_cpu(scene: Path, tmp_path: Path) -> None:
     work = scene.parent.parent
     out = tmp_path / "out"
@@ -299,6 +308,9 @@ def test_every_stage_runs_on_the_cpu(scene: Path, tmp_path: Path) -> None:
     assert record["heldout_2d"]["samples"] == len(present)
     assert record["diagnostic"]["settings"]["num_rays"] == 128
     assert set(record["num_points"]) == set(jobs_module.evaluated_classes(scene))
+    run_dir = Path(record["run_dir"])  # the job's own folder, removed once its results are written (no --keep-runs)
+    assert run_dir.parent == work / "runs" and run_dir.name.startswith(record["name"] + "-")
+    assert not run_dir.exists()
 
     result = ablation_ps_loss.main(
         [
