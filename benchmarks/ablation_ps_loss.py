@@ -87,8 +87,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     _add_job_selection(train)
     train.add_argument("--jobs", default=None, help="indices into the priority order: '0-11', '12-', '3,5'")
     train.add_argument("--workers", type=int, default=4,
-                       help="concurrent jobs on the one GPU (0: one after another in this process); a full-size job "
-                            "peaks near 16 GiB, so keep workers x 16 GiB under the card's memory")  # fmt: skip
+                       help="concurrent jobs on the one GPU (0: one after another in this process)")  # fmt: skip
     train.add_argument("--deadline", type=float, default=420.0, help="seconds after which no job starts")
     train.add_argument("--bundles", type=int, default=7, help="result files besides study_jobs.json (<= 7)")
     train.add_argument("--dry-run", action="store_true", help="list the selected jobs in order and stop")

@@ -185,6 +185,9 @@ def run_job(job: Job, settings: TrainSettings, deadline: float) -> tuple:
                                   background_label=settings.background_label)  # fmt: skip
         config.pipeline.model.implementation = settings.implementation  # type: ignore[assignment]
         config.pipeline.model.language_bottleneck_dim = settings.language_bottleneck_dim
+        # The held-out views render in chunks of this many rays; nerfacto's 2^15 made each full-size job peak near
+        # 16 GiB there (8 jobs ran an H100 out of memory), 2^13 keeps several jobs on one card.
+        config.pipeline.model.eval_num_rays_per_chunk = min(config.pipeline.model.eval_num_rays_per_chunk, 1 << 13)
         backends = config.pipeline.backends
         backends.label_supervision = job.supervision  # type: ignore[assignment]
         backends.label_segmenter.seed = backends.label_encoder.seed = job.seed
