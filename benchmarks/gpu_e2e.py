@@ -194,7 +194,7 @@ def save_so_far(args: argparse.Namespace, result: dict, cameras: np.ndarray, met
 def score(args: argparse.Namespace) -> dict:
     """Mesh every class's mesh input as segment_many does and score it against the scene's GT mesh."""
     from o3drf_eval.export import MIN_MESH_POINTS
-    from o3drf_eval.meshing import poisson_mesh
+    from o3drf_eval.meshing import export_mesh
     from o3drf_eval.volume import volume_f1
 
     header, methods = read_points_file(args.score)
@@ -208,7 +208,7 @@ def score(args: argparse.Namespace) -> dict:
             if found.mesh_points is None or len(found.points) < MIN_MESH_POINTS:
                 per_class[name] = {"precision": 0.0, "recall": 0.0, "f1": 0.0, "points": len(found.points)}
                 continue
-            mesh = poisson_mesh(found.mesh_points, view_points=found.mesh_view_points)
+            mesh = export_mesh("nerf" if method == "nerf" else "splat", found.mesh_points, found.mesh_view_points)
             f1 = volume_f1(mesh, gt[name], pitch=args.pitch, radius=args.radius)
             per_class[name] = {"precision": float(f1.precision), "recall": float(f1.recall), "f1": float(f1.f1),
                                "points": len(found.points)}  # fmt: skip

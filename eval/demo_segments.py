@@ -142,7 +142,7 @@ class StoredSegments:
         """The threshold, point cap, rays, seed and cleanup were applied when the points were segmented; the
         arguments are the evaluator's and are ignored. A query that was not segmented is an error."""
         del threshold, num_points, num_rays, seed, cleanup
-        from o3drf_eval.meshing import poisson_mesh  # open3d: the scoring half only
+        from o3drf_eval.meshing import export_mesh  # open3d: the scoring half only
 
         missing = [query for query in queries if query not in self.segments.parts]
         if missing:
@@ -155,7 +155,7 @@ class StoredSegments:
             part = self.segments.parts[query]
             surface = None
             if mesh and part.mesh_points is not None:
-                surface = poisson_mesh(part.mesh_points, view_points=part.mesh_view_points)
+                surface = export_mesh(self.method, part.mesh_points, part.mesh_view_points)
             result[query] = Segmented(
                 part.query,
                 part.threshold,

@@ -24,7 +24,7 @@ from rich.progress import track
 from o3drf_eval.atomic import write_bytes_atomic
 from o3drf_eval.export_files import mesh_path, points_path, write_manifest
 from o3drf_eval.frames import DataparserTransform, to_original_frame
-from o3drf_eval.meshing import poisson_mesh, write_points_ply
+from o3drf_eval.meshing import export_mesh, write_points_ply
 from o3drf_eval.reports import MissingInputError, check_output_dir, check_segmentation_numbers
 from o3drf_nerfstudio.paper_constants import PAPER_NUM_POINTS, paper_threshold
 from o3drf_nerfstudio.point_cleanup import CleanupConfig
@@ -217,7 +217,7 @@ class LoadedScene:
                 source = self.model.mesh_input(part, num_points, seed)
                 mesh_points = self._to_original(source.points.numpy())
                 mesh_view_points = self._to_original(source.origins.numpy())
-                surface = poisson_mesh(mesh_points, view_points=mesh_view_points) if mesh else None
+                surface = export_mesh(self.method, mesh_points, mesh_view_points) if mesh else None
             colors = part.colors.numpy().clip(0, 1)
             result[query] = Segmented(
                 query, threshold, points.astype(np.float32), colors, view_points, surface, mesh_points, mesh_view_points

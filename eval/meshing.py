@@ -20,6 +20,22 @@ from plyfile import PlyData, PlyElement
 from o3drf_eval.atomic import write_bytes_atomic
 
 MIN_POISSON_POINTS = 4
+
+
+class PoissonSettings(NamedTuple):
+    """The two knobs of :func:`poisson_mesh` an export protocol fixes."""
+
+    depth: int
+    density_quantile: float
+
+
+NERFSTUDIO_POISSON = PoissonSettings(depth=9, density_quantile=0.1)
+"""``ns-export poisson``'s settings (nerfstudio 1.1.5, ``scripts/exporter.py``): the paper exported its NeRF meshes
+with nerfstudio, so o3drf-nerf's export protocol uses them; they are also :func:`poisson_mesh`'s defaults."""
+SPLAT_POISSON = PoissonSettings(depth=8, density_quantile=0.05)
+"""The 3DGS export protocol's (the paper meshed 3DGS with SuGaR, no pip dependency): on the ellipsoid samples these
+scored above nerfstudio's settings on 4 of 5 runs (BENCHMARKS.md, "Poisson settings")."""
+EXPORT_POISSON = {"nerf": NERFSTUDIO_POISSON, "splat": SPLAT_POISSON}
 NORMAL_NEIGHBOURS = 30
 """Neighbours for PCA normal estimation (open3d's default)."""
 ORIENTATION_NEIGHBOURS = 15
@@ -30,8 +46,8 @@ def poisson_mesh(
     points: Float[np.ndarray, "N 3"],
     normals: Float[np.ndarray, "N 3"] | None = None,
     view_points: Float[np.ndarray, "N 3"] | Float[np.ndarray, "3"] | None = None,
-    depth: int = 8,
-    density_quantile: float = 0.05,
+    depth: int = NERFSTUDIO_POISSON.depth,
+    density_quantile: float = NERFSTUDIO_POISSON.density_quantile,
 ) -> trimesh.Trimesh:
     """Screened Poisson surface reconstruction of an (oriented) point set, trimmed by density.
 
@@ -95,6 +111,19 @@ def poisson_mesh(
             stacklevel=2,
         )
     return result
+
+
+def export_mesh(
+    method: str,
+    points: Float[np.ndarray, "N 3"],
+    view_points: Float[np.ndarray, "N 3"] | Float[np.ndarray, "3"] | None = None,
+) -> trimesh.Trimesh:
+    """The export protocol's Poisson mesh of a method's mesh input (``nerf``: the segmented surface points with
+    nerfstudio's settings; ``splat``: the samples on the segmented Gaussians with the 3DGS export's)."""
+    if method not in EXPORT_POISSON:
+        raise ValueError(f"no export protocol for method {method!r}: expected one of {sorted(EXPORT_POISSON)}")
+    depth, density_quantile = EXPORT_POISSON[method]
+    return poisson_mesh(points, view_points=view_points, depth=depth, density_quantile=density_quantile)
 
 
 def orient_towards(

@@ -2,11 +2,24 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
 
-from o3drf_eval.meshing import orient_towards, poisson_mesh, read_points_ply, write_points_ply
+from o3drf_eval import meshing
+from o3drf_eval.demo_segments import MethodSegments, StoredSegments
+from o3drf_eval.export import Segmented
+from o3drf_eval.meshing import (
+    NERFSTUDIO_POISSON,
+    SPLAT_POISSON,
+    export_mesh,
+    orient_towards,
+    poisson_mesh,
+    read_points_ply,
+    write_points_ply,
+)
 from o3drf_eval.volume import volume_f1
 
 CENTER = np.array([0.1, -0.2, 0.3])
@@ -110,3 +123,40 @@ def test_points_ply_bad_input(tmp_path):
     assert not any(tmp_path.iterdir())
     with pytest.raises(FileNotFoundError, match="nowhere.ply"):
         read_points_ply(tmp_path / "nowhere.ply")
+
+
+def test_the_nerf_protocol_and_the_defaults_are_ns_export_poissons_settings():
+    """The paper exported its NeRF meshes with nerfstudio: the depth and density trim are read from the installed
+    nerfstudio's ``ns-export poisson`` source (the pinned 1.1.5), not restated here."""
+    import importlib.util
+    import inspect
+    import re
+
+    source = Path(importlib.util.find_spec("nerfstudio.scripts.exporter").origin).read_text()
+    (depth,) = re.findall(r"create_from_point_cloud_poisson\(\w+, depth=(\d+)\)", source)
+    (quantile,) = re.findall(r"np\.quantile\(densities, ([0-9.]+)\)", source)
+    assert NERFSTUDIO_POISSON == (int(depth), float(quantile)) == (9, 0.1)
+    defaults = inspect.signature(poisson_mesh).parameters
+    assert (defaults["depth"].default, defaults["density_quantile"].default) == NERFSTUDIO_POISSON
+
+
+def test_each_methods_export_meshes_with_its_own_settings(monkeypatch):
+    calls = []
+
+    def recording_poisson(points, normals=None, view_points=None, depth=0, density_quantile=-1.0):
+        calls.append((len(points), depth, density_quantile))
+        return trimesh.creation.box()
+
+    monkeypatch.setattr(meshing, "poisson_mesh", recording_poisson)
+    points, _ = _sphere_samples(50)
+    export_mesh("nerf", points)
+    export_mesh("splat", points, points * 2)
+    assert calls == [(50, 9, 0.1), (50, 8, 0.05)] and SPLAT_POISSON == (8, 0.05)
+    with pytest.raises(ValueError, match="no export protocol for method 'lerf'"):
+        export_mesh("lerf", points)
+    # The demo's saved segments (and the study's stored points) are meshed by their method's protocol.
+    part = Segmented("ball", 0.6, points, np.zeros_like(points), points * 2, None, points, points * 2)
+    calls.clear()
+    StoredSegments(MethodSegments("splat", 0.6, {"ball": part}, points)).segment_many(["ball"])
+    StoredSegments(MethodSegments("nerf", 0.55, {"ball": part}, points)).segment_many(["ball"])
+    assert calls == [(50, 8, 0.05), (50, 9, 0.1)]
