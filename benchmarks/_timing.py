@@ -90,6 +90,12 @@ def resolve_device(name: str) -> torch.device:
     return device
 
 
+def optional_name(value: str) -> str | None:
+    """argparse ``type`` for a name that may be switched off: ``None`` on the command line is Python's None, as
+    tyro reads it for ``o3drf-demo``'s flags."""
+    return None if value == "None" else value
+
+
 def base_parser(description: str) -> argparse.ArgumentParser:
     """``--device``, ``--out``, ``--repeats``, ``--warmup``: the flags every script has."""
     parser = argparse.ArgumentParser(description=description)

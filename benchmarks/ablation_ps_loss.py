@@ -50,7 +50,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from _timing import environment, write_json
+from _timing import environment, optional_name, write_json
 from ps_study_jobs import LAYOUTS, LOSSES, SEEDS, SUPERVISIONS, as_json_ready, prepare, select_jobs, study_jobs
 from ps_study_score import CLEANUP_MODES, aggregate, diagnostic_rows, markdown, score_job
 from ps_study_storage import read_bundles
@@ -103,7 +103,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="o3drf-nerf's --pipeline.model.language-bottleneck-dim (0: the paper's head)",
     )
     train.add_argument("--rays-per-batch", type=int, default=None, help="default 4096 (full) / 1024 (small)")
-    train.add_argument("--background-label", default=defaults.background_label,
+    train.add_argument("--background-label", type=optional_name, default=defaults.background_label,
                        help="the background's class name, as o3drf-demo's (None: no background mask)")  # fmt: skip
     train.add_argument("--device", default=defaults.device)
     train.add_argument("--num-rays", type=int, default=defaults.num_rays, help="surface-pool rays per job")
@@ -149,7 +149,7 @@ def run_train(args: argparse.Namespace) -> dict[str, Any]:
         work_dir=args.work_dir, steps=args.steps, model=args.model, implementation=args.implementation,
         embedding_dim=args.embedding_dim, language_bottleneck_dim=args.language_bottleneck_dim,
         rays_per_batch=args.rays_per_batch, device=args.device,
-        background_label=None if args.background_label in (None, "None") else args.background_label,
+        background_label=args.background_label,
         num_rays=args.num_rays, num_points=args.num_points, threshold=args.threshold,
         diagnostic_rays=args.diagnostic_rays, max_heldout_views=args.max_heldout_views, keep_runs=args.keep_runs,
     )  # fmt: skip

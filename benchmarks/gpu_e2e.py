@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from _segmented_points import ClassPoints, read_points_file, write_points_file
-from _timing import environment, print_table, resolve_device, time_call, write_json
+from _timing import environment, optional_name, print_table, resolve_device, time_call, write_json
 
 from o3drf_nerfstudio.paper_constants import PAPER_NERF_THRESHOLD, PAPER_NUM_POINTS, PAPER_SPLAT_THRESHOLD
 
@@ -47,7 +47,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--num-rays", type=int, default=1 << 20, help="rays of the NeRF's 3D-query pool")
     parser.add_argument("--num-points", type=int, default=PAPER_NUM_POINTS, help="at most this many points per class")
     parser.add_argument("--embedding-dim", type=int, default=512, help="label embedding width (CLIP's: 512)")
-    parser.add_argument("--background-label", default="sky",
+    parser.add_argument("--background-label", type=optional_name, default="sky",
                         help="the background's class name, as o3drf-demo's (None: no background mask)")  # fmt: skip
     parser.add_argument("--bottleneck", type=int, default=31,
                         help="language_bottleneck_dim of the NeRF (31: the exact subspace is 32-d, one gsplat pass; "
@@ -73,9 +73,8 @@ def train_nerf(args: argparse.Namespace, device: torch.device) -> Path:
     from o3drf_nerfstudio.training import synthetic_config, train
 
     small = device.type == "cpu"
-    background = None if args.background_label == "None" else args.background_label
     config = synthetic_config(args.scene, args.work / "nerf", steps=args.nerf_steps, device=device.type, small=small,
-                              embedding_dim=args.embedding_dim, background_label=background)  # fmt: skip
+                              embedding_dim=args.embedding_dim, background_label=args.background_label)  # fmt: skip
     config.pipeline.model.implementation = "torch"
     config.pipeline.model.language_bottleneck_dim = args.bottleneck
     return train(config)

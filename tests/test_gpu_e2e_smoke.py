@@ -84,3 +84,15 @@ def test_gpu_e2e_runs_both_initialisations_and_scores_their_points_on_the_cpu(tm
         assert scored["methods"][method]["mean_f1"] == pytest.approx(np.mean([s["f1"] for s in per_class.values()]))
         for name, s in per_class.items():
             assert s["points"] == result[method]["per_class"][name]["kept"]
+
+
+def test_the_background_label_flag_reads_none_as_no_label_in_both_gpu_scripts():
+    import ablation_ps_loss as study
+    import gpu_e2e
+
+    assert gpu_e2e.parse_args(["--scene", "s"]).background_label == "sky"
+    assert gpu_e2e.parse_args(["--scene", "s", "--background-label", "None"]).background_label is None
+    train = ["train", "--work-dir", "w", "--out", "o"]
+    assert study.parse_args(train).background_label == "sky"
+    assert study.parse_args([*train, "--background-label", "None"]).background_label is None
+    assert study.parse_args([*train, "--background-label", "sand"]).background_label == "sand"
