@@ -4,17 +4,18 @@
 
 - ``prepare`` (needs embree: this machine, or the GPU machine with the embreex wheel): the synthetic scenes,
   ``<work-dir>/scenes/<layout>_seed<k>``.
-- ``train`` (GPU): every job in priority order through a pool of ``--workers`` processes on one GPU; each trains,
-  segments every evaluated class on one surface pool WITHOUT cleanup, scores 2D IoU/AP on the held-out views and
-  measures the off-surface relevancy diagnostic, and is written at once into at most ``--bundles`` compact
-  ``study_bundle_<k>.npz`` files plus ``study_jobs.json`` under ``--out`` (points as uint16 over the job's
-  bounds: see ``ps_study_storage``). Jobs not started ``--deadline`` seconds after the start are skipped.
+- ``train`` (GPU): every job in the study's order (seed-major, see ``ps_study_jobs``) through a pool of
+  ``--workers`` processes on one GPU; each trains, segments every evaluated class on one surface pool WITHOUT
+  cleanup, scores 2D IoU/AP on the held-out views and measures the off-surface relevancy diagnostic, and is
+  written at once into at most ``--bundles`` compact ``study_bundle_<k>.npz`` files plus ``study_jobs.json``
+  under ``--out`` (points as uint16 over the job's bounds: see ``ps_study_storage``). Jobs not started
+  ``--deadline`` seconds after the start are skipped.
 - ``score`` (CPU, open3d + libigl): cleanup off and on -> Poisson mesh -> volume F1 (``replica_eval.score_scene``)
   against the scenes' GT meshes (``prepare`` them here with the same sizes: the fingerprints are checked);
   mean +- std over seeds, per class, the point-wise / rendered ratio; JSON and a markdown table for BENCHMARKS.md.
 
-The exact commands (the GPU calls fit the 600 s limit of one command; the first holds the highest-priority
-jobs, the second the rest; each call's ``study_jobs.json`` records per-job wall times, so check the first
+The exact commands (the GPU calls fit the 600 s limit of one command; the first holds seed 0 and half of
+seed 1, the second the rest; each call's ``study_jobs.json`` records per-job wall times, so check the first
 before launching the second)::
 
     # GPU machine, call 1 (source .gpu/bootstrap.sh first; embreex wheel installed for prepare)
@@ -85,7 +86,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     train.add_argument("--work-dir", type=Path, required=True, help="the prepared scenes; runs go to runs/")
     train.add_argument("--out", type=Path, required=True, help="bundles and study_jobs.json go here")
     _add_job_selection(train)
-    train.add_argument("--jobs", default=None, help="indices into the priority order: '0-11', '12-', '3,5'")
+    train.add_argument("--jobs", default=None, help="indices into the study's order: '0-11', '12-', '3,5'")
     train.add_argument("--workers", type=int, default=4,
                        help="concurrent jobs on the one GPU (0: one after another in this process)")  # fmt: skip
     train.add_argument("--deadline", type=float, default=420.0, help="seconds after which no job starts")

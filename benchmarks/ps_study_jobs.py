@@ -1,11 +1,11 @@
-"""The point-wise vs rendered study's jobs, their priority order, and its scenes (the ``prepare`` stage).
+"""The point-wise vs rendered study's jobs, their order, and its scenes (the ``prepare`` stage).
 
 A job is one o3drf-nerf training run: a scene layout, a supervision mode of the label backends, a language
 loss and a seed (the scene's seed, the training seed and the supervision's seed, so that the two losses of a
-seed see the same scene and the same imperfect targets: their F1s are paired). The order is the order of
-importance, so that a deadline cuts the least important jobs: tabletop with clean supervision first, then the
-room with clean supervision, then the realistic supervision (tabletop, room); within each, seed by seed with
-both losses of a seed next to each other.
+seed see the same scene and the same imperfect targets: their F1s are paired). The order is seed-major, so that a
+deadline cuts the last seed of every condition rather than whole conditions: seed 0 of every condition first
+(eight jobs: one wave of eight workers), then seed 1, then seed 2; within a seed, clean before realistic
+supervision, the tabletop before the room, both losses of a condition next to each other.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ def study_jobs(
     losses: Sequence[str] = LOSSES,
     seeds: Sequence[int] = SEEDS,
 ) -> list[Job]:
-    """Every combination, highest priority first (see the module docstring)."""
+    """Every combination, seed-major (see the module docstring)."""
     for name, values, known in (("layout", layouts, LAYOUTS), ("supervision", supervisions, SUPERVISIONS),
                                 ("loss", losses, LOSSES)):  # fmt: skip
         unknown = [v for v in values if v not in known]
@@ -56,15 +56,15 @@ def study_jobs(
     ordered_losses = [loss for loss in LOSSES if loss in losses]
     return [
         Job(layout, supervision, loss, seed)
+        for seed in seeds
         for supervision in ordered_supervisions
         for layout in ordered_layouts
-        for seed in seeds
         for loss in ordered_losses
     ]
 
 
 def select_jobs(jobs: Sequence[Job], selection: str | None) -> list[Job]:
-    """``"0-11"``, ``"3,5,7"`` or ``"12-"``: indices into the priority order (None: all)."""
+    """``"0-11"``, ``"3,5,7"`` or ``"12-"``: indices into the study's order (None: all)."""
     if not selection:
         return list(jobs)
     chosen: list[int] = []

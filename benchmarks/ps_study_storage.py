@@ -9,7 +9,7 @@ point far out in nerfacto's contracted space widens the box), two to three order
 grid of the volume F1. Each job's record (config, seed, steps, timings, device, 2D scores, diagnostics) rides
 along as JSON.
 
-Jobs are assigned to ``bundles`` by their position in the priority order; each bundle is one compressed
+Jobs are assigned to ``bundles`` by their position in the study's order; each bundle is one compressed
 ``.npz`` rewritten atomically whenever one of its jobs finishes, so a killed run leaves every finished job
 readable, and the number of files never exceeds the bundle count plus the summary.
 """
@@ -116,7 +116,7 @@ def unpack(arrays: dict[str, np.ndarray]) -> dict[str, tuple[dict, JobPoints | N
 
 
 def bundle_of(position: int, num_jobs: int, num_bundles: int) -> int:
-    """Consecutive jobs of the priority order share a bundle."""
+    """Consecutive jobs of the study's order share a bundle."""
     per_bundle = max(1, math.ceil(num_jobs / max(1, num_bundles)))
     return position // per_bundle
 

@@ -4,7 +4,7 @@ One job (in its own process): train o3drf-nerf on the job's scene with the label
 mode and the job's language loss; build the surface pool once and segment every evaluated class WITHOUT cleanup
 (raw points and the camera each was seen from); render the held-out views and score the relevancy maps against
 the rendered instance masks (2D IoU / AP, ``o3drf_eval.eval2d``); measure the off-surface relevancy diagnostic.
-Jobs run in a pool of ``workers`` processes on one GPU, highest priority first; a job not started before the
+Jobs run in a pool of ``workers`` processes on one GPU, in the study's order; a job not started before the
 deadline is skipped (recorded as such); every finished job is written at once (``ps_study_storage``).
 """
 

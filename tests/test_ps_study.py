@@ -48,17 +48,23 @@ def scene(tmp_path_factory) -> Path:
 # ------------------------------------------------------------------------------------------------------ jobs
 
 
-def test_jobs_come_in_priority_order_with_paired_losses() -> None:
+def test_jobs_come_seed_major_with_paired_losses() -> None:
     jobs = study_jobs()
     assert len(jobs) == 2 * 2 * 2 * 3
     assert [j.name for j in jobs[:4]] == [
         "tabletop-clean-pointwise-seed0",
         "tabletop-clean-rendered-seed0",
-        "tabletop-clean-pointwise-seed1",
-        "tabletop-clean-rendered-seed1",
+        "room-clean-pointwise-seed0",
+        "room-clean-rendered-seed0",
     ]
-    blocks = [(j.supervision, j.layout) for j in jobs[::6]]
-    assert blocks == [("clean", "tabletop"), ("clean", "room"), ("realistic", "tabletop"), ("realistic", "room")]
+    # a deadline that cuts the last jobs cuts seed 2 of each condition, not a whole condition
+    assert [j.seed for j in jobs] == [0] * 8 + [1] * 8 + [2] * 8
+    for seed_block in (jobs[:8], jobs[8:16], jobs[16:]):
+        conditions = {(j.supervision, j.layout, j.loss) for j in seed_block}
+        assert len(conditions) == 8
+    assert [(j.supervision, j.layout) for j in jobs[:8:2]] == [
+        ("clean", "tabletop"), ("clean", "room"), ("realistic", "tabletop"), ("realistic", "room"),
+    ]  # fmt: skip
     assert [j.name for j in select_jobs(jobs, "22-")] == [
         "room-realistic-pointwise-seed2",
         "room-realistic-rendered-seed2",
