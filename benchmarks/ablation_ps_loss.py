@@ -29,6 +29,7 @@ before launching the second)::
     python benchmarks/ablation_ps_loss.py prepare --work-dir outputs/study --num-views 96 --width 320 --height 240
     python benchmarks/ablation_ps_loss.py score --work-dir outputs/study --results out1 out2 \\
         --out study.json --markdown study.md
+    # (score the first call's folder as soon as it is back; later, --reuse study.json meshes only the new jobs)
 
     # CPU smoke of every stage (about a minute)
     python benchmarks/ablation_ps_loss.py prepare --work-dir /tmp/study_smoke --layouts tabletop --seeds 0 \\
@@ -46,14 +47,25 @@ rendered where the paper's conditions hold.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
 import torch
 from _timing import environment, optional_name, write_json
 from ps_study_jobs import LAYOUTS, LOSSES, SEEDS, SUPERVISIONS, as_json_ready, prepare, select_jobs, study_jobs
-from ps_study_score import CLEANUP_MODES, aggregate, diagnostic_rows, markdown, score_job
+from ps_study_score import (
+    CLEANUP_MODES,
+    aggregate,
+    comparable_record,
+    diagnostic_rows,
+    markdown,
+    reusable_scores,
+    same_record,
+    score_job,
+)
 from ps_study_storage import read_bundles
 from ps_study_train import TrainSettings, run_jobs
 
@@ -123,6 +135,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     score.add_argument("--radius", type=float, default=None, help="volume F1 match radius (default 0.02 m)")
     score.add_argument("--out", type=Path, help="write the aggregated results as JSON here")
     score.add_argument("--markdown", type=Path, help="write the tables for BENCHMARKS.md here")
+    score.add_argument("--reuse", type=Path, default=None,
+                       help="an earlier score --out JSON: its scores of jobs whose records are unchanged are taken "
+                            "as they are (same pitch, radius and cleanup modes), the rest are scored")  # fmt: skip
     args = parser.parse_args(argv)
     if args.stage == "train" and not 1 <= args.bundles <= 7:
         parser.error("--bundles must lie in 1..7 (results come back as at most 8 files)")
@@ -170,10 +185,28 @@ def run_score(args: argparse.Namespace) -> dict[str, Any]:
     args.radius = DEFAULT_RADIUS if args.radius is None else args.radius
     jobs = read_bundles(args.results)
     records = {name: record for name, (record, _) in jobs.items()}
-    scored = {}
-    for name, (record, points) in jobs.items():
-        if record.get("status") == "done" and points is not None:
-            scored[name] = score_job(record, points, args.work_dir, args.cleanup, args.pitch, args.radius)
+    previous = {}
+    if args.reuse is not None:
+        try:
+            previous = reusable_scores(json.loads(args.reuse.read_text()), args.pitch, args.radius, args.cleanup)
+        except (OSError, ValueError) as error:
+            raise SystemExit(f"--reuse {args.reuse}: cannot read an earlier score output ({error})") from error
+    scored, reused = {}, []
+    to_score = [
+        name for name, (record, points) in jobs.items() if record.get("status") == "done" and points is not None
+    ]
+    for k, name in enumerate(to_score):
+        record, points = jobs[name]
+        earlier = previous.get(name)
+        if earlier is not None and same_record(earlier["record"], record):
+            scored[name] = earlier["scores"]
+            reused.append(name)
+            continue
+        start = time.perf_counter()
+        scored[name] = score_job(record, points, args.work_dir, args.cleanup, args.pitch, args.radius)
+        print(f"[study] scored {k + 1}/{len(to_score)} {name} ({time.perf_counter() - start:.0f} s)", flush=True)
+    if args.reuse is not None:
+        print(f"[study] {len(reused)} of {len(to_score)} jobs' scores taken from {args.reuse}", flush=True)
     rows = aggregate(scored, records, args.cleanup)
     diagnostics = diagnostic_rows(records)
     skipped = sorted(n for n, r in records.items() if r.get("status") == "skipped")
@@ -188,14 +221,14 @@ def run_score(args: argparse.Namespace) -> dict[str, Any]:
             "radius": args.radius,
             "cleanup": args.cleanup,
             "results": [str(p) for p in args.results],
+            "reused": sorted(reused),
         },  # fmt: skip
         "target_ratio": TARGET_RATIO,
         "paper_mean_f1": PAPER_MEAN_F1,
         "conditions": rows,
         "diagnostics": diagnostics,
         "jobs": {
-            name: {"record": {k: v for k, v in records[name].items() if k != "config_yml"}, "scores": scored.get(name)}
-            for name in records
+            name: {"record": comparable_record(records[name]), "scores": scored.get(name)} for name in records
         },  # fmt: skip
         "skipped": skipped,
         "failed": failed,

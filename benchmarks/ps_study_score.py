@@ -120,6 +120,33 @@ def score_job(record: dict, points: JobPoints, work_dir: Path, cleanup_modes: Se
     return scored
 
 
+def comparable_record(record: dict) -> dict:
+    """A job's record as the score stage's JSON stores it (no ``config_yml``, JSON types), for comparing."""
+    from ps_study_jobs import as_json_ready
+
+    return as_json_ready({k: v for k, v in record.items() if k != "config_yml"})
+
+
+def same_record(stored: dict, record: dict) -> bool:
+    """Whether an earlier score output's stored record is this job's record (compared as JSON text, where NaN
+    equals NaN)."""
+    import json
+
+    return json.dumps(stored, sort_keys=True) == json.dumps(comparable_record(record), sort_keys=True)
+
+
+def reusable_scores(previous: dict, pitch: float, radius: float, cleanup_modes: Sequence[str]) -> dict[str, dict]:
+    """The scored jobs of an earlier ``score`` output (its JSON payload) that this run may take as they are: the
+    same pitch and radius, every requested cleanup mode scored; by job name, each ``{"record", "scores"}``.
+    The caller takes one only where the job's record is the same as the earlier one (same training, same points)."""
+    settings = previous.get("settings", {})
+    if settings.get("pitch") != pitch or settings.get("radius") != radius:
+        return {}
+    keys = [f"cleanup_{mode}" for mode in cleanup_modes]
+    return {name: entry for name, entry in previous.get("jobs", {}).items()
+            if entry.get("scores") is not None and all(key in entry["scores"] for key in keys)}  # fmt: skip
+
+
 # ------------------------------------------------------------------------------------------------ aggregation
 
 

@@ -264,7 +264,7 @@ def test_two_train_calls_on_one_work_dir_get_separate_run_folders(tmp_path: Path
     assert first.name.startswith("tabletop-clean-pointwise-seed2-")
 
 
-def test_every_stage_runs_on_the_cpu(scene: Path, tmp_path: Path) -> None:
+def test_every_stage_runs_on_the_cpu(scene: Path, tmp_path: Path, monkeypatch) -> None:
     work = scene.parent.parent
     out = tmp_path / "out"
     # One job keeps this test near a minute; the losses differ only in the model's loss term (test_model_losses).
@@ -339,6 +339,27 @@ def test_every_stage_runs_on_the_cpu(scene: Path, tmp_path: Path) -> None:
     assert row["ratio_pointwise_over_rendered"] is None
     assert json.loads((tmp_path / "study.json").read_text()) == result
     assert "| tabletop / realistic / cleanup off |" in (tmp_path / "study.md").read_text()
+
+    # --reuse takes the earlier scores of an unchanged job without meshing anything ...
+    score_argv = ["score", "--work-dir", str(work), "--results", str(out), "--cleanup", "off"]
+    scored_jobs = []
+    stub_scores = {f"cleanup_{mode}": {"mean_f1": 0.5, "per_class": {}} for mode in ("off", "on")}
+    monkeypatch.setattr(ablation_ps_loss, "score_job", lambda *args, **kwargs: scored_jobs.append(args) or stub_scores)
+    again = ablation_ps_loss.main(score_argv + ["--reuse", str(tmp_path / "study.json")])
+    assert scored_jobs == [] and again["settings"]["reused"] == ["tabletop-realistic-rendered-seed0"]
+    assert again["conditions"] == result["conditions"]
+    # ... but not with another pitch, another cleanup mode, or once the job's record has changed
+    ablation_ps_loss.main(score_argv + ["--pitch", "0.02", "--reuse", str(tmp_path / "study.json")])
+    ablation_ps_loss.main(score_argv[:-1] + ["on", "--reuse", str(tmp_path / "study.json")])
+    assert len(scored_jobs) == 2
+    earlier = json.loads((tmp_path / "study.json").read_text())
+    earlier["jobs"]["tabletop-realistic-rendered-seed0"]["record"]["steps"] = 4
+    (tmp_path / "changed.json").write_text(json.dumps(earlier))
+    changed = ablation_ps_loss.main(score_argv + ["--reuse", str(tmp_path / "changed.json")])
+    assert len(scored_jobs) == 3 and changed["settings"]["reused"] == []
+    (tmp_path / "broken.json").write_text("{not json")
+    with pytest.raises(SystemExit, match="cannot read an earlier score output"):
+        ablation_ps_loss.main(score_argv + ["--reuse", str(tmp_path / "broken.json")])
 
 
 def test_the_tabletop_query_is_bounded_by_the_scene_box_and_the_room_query_is_not() -> None:
