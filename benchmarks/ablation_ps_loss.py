@@ -135,9 +135,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     score.add_argument("--radius", type=float, default=None, help="volume F1 match radius (default 0.02 m)")
     score.add_argument("--out", type=Path, help="write the aggregated results as JSON here")
     score.add_argument("--markdown", type=Path, help="write the tables for BENCHMARKS.md here")
-    score.add_argument("--reuse", type=Path, default=None,
-                       help="an earlier score --out JSON: its scores of jobs whose records are unchanged are taken "
-                            "as they are (same pitch, radius and cleanup modes), the rest are scored")  # fmt: skip
+    score.add_argument("--reuse", type=Path, nargs="+", default=None,
+                       help="earlier score --out JSONs (say, of two score runs over halves of the bundles): their "
+                            "scores of jobs whose records are unchanged are taken as they are (same pitch, radius "
+                            "and cleanup modes), the rest are scored")  # fmt: skip
     args = parser.parse_args(argv)
     if args.stage == "train" and not 1 <= args.bundles <= 7:
         parser.error("--bundles must lie in 1..7 (results come back as at most 8 files)")
@@ -185,28 +186,30 @@ def run_score(args: argparse.Namespace) -> dict[str, Any]:
     args.radius = DEFAULT_RADIUS if args.radius is None else args.radius
     jobs = read_bundles(args.results)
     records = {name: record for name, (record, _) in jobs.items()}
-    previous = {}
-    if args.reuse is not None:
+    previous: dict[str, list[dict]] = {}
+    for path in args.reuse or []:
         try:
-            previous = reusable_scores(json.loads(args.reuse.read_text()), args.pitch, args.radius, args.cleanup)
+            earlier = reusable_scores(json.loads(path.read_text()), args.pitch, args.radius, args.cleanup)
         except (OSError, ValueError) as error:
-            raise SystemExit(f"--reuse {args.reuse}: cannot read an earlier score output ({error})") from error
+            raise SystemExit(f"--reuse {path}: cannot read an earlier score output ({error})") from error
+        for name, entry in earlier.items():
+            previous.setdefault(name, []).append(entry)
     scored, reused = {}, []
     to_score = [
         name for name, (record, points) in jobs.items() if record.get("status") == "done" and points is not None
     ]
     for k, name in enumerate(to_score):
         record, points = jobs[name]
-        earlier = previous.get(name)
-        if earlier is not None and same_record(earlier["record"], record):
-            scored[name] = earlier["scores"]
+        earlier = [entry for entry in previous.get(name, []) if same_record(entry["record"], record)]
+        if earlier:
+            scored[name] = earlier[0]["scores"]
             reused.append(name)
             continue
         start = time.perf_counter()
         scored[name] = score_job(record, points, args.work_dir, args.cleanup, args.pitch, args.radius)
         print(f"[study] scored {k + 1}/{len(to_score)} {name} ({time.perf_counter() - start:.0f} s)", flush=True)
     if args.reuse is not None:
-        print(f"[study] {len(reused)} of {len(to_score)} jobs' scores taken from {args.reuse}", flush=True)
+        print(f"[study] {len(reused)} of {len(to_score)} jobs' scores taken from earlier outputs", flush=True)
     rows = aggregate(scored, records, args.cleanup)
     diagnostics = diagnostic_rows(records)
     skipped = sorted(n for n, r in records.items() if r.get("status") == "skipped")

@@ -357,6 +357,10 @@ def test_every_stage_runs_on_the_cpu(scene: Path, tmp_path: Path, monkeypatch) -
     (tmp_path / "changed.json").write_text(json.dumps(earlier))
     changed = ablation_ps_loss.main(score_argv + ["--reuse", str(tmp_path / "changed.json")])
     assert len(scored_jobs) == 3 and changed["settings"]["reused"] == []
+    # several earlier outputs are merged: the one that has the job's unchanged record serves
+    for order in (["changed.json", "study.json"], ["study.json", "changed.json"]):
+        merged = ablation_ps_loss.main(score_argv + ["--reuse"] + [str(tmp_path / name) for name in order])
+        assert len(scored_jobs) == 3 and merged["settings"]["reused"] == ["tabletop-realistic-rendered-seed0"]
     (tmp_path / "broken.json").write_text("{not json")
     with pytest.raises(SystemExit, match="cannot read an earlier score output"):
         ablation_ps_loss.main(score_argv + ["--reuse", str(tmp_path / "broken.json")])
