@@ -248,7 +248,9 @@ def test_initial_centres_are_the_nerfs_surface_points_after_outlier_removal(came
     torch.testing.assert_close(outputs["depth"], distances, atol=1e-4, rtol=1e-4)
     assert bool((outputs["accumulation"] > 0.5).all())
     origins = cameras.camera_to_worlds[:, :3, 3]
-    assert bool((torch.cdist(found.origins, origins).min(dim=1).values < 1e-5).all())  # each origin is a camera
+    # each origin is a camera (cdist's exact mode: its default matmul form loses ~3e-4 to cancellation in float32)
+    distances = torch.cdist(found.origins, origins, compute_mode="donot_use_mm_for_euclid_dist")
+    assert bool((distances.min(dim=1).values < 1e-5).all())
 
 
 def test_density_initialisation_takes_the_densest_samples(cameras, nerf_model):
@@ -268,7 +270,9 @@ def test_density_initialisation_takes_the_densest_samples(cameras, nerf_model):
     assert torch.allclose(direct.reshape(-1), densities, rtol=1e-4, atol=1e-5)
     assert bool(((found.colors >= 0) & (found.colors <= 1)).all())
     origins = cameras.camera_to_worlds[:, :3, 3]
-    assert bool((torch.cdist(found.origins, origins).min(dim=1).values < 1e-5).all())  # each origin is a camera
+    # each origin is a camera (cdist's exact mode: its default matmul form loses ~3e-4 to cancellation in float32)
+    distances = torch.cdist(found.origins, origins, compute_mode="donot_use_mm_for_euclid_dist")
+    assert bool((distances.min(dim=1).values < 1e-5).all())
 
 
 def test_init_method_picks_the_initialisation(cameras, nerf_model):

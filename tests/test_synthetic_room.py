@@ -201,7 +201,9 @@ def test_replica_frames_camera_and_trajectory(room_dir: Path) -> None:
     transforms = _read_json(room_dir / "transforms.json")
     camera = _read_json(room_dir / "cam_params.json")["camera"]
     # NICE-SLAM counts pixel centres as integers: the centre of a 64 x 36 image is (31.5, 17.5).
-    assert camera == {"w": WIDTH, "h": HEIGHT, "fx": 32.0, "fy": 32.0, "cx": 31.5, "cy": 17.5, "scale": 6553.5}
+    # fx = 32 / tan(45 deg): numpy 1.26 (nuscenes-devkit 1.2.0 now pins numpy < 2) gives tan(pi / 4) one ulp below 1
+    focal = pytest.approx(32.0, rel=1e-12)
+    assert camera == {"w": WIDTH, "h": HEIGHT, "fx": focal, "fy": focal, "cx": 31.5, "cy": 17.5, "scale": 6553.5}
     trajectory = np.loadtxt(room_dir / "traj.txt").reshape(-1, 4, 4)
     assert len(trajectory) == 120
     for index in (0, 7, 61):
