@@ -58,6 +58,7 @@ from _timing import environment, optional_name, write_json
 from ps_study_jobs import LAYOUTS, LOSSES, SEEDS, SUPERVISIONS, as_json_ready, prepare, select_jobs, study_jobs
 from ps_study_score import (
     CLEANUP_MODES,
+    SCORE_BENCHMARK,
     aggregate,
     comparable_record,
     diagnostic_rows,
@@ -217,7 +218,7 @@ def run_score(args: argparse.Namespace) -> dict[str, Any]:
     table = markdown(rows, diagnostics, skipped, failed)
     print(table)
     payload = {
-        "benchmark": "ablation_ps_loss/score",
+        "benchmark": SCORE_BENCHMARK,
         "environment": environment(torch.device("cpu")),
         "settings": {
             "pitch": args.pitch,

@@ -25,6 +25,8 @@ from o3drf_eval.export import MIN_MESH_POINTS, Segmented
 from o3drf_nerfstudio.point_cleanup import clean_points
 
 CLEANUP_MODES = ("off", "on")
+SCORE_BENCHMARK = "ablation_ps_loss/score"
+"""The ``benchmark`` field of the score stage's JSON output."""
 SURFACE_SPACING = 0.004
 """Spacing (m) of the points sampled on the ground-truth surfaces to measure distances to them."""
 MAX_SURFACE_SAMPLES = 2_000_000
@@ -139,6 +141,8 @@ def reusable_scores(previous: dict, pitch: float, radius: float, cleanup_modes: 
     """The scored jobs of an earlier ``score`` output (its JSON payload) that this run may take as they are: the
     same pitch and radius, every requested cleanup mode scored; by job name, each ``{"record", "scores"}``.
     The caller takes one only where the job's record is the same as the earlier one (same training, same points)."""
+    if not isinstance(previous, dict) or previous.get("benchmark") != SCORE_BENCHMARK:
+        raise ValueError(f"not a score --out file (its 'benchmark' is not '{SCORE_BENCHMARK}')")
     settings = previous.get("settings", {})
     if settings.get("pitch") != pitch or settings.get("radius") != radius:
         return {}

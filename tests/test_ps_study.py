@@ -364,6 +364,8 @@ def test_every_stage_runs_on_the_cpu(scene: Path, tmp_path: Path, monkeypatch) -
     (tmp_path / "broken.json").write_text("{not json")
     with pytest.raises(SystemExit, match="cannot read an earlier score output"):
         ablation_ps_loss.main(score_argv + ["--reuse", str(tmp_path / "broken.json")])
+    with pytest.raises(SystemExit, match="not a score --out file"):  # the train stage's summary, by mistake
+        ablation_ps_loss.main(score_argv + ["--reuse", str(out / "study_jobs.json")])
 
 
 def test_the_tabletop_query_is_bounded_by_the_scene_box_and_the_room_query_is_not() -> None:

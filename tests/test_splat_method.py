@@ -221,6 +221,14 @@ def test_load_nerf_fills_the_pipeline_config(nerf_config):
 
 
 # ------------------------------------------------------------------------------------------- initialisation
+def assert_each_origin_is_a_camera(found_origins: torch.Tensor, cameras: Cameras) -> None:
+    """Each origin lies within 1e-5 of a camera centre (cdist's exact mode: its default matmul form loses ~3e-4 to
+    cancellation in float32)."""
+    centres = cameras.camera_to_worlds[:, :3, 3]
+    distances = torch.cdist(found_origins, centres, compute_mode="donot_use_mm_for_euclid_dist")
+    assert bool((distances.min(dim=1).values < 1e-5).all())
+
+
 def test_initial_centres_are_the_nerfs_surface_points_after_outlier_removal(cameras, nerf_model):
     # 300 points in 256-ray batches: one round of 512 rays (the tiny NeRF is opaque everywhere).
     found = exported_point_cloud(nerf_model, cameras, num_points=NUM_GAUSSIANS, max_rays=INIT_MAX_RAYS,
@@ -247,10 +255,7 @@ def test_initial_centres_are_the_nerfs_surface_points_after_outlier_removal(came
         outputs = nerf_model.get_outputs(nerf_model.collider(bundle))
     torch.testing.assert_close(outputs["depth"], distances, atol=1e-4, rtol=1e-4)
     assert bool((outputs["accumulation"] > 0.5).all())
-    origins = cameras.camera_to_worlds[:, :3, 3]
-    # each origin is a camera (cdist's exact mode: its default matmul form loses ~3e-4 to cancellation in float32)
-    distances = torch.cdist(found.origins, origins, compute_mode="donot_use_mm_for_euclid_dist")
-    assert bool((distances.min(dim=1).values < 1e-5).all())
+    assert_each_origin_is_a_camera(found.origins, cameras)
 
 
 def test_density_initialisation_takes_the_densest_samples(cameras, nerf_model):
@@ -269,10 +274,7 @@ def test_density_initialisation_takes_the_densest_samples(cameras, nerf_model):
         direct, _ = nerf_model.field.get_density(_samples_at(found.means))
     assert torch.allclose(direct.reshape(-1), densities, rtol=1e-4, atol=1e-5)
     assert bool(((found.colors >= 0) & (found.colors <= 1)).all())
-    origins = cameras.camera_to_worlds[:, :3, 3]
-    # each origin is a camera (cdist's exact mode: its default matmul form loses ~3e-4 to cancellation in float32)
-    distances = torch.cdist(found.origins, origins, compute_mode="donot_use_mm_for_euclid_dist")
-    assert bool((distances.min(dim=1).values < 1e-5).all())
+    assert_each_origin_is_a_camera(found.origins, cameras)
 
 
 def test_init_method_picks_the_initialisation(cameras, nerf_model):
