@@ -31,6 +31,15 @@ before launching the second)::
         --out study.json --markdown study.md
     # (score the first call's folder as soon as it is back; later, --reuse study.json meshes only the new jobs)
 
+    # CPU scale (2 cores; BENCHMARKS.md): the CPU demo's sizes, two jobs at a time, one thread each
+    python benchmarks/ablation_ps_loss.py prepare --work-dir cpu_study --layouts tabletop --num-views 64 \\
+        --width 160 --height 120
+    python benchmarks/ablation_ps_loss.py prepare --work-dir cpu_study --layouts room --num-views 120 \\
+        --width 160 --height 90
+    python benchmarks/ablation_ps_loss.py train --work-dir cpu_study --out cpu_out --device cpu --model small \\
+        --embedding-dim 64 --steps 1000 --num-rays 131072 --max-heldout-views 4 --workers 2 --deadline 20000 \\
+        --room-depth-loss-mult 0.01
+
     # CPU smoke of every stage (about a minute)
     python benchmarks/ablation_ps_loss.py prepare --work-dir /tmp/study_smoke --layouts tabletop --seeds 0 \\
         --num-views 12 --width 48 --height 36
@@ -62,6 +71,7 @@ from ps_study_score import (
     aggregate,
     comparable_record,
     diagnostic_rows,
+    location_rows,
     markdown,
     reusable_scores,
     same_record,
@@ -119,6 +129,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     train.add_argument("--rays-per-batch", type=int, default=None, help="default 4096 (full) / 1024 (small)")
     train.add_argument("--background-label", type=optional_name, default=defaults.background_label,
                        help="the background's class name, as o3drf-demo's (None: no background mask)")  # fmt: skip
+    train.add_argument("--room-depth-loss-mult", type=float, default=defaults.room_depth_loss_mult,
+                       help="the depth loss on the room's jobs (RGB-D; 0: RGB only, the paper's; the CPU room "
+                            "needs o3drf-demo's 0.01)")  # fmt: skip
     train.add_argument("--device", default=defaults.device)
     train.add_argument("--num-rays", type=int, default=defaults.num_rays, help="surface-pool rays per job")
     train.add_argument("--num-points", type=int, default=defaults.num_points, help="stored points per class")
@@ -167,7 +180,7 @@ def run_train(args: argparse.Namespace) -> dict[str, Any]:
         work_dir=args.work_dir, steps=args.steps, model=args.model, implementation=args.implementation,
         embedding_dim=args.embedding_dim, language_bottleneck_dim=args.language_bottleneck_dim,
         rays_per_batch=args.rays_per_batch, device=args.device,
-        background_label=args.background_label,
+        background_label=args.background_label, room_depth_loss_mult=args.room_depth_loss_mult,
         num_rays=args.num_rays, num_points=args.num_points, threshold=args.threshold,
         diagnostic_rays=args.diagnostic_rays, max_heldout_views=args.max_heldout_views, keep_runs=args.keep_runs,
     )  # fmt: skip
@@ -215,7 +228,8 @@ def run_score(args: argparse.Namespace) -> dict[str, Any]:
     diagnostics = diagnostic_rows(records)
     skipped = sorted(n for n, r in records.items() if r.get("status") == "skipped")
     failed = sorted(n for n, r in records.items() if r.get("status") == "failed")
-    table = markdown(rows, diagnostics, skipped, failed)
+    locations = location_rows(scored, records)
+    table = markdown(rows, diagnostics, skipped, failed, locations)
     print(table)
     payload = {
         "benchmark": SCORE_BENCHMARK,
@@ -231,6 +245,7 @@ def run_score(args: argparse.Namespace) -> dict[str, Any]:
         "paper_mean_f1": PAPER_MEAN_F1,
         "conditions": rows,
         "diagnostics": diagnostics,
+        "locations": locations,
         "jobs": {
             name: {"record": comparable_record(records[name]), "scores": scored.get(name)} for name in records
         },  # fmt: skip

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
-from ps_study_jobs import LOSSES, SUPERVISIONS, check_fingerprint, evaluated_classes, scene_dir
+from ps_study_jobs import LAYOUTS, LOSSES, SUPERVISIONS, check_fingerprint, evaluated_classes, scene_dir
 from ps_study_storage import JobPoints
 from scipy.spatial import cKDTree
 
@@ -235,6 +235,30 @@ def diagnostic_rows(records: dict[str, dict]) -> list[dict]:
     return rows
 
 
+def location_rows(scored: dict[str, dict], records: dict[str, dict]) -> list[dict]:
+    """Per (layout, supervision, loss): where the raw segmented points lie (``point_locations``, before any cleanup),
+    as shares of all of a job's points over its classes, mean +- std over seeds: within the radius of their own
+    class's surface, and beyond it from every surface (strays in free space)."""
+    groups: dict[tuple, dict[str, list[float]]] = {}
+    for name, scores in scored.items():
+        job = records[name]["job"]
+        located = [entry for entry in scores["locations"].values() if entry["points"] > 0]
+        total = sum(entry["points"] for entry in located)
+        group = groups.setdefault(
+            (job["layout"], job["supervision"], job["loss"]), {"points": [], "own": [], "off": []}
+        )
+        group["points"].append(float(total))
+        if total:
+            group["own"].append(sum(e["points"] * e["on_own_surface"] for e in located) / total)
+            group["off"].append(sum(e["points"] * e["off_every_surface"] for e in located) / total)
+    rows = []
+    for (layout, supervision, loss), shares in sorted(groups.items(), key=lambda g: (LAYOUTS.index(g[0][0]), g[0])):
+        rows.append({"layout": layout, "supervision": supervision, "loss": loss,
+                     "points": mean_std(shares["points"]), "on_own_surface": mean_std(shares["own"]),
+                     "off_every_surface": mean_std(shares["off"])})  # fmt: skip
+    return rows
+
+
 def _pm(stats: dict[str, object], digits: int = 3) -> str:
     if not stats or stats.get("mean") is None:
         return "n/a"
@@ -248,7 +272,9 @@ def _relevancy_cell(entry: dict[str, dict[str, object]]) -> str:
     return f"{mean['mean']:.2f}±{mean['std']:.2f} ({100 * share['mean']:.0f}%)"
 
 
-def markdown(rows: list[dict], diagnostics: list[dict], skipped: list[str], failed: list[str]) -> str:
+def markdown(
+    rows: list[dict], diagnostics: list[dict], skipped: list[str], failed: list[str], locations: Sequence[dict] = ()
+) -> str:
     lines = [
         "| condition | point-wise F1 | rendered F1 | ratio | paired ratios | point-wise 2D mIoU | rendered 2D mIoU |",
         "|---|---|---|---|---|---|---|",
@@ -279,6 +305,12 @@ def markdown(rows: list[dict], diagnostics: list[dict], skipped: list[str], fail
             + " | ".join(cells)
             + f" | {_pm(d['share_median_off_surface'], 2)} |"
         )
+    if locations:
+        lines += ["", "Where the raw points lie (no cleanup; shares of all of a job's segmented points, mean ± std "
+                  "over seeds):", "", "| layout / supervision / loss | points per job | on their own class's surface "
+                  "| off every surface |", "|---|---|---|---|"]  # fmt: skip
+        lines += [f"| {d['layout']} / {d['supervision']} / {d['loss']} | {_pm(d['points'], 0)} | "
+                  f"{_pm(d['on_own_surface'], 2)} | {_pm(d['off_every_surface'], 2)} |" for d in locations]  # fmt: skip
     if skipped or failed:
         lines += ["", f"Skipped (deadline): {', '.join(skipped) or 'none'}. Failed: {', '.join(failed) or 'none'}."]
     return "\n".join(lines) + "\n"

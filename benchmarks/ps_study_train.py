@@ -59,6 +59,10 @@ class TrainSettings:
     rays_per_batch: int | None = None
     background_label: str | None = "sky"
     """The background's mask (``LabelSegmenterConfig.background_label``), as the demo labels it; None: no target."""
+    room_depth_loss_mult: float = 0.0
+    """The depth loss's weight on the room's jobs (RGB-D input; the tabletop's jobs train on RGB alone). 0, the
+    default, is the paper's RGB-only setting; o3drf-demo's CPU room recipe uses 0.01, without which the CPU-sized
+    room's geometry does not form (BENCHMARKS.md, "The room demo (CPU)")."""
     device: str = "cuda"
     num_rays: int = 1 << 19
     """Rays of the surface pool the 3D query scores."""
@@ -152,6 +156,28 @@ def _close_nerfstudio_writers() -> None:
     writer.GLOBAL_BUFFER.clear()
 
 
+def job_config(job: Job, settings: TrainSettings, root: Path, run_dir: Path):
+    """The job's o3drf-nerf ``TrainerConfig``: its scene, loss, supervision mode and seed, the call's settings."""
+    from o3drf_nerfstudio.training import synthetic_config
+
+    room = job.layout == "room"
+    config = synthetic_config(root, run_dir, steps=settings.steps, device=settings.device,
+                              small=settings.model == "small", embedding_dim=settings.embedding_dim,
+                              language_loss=job.loss, rays_per_batch=settings.rays_per_batch, seed=job.seed,
+                              data_format="replica" if room else "nerfstudio",
+                              depth_loss_mult=settings.room_depth_loss_mult if room else 0.0,
+                              background_label=settings.background_label)  # fmt: skip
+    config.pipeline.model.implementation = settings.implementation  # type: ignore[assignment]
+    config.pipeline.model.language_bottleneck_dim = settings.language_bottleneck_dim
+    # The held-out views render in chunks of this many rays; nerfacto's 2^15 made each full-size job peak near
+    # 16 GiB there (8 jobs ran an H100 out of memory), 2^13 keeps several jobs on one card.
+    config.pipeline.model.eval_num_rays_per_chunk = min(config.pipeline.model.eval_num_rays_per_chunk, 1 << 13)
+    backends = config.pipeline.backends
+    backends.label_supervision = job.supervision  # type: ignore[assignment]
+    backends.label_segmenter.seed = backends.label_encoder.seed = job.seed
+    return config
+
+
 def run_job(job: Job, settings: TrainSettings, deadline: float) -> tuple:
     """One job in a worker process: (record, JobPoints or None). Never raises: failures are recorded."""
     record: dict[str, object] = {"job": job.as_dict(), "name": job.name}
@@ -170,27 +196,14 @@ def run_job(job: Job, settings: TrainSettings, deadline: float) -> tuple:
 
         from o3drf_eval.eval2d import score_views
         from o3drf_eval.export import LoadedScene
-        from o3drf_nerfstudio.training import synthetic_config, train
+        from o3drf_nerfstudio.training import train
 
         root = scene_dir(settings.work_dir, job.layout, job.seed)
         if not (root / "scene.json").is_file():
             raise FileNotFoundError(f"no scene at '{root}': run the study's `prepare` stage with the same --work-dir")
-        small = settings.model == "small"
         run_dir = job_run_dir(settings.work_dir, job.name)
         record["run_dir"] = str(run_dir)
-        config = synthetic_config(root, run_dir, steps=settings.steps, device=settings.device, small=small,
-                                  embedding_dim=settings.embedding_dim, language_loss=job.loss,
-                                  rays_per_batch=settings.rays_per_batch, seed=job.seed,
-                                  data_format="replica" if job.layout == "room" else "nerfstudio",
-                                  background_label=settings.background_label)  # fmt: skip
-        config.pipeline.model.implementation = settings.implementation  # type: ignore[assignment]
-        config.pipeline.model.language_bottleneck_dim = settings.language_bottleneck_dim
-        # The held-out views render in chunks of this many rays; nerfacto's 2^15 made each full-size job peak near
-        # 16 GiB there (8 jobs ran an H100 out of memory), 2^13 keeps several jobs on one card.
-        config.pipeline.model.eval_num_rays_per_chunk = min(config.pipeline.model.eval_num_rays_per_chunk, 1 << 13)
-        backends = config.pipeline.backends
-        backends.label_supervision = job.supervision  # type: ignore[assignment]
-        backends.label_segmenter.seed = backends.label_encoder.seed = job.seed
+        config = job_config(job, settings, root, run_dir)
         record.update(status="running", device=_device_name(settings.device), steps=settings.steps,
                       settings=as_json_ready(asdict(settings)), scene=scene_fingerprint(root))  # fmt: skip
         phase = time.perf_counter()

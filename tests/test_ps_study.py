@@ -24,7 +24,7 @@ import ps_study_score  # noqa: E402
 import ps_study_storage as storage  # noqa: E402
 from ps_study_diagnostic import surface_distance  # noqa: E402
 from ps_study_jobs import Job, generate_layout, select_jobs, study_jobs  # noqa: E402
-from ps_study_train import TrainSettings, job_run_dir, run_jobs  # noqa: E402
+from ps_study_train import TrainSettings, job_config, job_run_dir, run_jobs  # noqa: E402
 
 from o3drf_eval.synthetic import generate_scene  # noqa: E402
 
@@ -228,6 +228,27 @@ def test_aggregation_means_stds_and_ratios_worked_by_hand() -> None:
     assert "Failed: room-clean-pointwise-seed0" in table
 
 
+def test_point_locations_aggregate_as_shares_of_all_points_worked_by_hand() -> None:
+    def located(points: int, own: float, off: float) -> dict[str, float]:
+        return {"points": points, "on_own_surface": own, "off_every_surface": off}
+
+    scored = {  # seed 0: 400 points in two classes, one class with none; seed 1: 200 points, all on the surface
+        "room-realistic-rendered-seed0": {"locations": {"a": located(100, 0.9, 0.05), "b": located(300, 0.5, 0.3),
+                                                        "c": {"points": 0}}},
+        "room-realistic-rendered-seed1": {"locations": {"a": located(200, 1.0, 0.0)}},
+    }  # fmt: skip
+    records = {name: {"job": {"layout": "room", "supervision": "realistic", "loss": "rendered", "seed": seed}}
+               for seed, name in enumerate(scored)}  # fmt: skip
+    (row,) = ps_study_score.location_rows(scored, records)
+    # seed 0: (100 * 0.9 + 300 * 0.5) / 400 = 0.6 on, (100 * 0.05 + 300 * 0.3) / 400 = 0.2375 off
+    assert row["on_own_surface"]["values"] == pytest.approx([0.6, 1.0])
+    assert row["off_every_surface"]["values"] == pytest.approx([0.2375, 0.0])
+    assert row["on_own_surface"]["std"] == pytest.approx(math.sqrt(2 * 0.2**2))
+    assert row["points"]["mean"] == 300
+    table = ps_study_score.markdown([], [], [], [], [row])
+    assert "| room / realistic / rendered | 300 ± 141 (2) | 0.80 ± 0.28 (2) | 0.12 ± 0.17 (2) |" in table
+
+
 # ------------------------------------------------------------------------------------------------ train stage
 
 
@@ -253,6 +274,25 @@ def test_jobs_not_started_before_the_deadline_are_recorded_as_skipped(tmp_path: 
     assert all(points is None for _, points in written.values())
     summary = json.loads((tmp_path / "out" / "study_jobs.json").read_text())
     assert [j["status"] for j in summary["jobs"]] == ["skipped", "skipped"]
+
+
+def test_a_jobs_config_carries_its_loss_supervision_seed_and_the_rooms_depth_loss(scene: Path, tmp_path: Path) -> None:
+    # replica-data checks only that the folder exists, so the room's config is built on an empty one
+    settings = TrainSettings(work_dir=tmp_path, model="small", device="cpu", room_depth_loss_mult=0.01)
+    room = job_config(Job("room", "realistic", "rendered", 1), settings, tmp_path, tmp_path / "run")
+    table = job_config(Job("tabletop", "clean", "pointwise", 2), settings, scene, tmp_path / "run")
+    assert (room.pipeline.model.language_loss, table.pipeline.model.language_loss) == ("rendered", "pointwise")
+    supervisions = (room.pipeline.backends.label_supervision, table.pipeline.backends.label_supervision)
+    assert supervisions == ("realistic", "clean")
+    assert room.pipeline.backends.label_segmenter.seed == room.pipeline.backends.label_encoder.seed == 1
+    assert table.pipeline.backends.label_segmenter.seed == table.pipeline.backends.label_encoder.seed == 2
+    assert type(room.pipeline.datamanager.dataparser).__name__ == "ReplicaDataParserConfig"
+    # the depth loss goes to the room alone: the tabletop trains on RGB, as it always has
+    assert room.pipeline.model.depth_loss_mult == 0.01 and room.pipeline.datamanager.load_depth
+    assert table.pipeline.model.depth_loss_mult == 0.0 and not table.pipeline.datamanager.load_depth
+    assert room.pipeline.model.eval_num_rays_per_chunk <= 1 << 13
+    paper = job_config(Job("room", "realistic", "pointwise", 0), TrainSettings(work_dir=tmp_path), tmp_path, tmp_path)
+    assert paper.pipeline.model.depth_loss_mult == 0.0 and not paper.pipeline.datamanager.load_depth  # RGB only
 
 
 def test_two_train_calls_on_one_work_dir_get_separate_run_folders(tmp_path: Path) -> None:
@@ -343,7 +383,7 @@ def test_every_stage_runs_on_the_cpu(scene: Path, tmp_path: Path, monkeypatch) -
     # --reuse takes the earlier scores of an unchanged job without meshing anything ...
     score_argv = ["score", "--work-dir", str(work), "--results", str(out), "--cleanup", "off"]
     scored_jobs = []
-    stub_scores = {f"cleanup_{mode}": {"mean_f1": 0.5, "per_class": {}} for mode in ("off", "on")}
+    stub_scores = {"locations": {}, **{f"cleanup_{mode}": {"mean_f1": 0.5, "per_class": {}} for mode in ("off", "on")}}
     monkeypatch.setattr(ablation_ps_loss, "score_job", lambda *args, **kwargs: scored_jobs.append(args) or stub_scores)
     again = ablation_ps_loss.main(score_argv + ["--reuse", str(tmp_path / "study.json")])
     assert scored_jobs == [] and again["settings"]["reused"] == ["tabletop-realistic-rendered-seed0"]
