@@ -131,7 +131,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                        help="the background's class name, as o3drf-demo's (None: no background mask)")  # fmt: skip
     train.add_argument("--room-depth-loss-mult", type=float, default=defaults.room_depth_loss_mult,
                        help="the depth loss on the room's jobs (RGB-D; 0: RGB only, the paper's; the CPU room "
-                            "needs o3drf-demo's 0.01)")  # fmt: skip
+                            "takes o3drf-demo's 0.01)")  # fmt: skip
     train.add_argument("--device", default=defaults.device)
     train.add_argument("--num-rays", type=int, default=defaults.num_rays, help="surface-pool rays per job")
     train.add_argument("--num-points", type=int, default=defaults.num_points, help="stored points per class")

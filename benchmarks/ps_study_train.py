@@ -61,8 +61,8 @@ class TrainSettings:
     """The background's mask (``LabelSegmenterConfig.background_label``), as the demo labels it; None: no target."""
     room_depth_loss_mult: float = 0.0
     """The depth loss's weight on the room's jobs (RGB-D input; the tabletop's jobs train on RGB alone). 0, the
-    default, is the paper's RGB-only setting; o3drf-demo's CPU room recipe uses 0.01, without which the CPU-sized
-    room's geometry does not form (BENCHMARKS.md, "The room demo (CPU)")."""
+    default, is the paper's RGB-only setting; o3drf-demo's CPU room recipe uses 0.01 (BENCHMARKS.md, "The room
+    demo (CPU)": the one RGB-only run of the small room put its points hundreds of metres behind the walls)."""
     device: str = "cuda"
     num_rays: int = 1 << 19
     """Rays of the surface pool the 3D query scores."""
