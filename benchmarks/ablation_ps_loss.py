@@ -14,22 +14,26 @@
   against the scenes' GT meshes (``prepare`` them here with the same sizes: the fingerprints are checked);
   mean +- std over seeds, per class, the point-wise / rendered ratio; JSON and a markdown table for BENCHMARKS.md.
 
-The exact commands (the GPU calls fit the 600 s limit of one command; the first holds seed 0 and half of
-seed 1, the second the rest; each call's ``study_jobs.json`` records per-job wall times, so check the first
-before launching the second)::
+The commands of the GPU-scale tables in BENCHMARKS.md (2026-12-22, H100): one call per (layout, supervision),
+six jobs at once (3 seeds x 2 losses; a wave of six took 213-261 s, 57 GiB in use at the 30 s samples); each call's
+``study_jobs.json`` records per-job wall times, so check the first before launching the next::
 
-    # GPU machine, call 1 (source .gpu/bootstrap.sh first; embreex wheel installed for prepare)
-    python benchmarks/ablation_ps_loss.py prepare --work-dir /tmp/study --num-views 96 --width 320 --height 240
-    python benchmarks/ablation_ps_loss.py train --work-dir /tmp/study --out $OUT --jobs 0-11 --workers 4 \\
-        --deadline 420 --steps 2000 --model full
-    # GPU machine, call 2 (a fresh machine needs `prepare` again: it is deterministic)
-    python benchmarks/ablation_ps_loss.py train --work-dir /tmp/study --out $OUT --jobs 12- --workers 4 \\
-        --deadline 420 --steps 2000 --model full
-    # CPU, with both calls' $OUT folders copied back
-    python benchmarks/ablation_ps_loss.py prepare --work-dir outputs/study --num-views 96 --width 320 --height 240
-    python benchmarks/ablation_ps_loss.py score --work-dir outputs/study --results out1 out2 \\
+    # GPU machine (source .gpu/bootstrap.sh first; embreex wheel installed for prepare; a warm machine keeps
+    # outputs/, a fresh one needs `prepare` again: it is deterministic)
+    python benchmarks/ablation_ps_loss.py prepare --work-dir outputs/gstudy --layouts room --num-views 120 \\
+        --width 320 --height 240
+    python benchmarks/ablation_ps_loss.py train --work-dir outputs/gstudy --out $OUT --layouts room \\
+        --supervisions realistic --workers 6 --deadline 60 --steps 600 --model full --rays-per-batch 2048 \\
+        --max-heldout-views 4 --room-depth-loss-mult 0.01
+    # ... the same with --supervisions clean; the tabletop: prepare --layouts tabletop --num-views 96, and
+    # train --layouts tabletop (no depth loss there) --steps 500
+    # CPU, with each call's $OUT folder copied back, the same scenes prepared here
+    python benchmarks/ablation_ps_loss.py prepare --work-dir outputs/study --layouts room --num-views 120 \\
+        --width 320 --height 240
+    python benchmarks/ablation_ps_loss.py score --work-dir outputs/study --results out1 --out s1.json
+    python benchmarks/ablation_ps_loss.py score --work-dir outputs/study --results out1 out2 --reuse s1.json \\
         --out study.json --markdown study.md
-    # (score the first call's folder as soon as it is back; later, --reuse study.json meshes only the new jobs)
+    # (score each call's folder as soon as it is back; --reuse meshes only the new jobs)
 
     # CPU scale (2 cores; BENCHMARKS.md): the CPU demo's sizes, two jobs at a time, one thread each
     python benchmarks/ablation_ps_loss.py prepare --work-dir cpu_study --layouts tabletop --num-views 64 \\
