@@ -178,7 +178,7 @@ def aggregate(scored: dict[str, dict], records: dict[str, dict], cleanup_modes: 
     """One row per (layout, supervision, cleanup): each loss's mean F1 and 2D mIoU over seeds, per-class F1,
     the ratio of the point-wise mean to the rendered mean, and the per-seed paired ratios."""
     rows = []
-    layouts = sorted({records[n]["job"]["layout"] for n in scored}, key=lambda x: ("tabletop", "room").index(x))
+    layouts = sorted({records[n]["job"]["layout"] for n in scored}, key=LAYOUTS.index)
     for layout in layouts:
         for supervision in SUPERVISIONS:
             for mode in cleanup_modes:
@@ -212,6 +212,12 @@ def aggregate(scored: dict[str, dict], records: dict[str, dict], cleanup_modes: 
     return rows
 
 
+def _in_study_order(groups: dict[tuple, object]) -> list[tuple]:
+    """``groups``' items keyed by (layout, supervision, loss), the layouts in the study's order (as ``aggregate``
+    lists them), then alphabetically: every table of one report lists its rows alike."""
+    return sorted(groups.items(), key=lambda item: (LAYOUTS.index(item[0][0]), item[0]))
+
+
 def diagnostic_rows(records: dict[str, dict]) -> list[dict]:
     """Per (layout, supervision, loss): the off-surface relevancy diagnostic, mean over seeds of each entry's mean
     relevancy and share above the threshold."""
@@ -221,7 +227,7 @@ def diagnostic_rows(records: dict[str, dict]) -> list[dict]:
             job = record["job"]
             groups.setdefault((job["layout"], job["supervision"], job["loss"]), []).append(record["diagnostic"])
     rows = []
-    for (layout, supervision, loss), diagnostics in sorted(groups.items()):
+    for (layout, supervision, loss), diagnostics in _in_study_order(groups):
         entries = {}
         for key in ("surface", "front_low_weight", "front_weighted", "behind_0.02m", "behind_0.05m", "median_depth",
                     "median_depth_off_surface"):  # fmt: skip
@@ -252,7 +258,7 @@ def location_rows(scored: dict[str, dict], records: dict[str, dict]) -> list[dic
             group["own"].append(sum(e["points"] * e["on_own_surface"] for e in located) / total)
             group["off"].append(sum(e["points"] * e["off_every_surface"] for e in located) / total)
     rows = []
-    for (layout, supervision, loss), shares in sorted(groups.items(), key=lambda g: (LAYOUTS.index(g[0][0]), g[0])):
+    for (layout, supervision, loss), shares in _in_study_order(groups):
         rows.append({"layout": layout, "supervision": supervision, "loss": loss,
                      "points": mean_std(shares["points"]), "on_own_surface": mean_std(shares["own"]),
                      "off_every_surface": mean_std(shares["off"])})  # fmt: skip

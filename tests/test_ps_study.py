@@ -249,6 +249,20 @@ def test_point_locations_aggregate_as_shares_of_all_points_worked_by_hand() -> N
     assert "| room / realistic / rendered | 300 ± 141 (2) | 0.80 ± 0.28 (2) | 0.12 ± 0.17 (2) |" in table
 
 
+def test_the_reports_tables_list_the_tabletop_before_the_room() -> None:
+    """The diagnostic and location tables list their rows as the F1 table does: the study's layout order
+    (tabletop, then room), not alphabetically (which put the room first in the diagnostic table)."""
+    names = ["room-clean-rendered-seed0", "tabletop-clean-rendered-seed0", "room-clean-pointwise-seed0"]
+    records = {name: {"status": "done", "diagnostic": {},
+                      "job": dict(zip(("layout", "supervision", "loss"), name.split("-")[:3], strict=True))}
+               for name in names}  # fmt: skip
+    scored = {name: {"locations": {"a": {"points": 10, "on_own_surface": 1.0, "off_every_surface": 0.0}}}
+              for name in names}  # fmt: skip
+    expected = [("tabletop", "rendered"), ("room", "pointwise"), ("room", "rendered")]
+    for rows in (ps_study_score.diagnostic_rows(records), ps_study_score.location_rows(scored, records)):
+        assert [(row["layout"], row["loss"]) for row in rows] == expected
+
+
 # ------------------------------------------------------------------------------------------------ train stage
 
 
