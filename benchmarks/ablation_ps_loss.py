@@ -15,7 +15,7 @@
   mean +- std over seeds, per class, the point-wise / rendered ratio; JSON and a markdown table for BENCHMARKS.md.
 
 The commands of the GPU-scale tables in BENCHMARKS.md (2026-12-22, H100): one call per (layout, supervision),
-six jobs at once (3 seeds x 2 losses; a wave of six took 213-261 s, 57 GiB in use at the 30 s samples); each call's
+six jobs at once (3 seeds x 2 losses; a wave of six at 500-600 steps took 213-261 s, 57 GiB in use at the 30 s samples); each call's
 ``study_jobs.json`` records per-job wall times, so check the first before launching the next::
 
     # GPU machine (source .gpu/bootstrap.sh first; embreex wheel installed for prepare; a warm machine keeps
@@ -27,13 +27,16 @@ six jobs at once (3 seeds x 2 losses; a wave of six took 213-261 s, 57 GiB in us
         --max-heldout-views 4 --room-depth-loss-mult 0.01
     # ... the same with --supervisions clean; the tabletop: prepare --layouts tabletop --num-views 96, and
     # train --layouts tabletop (no depth loss there) --steps 500
+    # the longer rooms: --supervisions realistic --steps 1000, once with --room-depth-loss-mult 0 (RGB only, the
+    # paper's) and once with 0.01 (a wave of six took 401-424 s)
     # CPU, with each call's $OUT folder copied back, the same scenes prepared here
     python benchmarks/ablation_ps_loss.py prepare --work-dir outputs/study --layouts room --num-views 120 \\
         --width 320 --height 240
     python benchmarks/ablation_ps_loss.py score --work-dir outputs/study --results out1 --out s1.json
     python benchmarks/ablation_ps_loss.py score --work-dir outputs/study --results out1 out2 --reuse s1.json \\
         --out study.json --markdown study.md
-    # (score each call's folder as soon as it is back; --reuse meshes only the new jobs)
+    # (score each call's folder as soon as it is back; --reuse meshes only the new jobs. Runs of one job under
+    # other settings, such as the 1000-step rooms, are another experiment: score them in a run of their own)
 
     # CPU scale (2 cores; BENCHMARKS.md): the CPU demo's sizes, two jobs at a time, one thread each
     python benchmarks/ablation_ps_loss.py prepare --work-dir cpu_study --layouts tabletop --num-views 64 \\

@@ -133,9 +133,23 @@ def write_bundle(path: Path, arrays: dict[str, np.ndarray]) -> int:
     return buffer.tell()
 
 
+# Settings that say where or how a run was kept, not what was trained: two copies of a job that differ only in
+# these are the same experiment.
+_BOOKKEEPING_SETTINGS = ("work_dir", "keep_runs")
+
+
+def _trained_settings(record: dict) -> dict:
+    return {k: v for k, v in record.get("settings", {}).items() if k not in _BOOKKEEPING_SETTINGS}
+
+
 def read_bundles(folders: Iterable[Path]) -> dict[str, tuple[dict, JobPoints | None]]:
-    """Every job of every bundle in ``folders``; a job found twice keeps its finished copy."""
+    """Every job of every bundle in ``folders``; a job found twice keeps its finished copy (the first of two).
+
+    Two finished copies of one job trained with different settings (say, 600 and 1000 steps, or another depth
+    loss) are two experiments under one name: they raise, rather than one silently standing in for the other.
+    """
     jobs: dict[str, tuple[dict, JobPoints | None]] = {}
+    origin: dict[str, Path] = {}
     paths: list[Path] = []
     for folder in folders:
         found = sorted(Path(folder).glob(f"{BUNDLE_PREFIX}*.npz"))
@@ -145,6 +159,16 @@ def read_bundles(folders: Iterable[Path]) -> dict[str, tuple[dict, JobPoints | N
     for path in paths:
         with np.load(path, allow_pickle=False) as bundle:
             for name, (record, points) in unpack({key: bundle[key] for key in bundle.files}).items():
+                if name in jobs and points is not None and jobs[name][1] is not None:
+                    first, second = _trained_settings(jobs[name][0]), _trained_settings(record)
+                    if first != second:
+                        differ = sorted(k for k in first.keys() | second.keys() if first.get(k) != second.get(k))
+                        raise ValueError(
+                            f"job '{name}' is in '{origin[name].parent}' and '{path.parent}' with different "
+                            f"settings ({', '.join(f'{k}: {first.get(k)!r} / {second.get(k)!r}' for k in differ)}):"
+                            " score each experiment in its own score run"
+                        )
                 if name not in jobs or (points is not None and jobs[name][1] is None):
                     jobs[name] = (record, points)
+                    origin[name] = path
     return jobs

@@ -126,6 +126,22 @@ def test_points_round_trip_within_half_a_quantisation_step(tmp_path: Path) -> No
 # ---------------------------------------------------------------------------------------------- diagnostic
 
 
+def test_one_job_trained_two_ways_in_two_result_folders_is_refused(tmp_path: Path) -> None:
+    def bundle(folder: str, settings: dict, x: float) -> Path:
+        points = storage.JobPoints.from_view_points({"mug": np.full((2, 3), x)}, {"mug": np.zeros((2, 3))})
+        record = {"name": "job-a", "status": "done", "settings": settings}
+        storage.write_bundle(storage.bundle_path(tmp_path / folder, 0), storage.pack("job-a", record, points))
+        return tmp_path / folder
+
+    short = bundle("short", {"steps": 600, "work_dir": "a"}, 1.0)
+    rerun = bundle("rerun", {"steps": 600, "work_dir": "b", "keep_runs": True}, 2.0)
+    long = bundle("long", {"steps": 1000, "work_dir": "a"}, 3.0)
+    kept = storage.read_bundles([short, rerun])["job-a"][1]  # where the run was kept is not what was trained
+    assert np.allclose(kept.points["mug"], 1.0)
+    with pytest.raises(ValueError, match=r"'job-a' is in '.*short' and '.*long'.*steps: 600 / 1000"):
+        storage.read_bundles([short, long])
+
+
 def test_ground_truth_surface_points_lie_on_the_scene_meshes(scene: Path) -> None:
     """The depth maps' z-depth, turned into a distance along nerfstudio's rays in the dataparser frame, lands on
     the ground-truth meshes once the dataparser transform is undone."""
