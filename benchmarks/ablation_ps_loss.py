@@ -15,8 +15,9 @@
   mean +- std over seeds, per class, the point-wise / rendered ratio; JSON and a markdown table for BENCHMARKS.md.
 
 The commands of the GPU-scale tables in BENCHMARKS.md (2026-12-22, H100): one call per (layout, supervision),
-six jobs at once (3 seeds x 2 losses; a wave of six at 500-600 steps took 213-261 s, 57 GiB in use at the 30 s samples); each call's
-``study_jobs.json`` records per-job wall times, so check the first before launching the next::
+six jobs at once (3 seeds x 2 losses; a wave of six at 500-600 steps took 213-261 s, 57 GiB in use at the 30 s
+samples); each call's ``study_jobs.json`` records per-job wall times, so check the first before launching the
+next::
 
     # GPU machine (source .gpu/bootstrap.sh first; embreex wheel installed for prepare; a warm machine keeps
     # outputs/, a fresh one needs `prepare` again: it is deterministic)

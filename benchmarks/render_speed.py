@@ -172,8 +172,9 @@ class Renderer:
     def frame_one_call(self, language: LanguageChannels, cam: Camera) -> torch.Tensor:
         g = self.g
         _, rendered, _, _ = rasterize_with_channels(
-            self.backend, g.means, g.quats, g.scales, g.opacities, g.rgb, language.channels, cam.viewmats, cam.Ks,
-            cam.width, cam.height, render_mode="RGB+ED", channel_chunk=CHANNEL_CHUNK,
+            self.backend, g.rgb, language.channels, render_mode="RGB+ED", channel_chunk=CHANNEL_CHUNK, means=g.means,
+            quats=g.quats, scales=g.scales, opacities=g.opacities, viewmat=cam.viewmats, K=cam.Ks, width=cam.width,
+            height=cam.height,
         )  # fmt: skip
         return language.to_relevancy(rendered[0])
 

@@ -132,36 +132,27 @@ def rasterize(
 
 def rasterize_with_channels(
     backend: Literal["gsplat", "reference"],
-    means: Float[torch.Tensor, "N 3"],
-    quats: Float[torch.Tensor, "N 4"],
-    scales: Float[torch.Tensor, "N 3"],
-    opacities: Float[torch.Tensor, " N"],
     colors: torch.Tensor,
     channels: Float[torch.Tensor, "N c"],
-    viewmat: Float[torch.Tensor, "1 4 4"],
-    K: Float[torch.Tensor, "1 3 3"],
-    width: int,
-    height: int,
     sh_degree: int | None = None,
     render_mode: RenderMode = "RGB",
-    rasterize_mode: Literal["classic", "antialiased"] = "classic",
     channel_chunk: int = 32,
+    **geometry,
 ) -> tuple[Float[torch.Tensor, "1 H W D"], Float[torch.Tensor, "1 H W c"], Float[torch.Tensor, "1 H W 1"], dict]:
     """``rasterize(colors)`` and ``rasterize(channels)`` in one call: ``(render, channel render, alpha, meta)``.
 
     ``render`` is what ``rasterize`` returns for ``colors`` (RGB, then depth for ``RGB+ED``); ``colors`` are
     ``[N, 3]`` or SH ``[N, K, 3]`` with ``sh_degree`` set, as for ``rasterize``. Channels beyond
-    ``channel_chunk`` take further passes, so the caller sizes ``channels`` to fill them.
+    ``channel_chunk`` take further passes, so the caller sizes ``channels`` to fill them. ``geometry``:
+    ``rasterize``'s means, quats, scales, opacities, viewmat, K, width, height and rasterize_mode, by keyword.
     """
     if sh_degree is not None:
-        colors = view_colors(backend, sh_degree, means, colors, viewmat)
+        colors = view_colors(backend, sh_degree, geometry["means"], colors, geometry["viewmat"])
     num_colors = colors.shape[-1]
     stacked = torch.cat([colors, channels.to(colors.dtype)], dim=-1)
     render, alpha, meta = rasterize(
-        backend, means=means, quats=quats, scales=scales, opacities=opacities, colors=stacked, viewmat=viewmat, K=K,
-        width=width, height=height, render_mode=render_mode, rasterize_mode=rasterize_mode,
-        channel_chunk=channel_chunk,
-    )  # fmt: skip
+        backend, colors=stacked, render_mode=render_mode, channel_chunk=channel_chunk, **geometry
+    )
     end = num_colors + channels.shape[-1]
     colour_render = torch.cat([render[..., :num_colors], render[..., end:]], dim=-1)
     return colour_render, render[..., num_colors:end], alpha, meta
