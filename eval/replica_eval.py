@@ -25,7 +25,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from o3drf_eval.datasets.replica import REPLICA_SCENES, write_class_meshes
-from o3drf_eval.export import DEFAULT_NUM_RAYS, MIN_MESH_POINTS, Segmented
+from o3drf_eval.export import DEFAULT_NUM_RAYS, MIN_MESH_POINTS, LoadedScene, Segmented
 from o3drf_eval.replica_ground_truth import ReplicaGroundTruthOptions, select_classes
 from o3drf_eval.replica_reports import scene_markdown, summary_tables
 from o3drf_eval.reports import (
@@ -56,30 +56,24 @@ from o3drf_eval.volume import (
 from o3drf_eval.volume_mode import ShellMode, uses_shell
 from o3drf_nerfstudio.paper_constants import PAPER_NUM_POINTS, paper_threshold
 
-"""Points the paper exports per query for the NeRF meshes."""
-
 
 class SegmentingScene(Protocol):
-    """What the 3D evaluation needs from a trained model (``o3drf_eval.export.LoadedScene``)."""
+    """What ``score_scene`` needs from a trained model: ``o3drf_eval.export.LoadedScene``, or the saved segments
+    of the demo and the study (``o3drf_eval.demo_segments.StoredSegments``).
+
+    ``segment_many`` is called with exactly these keywords (each implementation keeps its own defaults) and
+    returns each query's segment with its Poisson mesh (``Segmented.mesh`` None where the points are too few).
+    """
 
     method: str
 
     def segment_many(
-        self,
-        queries: Sequence[str],
-        threshold: float | None = None,
-        num_points: int = PAPER_NUM_POINTS,
-        num_rays: int = DEFAULT_NUM_RAYS,
-        seed: int = 0,
-        mesh: bool = True,
-        cleanup: bool = True,
+        self, queries: Sequence[str], *, threshold: float, num_points: int, num_rays: int, seed: int, cleanup: bool
     ) -> dict[str, Segmented]: ...
 
 
 def load_scene(load_config: Path) -> SegmentingScene:
-    """The trained model of a nerfstudio ``config.yml`` (nerfstudio is imported only here)."""
-    from o3drf_eval.export import LoadedScene
-
+    """The trained model of a nerfstudio ``config.yml`` (``LoadedScene.load`` imports nerfstudio)."""
     return LoadedScene.load(load_config)
 
 

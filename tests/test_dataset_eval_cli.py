@@ -4,6 +4,7 @@ and missing inputs give a clear one-line error (exit status 2, no traceback)."""
 
 from __future__ import annotations
 
+import inspect
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -63,6 +64,17 @@ class FakeScene:
 
 def test_the_fake_scene_takes_the_real_scenes_parameters():
     assert_same_parameters(FakeScene, LoadedScene, "segment_many", "render_relevancy_at_image")
+
+
+def test_every_scene_score_scene_segments_takes_the_protocols_keywords():
+    """The keywords ``score_scene`` passes, as the Protocol names them, bind on each implementation."""
+    from o3drf_eval.demo_segments import StoredSegments
+
+    protocol = inspect.signature(replica_eval.SegmentingScene.segment_many).parameters
+    keywords = {name: None for name, p in protocol.items() if p.kind is inspect.Parameter.KEYWORD_ONLY}
+    assert sorted(keywords) == ["cleanup", "num_points", "num_rays", "seed", "threshold"]
+    for implementation in (LoadedScene, StoredSegments, FakeScene):
+        inspect.signature(implementation.segment_many).bind(None, ["mug"], **keywords)  # raises if one is missing
 
 
 def cube(low, side=0.2) -> trimesh.Trimesh:
