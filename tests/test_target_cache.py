@@ -312,7 +312,9 @@ def test_settings_policy_and_image_bytes_key_the_entries(images, tmp_path):
     assert encoder.calls == 3
 
     segmenter = HalvesSegmenter()
-    largest = build_image_targets(images, segmenter, MeanColourEncoder(), cache, "largest", progress=False)
+    largest = build_image_targets(
+        images, segmenter, MeanColourEncoder(), cache, overlap_policy="largest", progress=False
+    )
     assert segmenter.calls == 3
     assert (largest[0].mask_ids[:, :4] == 0).all()  # the left half now wins over its quadrant
     assert len(entries(cache / LANGUAGE_KIND)) == 12
@@ -542,7 +544,9 @@ def test_backend_faults_raise_clear_errors_and_write_nothing(images, tmp_path):
         build_image_targets(images, HalvesSegmenter(), MeanColourEncoder(scale=3.0), cache, progress=False)
     assert not entries(cache / LANGUAGE_KIND)
     with pytest.raises(ValueError, match="unknown overlap policy 'median'"):
-        build_image_targets(images, HalvesSegmenter(), MeanColourEncoder(), cache, "median", progress=False)
+        build_image_targets(
+            images, HalvesSegmenter(), MeanColourEncoder(), cache, overlap_policy="median", progress=False
+        )
     not_an_image = tmp_path / "notes.png"
     not_an_image.write_text("hello")
     with pytest.raises(TrainingImageError, match="cannot read training image .*notes.png.*cannot identify it as an"):

@@ -289,14 +289,14 @@ def build_image_targets(
     segmenter: MaybeLazy[Segmenter],
     encoder: MaybeLazy[ImageTextEncoder],
     cache_dir: Path,
-    overlap_policy: str = "smallest",
-    progress: bool = True,
+    **plan_options,
 ) -> list[ImageTargets]:
     """Language targets of each image, from ``cache_dir/language/`` or computed and stored there.
 
-    Images where the segmenter finds nothing get all -1 ids and an empty table (one warning lists them).
+    ``plan_options``: ``plan_image_targets``'s keywords (``overlap_policy``, ``progress``, ...). Images where the
+    segmenter finds nothing get all -1 ids and an empty table (one warning lists them).
     """
-    plan = plan_image_targets(image_paths, segmenter, encoder, cache_dir, overlap_policy, progress)
+    plan = plan_image_targets(image_paths, segmenter, encoder, cache_dir, **plan_options)
     plan.check_weights()
     targets = plan.complete()
     warn_images_without_masks(images_without_masks(plan.image_paths, targets))
