@@ -123,9 +123,6 @@ def test_points_round_trip_within_half_a_quantisation_step(tmp_path: Path) -> No
     assert [storage.bundle_of(k, 24, 7) for k in (0, 3, 4, 23)] == [0, 0, 1, 5]
 
 
-# ---------------------------------------------------------------------------------------------- diagnostic
-
-
 def test_one_job_trained_two_ways_in_two_result_folders_is_refused(tmp_path: Path) -> None:
     def bundle(folder: str, settings: dict, x: float) -> Path:
         points = storage.JobPoints.from_view_points({"mug": np.full((2, 3), x)}, {"mug": np.zeros((2, 3))})
@@ -140,6 +137,9 @@ def test_one_job_trained_two_ways_in_two_result_folders_is_refused(tmp_path: Pat
     assert np.allclose(kept.points["mug"], 1.0)
     with pytest.raises(ValueError, match=r"'job-a' is in '.*short' and '.*long'.*steps: 600 / 1000"):
         storage.read_bundles([short, long])
+
+
+# ---------------------------------------------------------------------------------------------- diagnostic
 
 
 def test_ground_truth_surface_points_lie_on_the_scene_meshes(scene: Path) -> None:
