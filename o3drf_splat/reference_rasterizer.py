@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -62,6 +63,10 @@ class ProjectedGaussians:
     depths: Float[torch.Tensor, "C N"]
     conics: Float[torch.Tensor, "C N 3"]
     """Upper triangle ``(a, b, c)`` of the inverse 2D covariance ``[[a, b], [b, c]]``."""
+
+    def camera(self, index: int) -> ProjectedGaussians:
+        """The ``[N]`` fields of one camera."""
+        return ProjectedGaussians(self.radii[index], self.means2d[index], self.depths[index], self.conics[index])
 
 
 def quat_scale_to_covar(
@@ -129,18 +134,18 @@ def perspective_jacobian(
 
 def project_gaussians(
     means: Float[torch.Tensor, "N 3"],
-    quats: Float[torch.Tensor, "N 4"],
-    scales: Float[torch.Tensor, "N 3"],
+    covars: Float[torch.Tensor, "N 3 3"],
     viewmats: Float[torch.Tensor, "C 4 4"],
     Ks: Float[torch.Tensor, "C 3 3"],
-    width: int,
-    height: int,
+    image_size: tuple[int, int],
     near_plane: float = 0.01,
     far_plane: float = 1e10,
     eps2d: float = 0.3,
 ) -> ProjectedGaussians:
-    """Steps 1-6 of the module docstring: gsplat's ``fully_fused_projection`` for a pinhole camera."""
-    means_c, covars_c = world_to_camera(means, quat_scale_to_covar(quats, scales), viewmats)
+    """Steps 2-6 of the module docstring: gsplat's ``fully_fused_projection`` for a pinhole camera, given the
+    world-space covariances (``quat_scale_to_covar``) and the image's ``(width, height)``."""
+    width, height = image_size
+    means_c, covars_c = world_to_camera(means, covars, viewmats)
     depths = means_c[..., 2]
     in_depth_range = (depths >= near_plane) & (depths <= far_plane)
     # Culled Gaussians get a harmless depth so that no inf/nan reaches the gradient through torch.where.
@@ -195,12 +200,20 @@ def tile_ranges(
     return lower, upper
 
 
+class SortedGaussians(NamedTuple):
+    """Screen-space Gaussians of one camera sorted front to back: what compositing reads."""
+
+    means2d: Float[torch.Tensor, "G 2"]
+    conics: Float[torch.Tensor, "G 3"]
+    opacities: Float[torch.Tensor, " G"]
+    colors: Float[torch.Tensor, "G D"]
+
+    def select(self, index: torch.Tensor) -> SortedGaussians:
+        return SortedGaussians(*(values[index] for values in self))
+
+
 def composite(
-    pixel_xy: Int[torch.Tensor, "P 2"],
-    means2d: Float[torch.Tensor, "G 2"],
-    conics: Float[torch.Tensor, "G 3"],
-    opacities: Float[torch.Tensor, " G"],
-    colors: Float[torch.Tensor, "G D"],
+    pixel_xy: Int[torch.Tensor, "P 2"], gaussians: SortedGaussians
 ) -> tuple[Float[torch.Tensor, "P D"], Float[torch.Tensor, " P"]]:
     """Front-to-back alpha compositing at integer pixels; returns (color, transmittance after the last Gaussian).
 
@@ -209,6 +222,7 @@ def composite(
     transmittance only decreases along the list, "stop before the first Gaussian whose next transmittance is
     <= 1e-4" is the same as "keep exactly those whose next transmittance is > 1e-4".
     """
+    means2d, conics, opacities, colors = gaussians
     delta = means2d[None, :, :] - (pixel_xy.to(means2d.dtype)[:, None, :] + 0.5)  # [P, G, 2]
     dx, dy = delta.unbind(-1)
     power = 0.5 * (conics[:, 0] * dx * dx + conics[:, 2] * dy * dy) + conics[:, 1] * dx * dy
@@ -234,10 +248,7 @@ def _tiles(width: int, height: int, tile_size: int, device: torch.device):
 
 
 def _render_camera(
-    projected_radii: Int[torch.Tensor, " N"],
-    means2d: Float[torch.Tensor, "N 2"],
-    depths: Float[torch.Tensor, " N"],
-    conics: Float[torch.Tensor, "N 3"],
+    projected: ProjectedGaussians,
     opacities: Float[torch.Tensor, " N"],
     colors: Float[torch.Tensor, "N D"],
     width: int,
@@ -245,14 +256,19 @@ def _render_camera(
     tile_size: int,
     chunk_elements: int,
 ) -> tuple[Float[torch.Tensor, "H W D"], Float[torch.Tensor, "H W"]]:
-    visible = torch.nonzero(projected_radii > 0).squeeze(-1)
-    order = visible[torch.sort(depths.detach()[visible], stable=True).indices]  # front to back, ties by index
-    means2d, conics, opacities, colors = means2d[order], conics[order], opacities[order], colors[order]
+    """One camera's image and final transmittance from its ``[N]`` projection (``ProjectedGaussians.camera``)."""
+    visible = torch.nonzero(projected.radii > 0).squeeze(-1)
+    order = visible[torch.sort(projected.depths.detach()[visible], stable=True).indices]  # front to back, ties by index
+    sorted_gaussians = SortedGaussians(projected.means2d, projected.conics, opacities, colors).select(order)
     tile_lower, tile_upper = tile_ranges(
-        means2d, projected_radii[order], tile_size, math.ceil(width / tile_size), math.ceil(height / tile_size)
+        sorted_gaussians.means2d,
+        projected.radii[order],
+        tile_size,
+        math.ceil(width / tile_size),
+        math.ceil(height / tile_size),
     )
     pixel_ids, pixel_colors, pixel_transmittances = [], [], []
-    for tile_x, tile_y, pixel_xy in _tiles(width, height, tile_size, means2d.device):
+    for tile_x, tile_y, pixel_xy in _tiles(width, height, tile_size, projected.means2d.device):
         # Per tile, as gsplat bins them: measured 7x faster on CPU than 4x4-tile blocks, which composite many
         # Gaussians that reach none of a pixel's tile.
         overlaps = (
@@ -262,10 +278,10 @@ def _render_camera(
             & (tile_upper[:, 1] > tile_y)
         )
         selected = torch.nonzero(overlaps).squeeze(-1)
-        tile_gaussians = (means2d[selected], conics[selected], opacities[selected], colors[selected])
+        tile_gaussians = sorted_gaussians.select(selected)
         pixels_per_chunk = max(1, chunk_elements // max(1, selected.numel()))
         for pixel_chunk in pixel_xy.split(pixels_per_chunk):
-            color, transmittance = composite(pixel_chunk, *tile_gaussians)
+            color, transmittance = composite(pixel_chunk, tile_gaussians)
             pixel_ids.append(pixel_chunk[:, 1] * width + pixel_chunk[:, 0])
             pixel_colors.append(color)
             pixel_transmittances.append(transmittance)
@@ -330,21 +346,13 @@ def rasterize_reference(
     dtype = means.dtype
     quats, scales, opacities, colors = (t.to(dtype) for t in (quats, scales, opacities, colors))
     viewmats, Ks = viewmats.to(dtype), Ks.to(dtype)
-    projected = project_gaussians(means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, eps2d)
+    covars = quat_scale_to_covar(quats, scales)
+    projected = project_gaussians(means, covars, viewmats, Ks, (width, height), near_plane, far_plane, eps2d)
 
     render_colors, render_alphas = [], []
     for cam in range(viewmats.shape[0]):
         image, transmittance = _render_camera(
-            projected.radii[cam],
-            projected.means2d[cam],
-            projected.depths[cam],
-            projected.conics[cam],
-            opacities,
-            colors,
-            width,
-            height,
-            tile_size,
-            chunk_elements,
+            projected.camera(cam), opacities, colors, width, height, tile_size, chunk_elements
         )
         if backgrounds is not None:
             image = image + transmittance[..., None] * backgrounds[cam].to(dtype)

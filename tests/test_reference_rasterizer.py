@@ -134,7 +134,9 @@ def test_jacobian_is_clamped_at_1_3_half_fov_but_the_mean_is_not():
     # so cov2d = 0.25 * diag(16^2 + 10.4^2, 16^2) + 0.3 (unclamped it would be 0.25 * (16^2 + 16^2) + 0.3).
     viewmats, Ks = camera(32.0, 16.0, 16.0)
     scene = gaussians([[2.0, 0.0, 2.0]], [[0.5] * 3], [1.0], [[1.0]])
-    projected = project_gaussians(scene["means"], scene["quats"], scene["scales"], viewmats, Ks, 32, 32)
+    projected = project_gaussians(
+        scene["means"], quat_scale_to_covar(scene["quats"], scene["scales"]), viewmats, Ks, (32, 32)
+    )
     cov_xx = 0.25 * (16.0**2 + (32.0 * 0.65 / 2.0) ** 2) + 0.3
     cov_yy = 0.25 * 16.0**2 + 0.3
     assert projected.conics[0, 0].tolist() == pytest.approx([1 / cov_xx, 0.0, 1 / cov_yy], rel=1e-9)
@@ -206,7 +208,9 @@ def test_radius_is_three_sigma_of_the_largest_eigenvalue_with_the_discriminant_f
     viewmats, Ks = camera(32.0, 16.5, 16.5)
     scale = math.sqrt(sigma_px_squared) * 2.0 / 32.0  # sigma_px = f s / z with f = 32, z = 2
     scene = gaussians([[0.0, 0.0, 2.0]], [[scale] * 3], [1.0], [[1.0]])
-    projected = project_gaussians(scene["means"], scene["quats"], scene["scales"], viewmats, Ks, 32, 32)
+    projected = project_gaussians(
+        scene["means"], quat_scale_to_covar(scene["quats"], scene["scales"]), viewmats, Ks, (32, 32)
+    )
     assert projected.radii.tolist() == [[radius]]
 
 
