@@ -33,7 +33,7 @@ from nerfstudio.utils.rich_utils import CONSOLE
 from o3drf_nerfstudio.language_field import LanguageField
 from o3drf_nerfstudio.model import O3DRFModelConfig
 from o3drf_nerfstudio.paper_constants import LERF_TEMPERATURE, PAPER_SPLAT_THRESHOLD
-from o3drf_nerfstudio.relevancy import relevancy, relevancy_by_margins
+from o3drf_nerfstudio.relevancy import relevancy
 from o3drf_splat.language_features import bake_language
 from o3drf_splat.model import O3DRFSplatModelConfig
 
@@ -190,8 +190,8 @@ def run_query(features16: torch.Tensor, texts: torch.Tensor, device, repeats, wa
         "relevancy(), fp32 features": lambda: relevancy(features32, positives, negatives),
         "one fp16 matmul of 14 texts, fp16 features": lambda: fused_relevancy(features16, texts, NUM_QUERIES),
         "one fp32 matmul of 14 texts, fp32 features": lambda: fused_relevancy(features32, texts, NUM_QUERIES),
-        "one fp16 matmul of 40 text differences, fp16 features": lambda: relevancy_by_margins(
-            features16, positives, negatives
+        "one fp16 matmul of 40 text differences, fp16 features": lambda: relevancy(
+            features16, positives, negatives, by_margins=True
         ),
     }
     reference = relevancy(features16, positives, negatives)

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from _timing import base_parser, environment, print_table, resolve_device, write_json
 from render_features import clip_like_features, head_features, object_ids, pinhole_camera, random_gaussians
 
-from o3drf_nerfstudio.relevancy import relevancy
+from o3drf_nerfstudio.relevancy import TextEmbeddings, relevancy
 from o3drf_splat.query_channels import build_query_channels, error_bound, feature_gram, norm_bounds, text_span_basis
 from o3drf_splat.rasterizer import rasterize, resolve_backend
 
@@ -60,7 +60,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             exact = relevancy(F.normalize(render(feature_set.features), dim=-1), positives, negatives)
             m = text_span_basis(torch.cat([positives, negatives])).shape[1]
             for budget in (b for b in CHANNEL_BUDGETS if b > m + 1):
-                channels = build_query_channels(feature_set.features, gram, positives, negatives, [budget - m - 1])
+                channels = build_query_channels(
+                    feature_set.features, gram, TextEmbeddings(positives, negatives), [budget - m - 1]
+                )
                 rendered = render(channels.channels)
                 lower, upper = norm_bounds(rendered)
                 errors = {}

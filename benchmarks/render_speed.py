@@ -5,7 +5,7 @@
     python benchmarks/render_speed.py --device cpu --check --out smoke.json          # CPU: reference rasterizer
 
 Modes are o3drf-splat's ``feature_render_mode``s, rendered and scored through its own code (``rasterize``,
-``rasterize_with_channels``, ``feature_relevancy`` and the ``query`` mode's ``QueryChannelSelector``; gsplat's
+``rasterize_with_channels``, ``stored_channels`` and the ``query`` mode's ``QueryChannelSelector``; gsplat's
 ``rasterization`` on CUDA, the reference rasterizer on the CPU), each timed from rendering to the ``[Q, H, W]``
 relevancy maps, for 1 query and for 10 at once:
 
@@ -58,6 +58,7 @@ from render_features import (
     trained_scene,
 )  # fmt: skip
 
+from o3drf_nerfstudio.relevancy import TextEmbeddings
 from o3drf_splat.feature_subspace import exact_span_basis, explained_energy, pca_basis, project
 from o3drf_splat.language_features import LanguageChannels, QueryChannelSelector, language_layout, stored_channels
 from o3drf_splat.query_channels import error_bound
@@ -96,15 +97,14 @@ class Mode:
     def prepare(self, num_queries: int, extra_channels: int, device: torch.device) -> LanguageChannels:
         """What a frame renders for ``num_queries`` and how its render becomes relevancy; ``build_ms`` is how long
         the ``query`` mode took to build its channels (once per change of the texts)."""
-        positives, negatives = self.feature_set.positives[:num_queries], self.feature_set.negatives
+        texts = TextEmbeddings(self.feature_set.positives[:num_queries], self.feature_set.negatives)
         if self.kind != "query":
             basis = self.basis if self.basis is not None else self.colors.new_zeros((self.colors.shape[1], 0))
-            return stored_channels(self.kind, self.colors, basis, positives, negatives)
+            return stored_channels(self.kind, self.colors, basis, texts)
         selector = QueryChannelSelector(QUERY_MAX_ERROR)
         _synchronize(device)
         start = time.perf_counter()
-        channels = selector.channels(self.feature_set.features, self.feature_set.head(), positives, negatives,
-                                     extra_channels)  # fmt: skip
+        channels = selector.channels(self.feature_set.features, self.feature_set.head(), texts, extra_channels)
         _synchronize(device)
         self.build_ms[(num_queries, extra_channels)] = 1e3 * (time.perf_counter() - start)
         return channels

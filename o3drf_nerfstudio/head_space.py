@@ -19,36 +19,29 @@ import torch
 import torch.nn.functional as F
 from jaxtyping import Float
 
-from o3drf_nerfstudio.paper_constants import LERF_TEMPERATURE
-from o3drf_nerfstudio.relevancy import relevancy
+from o3drf_nerfstudio.relevancy import TextEmbeddings, relevancy
 
 NORM_EPS = 1e-12
 """``F.normalize``'s eps, as the field and the reference use it."""
 
 
 def rendered_relevancy_reference(
-    features: Float[torch.Tensor, "R K D"],
-    weights: Float[torch.Tensor, "R K 1"],
-    positives: Float[torch.Tensor, "Q D"],
-    negatives: Float[torch.Tensor, "C D"],
-    temperature: float = LERF_TEMPERATURE,
+    features: Float[torch.Tensor, "R K D"], weights: Float[torch.Tensor, "R K 1"], texts: TextEmbeddings
 ) -> Float[torch.Tensor, "Q R"]:
     """The plain path: blend the unit sample embeddings, normalise, score."""
     rendered = F.normalize((weights * features).sum(dim=-2), dim=-1, eps=NORM_EPS)
-    return relevancy(rendered, positives, negatives, temperature)
+    return relevancy(rendered, *texts)
 
 
 def head_space_relevancy(
     hidden: Float[torch.Tensor, "R K h"],
     weights: Float[torch.Tensor, "R K 1"],
-    weight: Float[torch.Tensor, "D h"],
-    bias: Float[torch.Tensor, " D"],
-    positives: Float[torch.Tensor, "Q D"],
-    negatives: Float[torch.Tensor, "C D"],
-    temperature: float = LERF_TEMPERATURE,
+    final_linear: torch.nn.Linear,
+    texts: TextEmbeddings,
 ) -> Float[torch.Tensor, "Q R"]:
-    """``rendered_relevancy_reference`` of ``features = normalize(hidden W^T + b)``, without forming them."""
-    hidden, weight, bias = hidden.float(), weight.float(), bias.float()
+    """``rendered_relevancy_reference`` of ``features = normalize(hidden W^T + b)`` (``final_linear``: the field's
+    last layer, ``W`` its ``D x h`` weight, ``b`` its bias), without forming them."""
+    hidden, weight, bias = hidden.float(), final_linear.weight.float(), final_linear.bias.float()
     gram = weight.T @ weight  # [h, h]
     cross = weight.T @ bias  # [h]
     bias_squared = bias @ bias
@@ -61,4 +54,4 @@ def head_space_relevancy(
     # [h_hat, beta] / |e| against [W^T t, <b, t>]: the dot products <normalize(e), t>.
     coordinates = torch.cat([hidden_sum, beta], dim=-1) / norm
     head = torch.cat([weight, bias[:, None]], dim=-1)  # [D, h + 1]
-    return relevancy(coordinates, positives.float() @ head, negatives.float() @ head, temperature)
+    return relevancy(coordinates, *texts.map(lambda text: text.float() @ head))

@@ -187,9 +187,7 @@ class O3DRFModel(QueryModel, NerfactoModel):
             return {}
         top_positions, top_weights = self._top_language_samples(ray_samples, weights)
         hidden = self.language_field.hidden_features(top_positions)
-        linear = self.language_field.final_linear
-        scores = head_space_relevancy(hidden, top_weights, linear.weight, linear.bias, encoded.positives,
-                                      encoded.negatives)  # fmt: skip
+        scores = head_space_relevancy(hidden, top_weights, self.language_field.final_linear, encoded.texts)
         return relevancy_outputs(scores, rgb, self.texts.threshold, encoded.queries)
 
     def _relevancy_outputs(self, outputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -198,7 +196,7 @@ class O3DRFModel(QueryModel, NerfactoModel):
         encoded = self.texts.encoded(embedding.device)
         if encoded is None:
             return {}
-        scores = relevancy(embedding, encoded.positives, encoded.negatives)
+        scores = relevancy(embedding, *encoded.texts)
         return relevancy_outputs(scores, outputs["rgb"], self.texts.threshold, encoded.queries)
 
     # ------------------------------------------------------------------------------------------------ loss
@@ -274,8 +272,7 @@ class O3DRFModel(QueryModel, NerfactoModel):
         self, points: Float[torch.Tensor, "N 3"], queries: Sequence[str]
     ) -> Float[torch.Tensor, "Q N"]:
         """Paper eq. 3 on 3D points, for a batch of query texts at once."""
-        positives, negatives = self.texts.encode_now(queries, self.device)
-        return relevancy(self.language_at_points(points), positives, negatives)
+        return relevancy(self.language_at_points(points), *self.texts.encode_now(queries, self.device))
 
     def query_pool(self, cameras, num_rays: int = 1 << 20, seed: int = 0, crop=None) -> SurfacePoints:
         """The query-independent candidates of a 3D query: median-depth surface points over ``cameras``, inside

@@ -15,7 +15,7 @@ import torch
 from jaxtyping import Float
 
 from o3drf_nerfstudio.encoders.base import ImageTextEncoder
-from o3drf_nerfstudio.relevancy import parse_queries
+from o3drf_nerfstudio.relevancy import TextEmbeddings, parse_queries
 
 LOGGER = logging.getLogger(__name__)
 
@@ -62,10 +62,8 @@ class EncodedTexts(NamedTuple):
     """One consistent snapshot of the texts a frame is rendered with (the viewer may change them meanwhile)."""
 
     queries: list[str]
-    positives: torch.Tensor
-    """[Q, D] unit-norm query embeddings."""
-    negatives: torch.Tensor
-    """[C, D] unit-norm canonical-phrase embeddings."""
+    texts: TextEmbeddings
+    """The queries' embeddings (positives) and the canonical phrases' (negatives)."""
 
 
 class QueryTexts:
@@ -127,19 +125,19 @@ class QueryTexts:
                     self._cache[text] = embedding.detach().float().cpu()
             return torch.stack([self._cache[t] for t in texts]).to(device)
 
-    def encode_now(self, queries: Sequence[str], device: torch.device | str) -> tuple[torch.Tensor, torch.Tensor]:
-        """(positives [Q, D], negatives [C, D]) for the given queries and the current canonical phrases."""
+    def encode_now(self, queries: Sequence[str], device: torch.device | str) -> TextEmbeddings:
+        """The given queries (positives) and the current canonical phrases (negatives), embedded."""
         queries = _as_list(queries)
         if not queries:
             raise ValueError("Empty query: give at least one non-empty text")
-        return self._embed(queries, device), self._embed(list(self.canonical), device)
+        return TextEmbeddings(self._embed(queries, device), self._embed(list(self.canonical), device))
 
     def encoded(self, device: torch.device | str) -> EncodedTexts | None:
         """The current queries with their embeddings, or None when there is no query."""
         queries = list(self.queries)
         if not queries:
             return None
-        return EncodedTexts(queries, *self.encode_now(queries, device))
+        return EncodedTexts(queries, self.encode_now(queries, device))
 
 
 def relevancy_outputs(

@@ -24,8 +24,7 @@ import torch
 import torch.nn.functional as F
 from jaxtyping import Float
 
-from o3drf_nerfstudio.paper_constants import LERF_TEMPERATURE
-from o3drf_nerfstudio.relevancy import relevancy
+from o3drf_nerfstudio.relevancy import TextEmbeddings, relevancy
 
 GRAM_CHUNK_ROWS = 1 << 16
 """Rows per chunk when accumulating ``F^T F`` (1M x 512 fp16 features never need a float64 copy)."""
@@ -83,11 +82,7 @@ def project(
 
 
 def relevancy_from_coefficients(
-    coefficients: Float[torch.Tensor, "*batch k"],
-    basis: Float[torch.Tensor, "D k"],
-    positives: Float[torch.Tensor, "Q D"],
-    negatives: Float[torch.Tensor, "C D"],
-    temperature: float = LERF_TEMPERATURE,
+    coefficients: Float[torch.Tensor, "*batch k"], basis: Float[torch.Tensor, "D k"], texts: TextEmbeddings
 ) -> Float[torch.Tensor, " Q *batch"]:
     """LERF relevancy of the features ``U z`` computed from ``z`` alone.
 
@@ -97,12 +92,7 @@ def relevancy_from_coefficients(
     """
     if coefficients.shape[-1] != basis.shape[1]:
         raise ValueError(f"coefficients have {coefficients.shape[-1]} channels, the basis has k={basis.shape[1]}")
-    return relevancy(
-        F.normalize(coefficients, dim=-1),
-        project(positives, basis),
-        project(negatives, basis),
-        temperature,
-    )
+    return relevancy(F.normalize(coefficients, dim=-1), *texts.map(lambda text: project(text, basis)))
 
 
 def explained_energy(features: Float[torch.Tensor, "N D"], basis: Float[torch.Tensor, "D k"]) -> float:

@@ -31,7 +31,7 @@ from jaxtyping import Float
 from nerfstudio.utils.rich_utils import CONSOLE
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
-from o3drf_nerfstudio.relevancy import relevancy
+from o3drf_nerfstudio.relevancy import TextEmbeddings, relevancy
 from o3drf_splat.feature_subspace import exact_span_basis, pca_basis, project, relevancy_from_coefficients
 from o3drf_splat.query_channels import (
     build_query_channels,
@@ -104,23 +104,6 @@ def coefficients(baked: Float[torch.Tensor, "N D"], basis: Float[torch.Tensor, "
     return project(baked.float(), basis.to(baked.device))
 
 
-def feature_relevancy(
-    mode: FeatureRenderMode,
-    channels: Float[torch.Tensor, "*batch C"],
-    basis: Float[torch.Tensor, "D k"],
-    positives: Float[torch.Tensor, "Q D"],
-    negatives: Float[torch.Tensor, "Cn D"],
-) -> Float[torch.Tensor, " Q *batch"]:
-    """Relevancy of rendered (or per-centre) channels of ``mode``: features for ``exact``, coefficients otherwise.
-
-    Both normalise first, so a pixel no Gaussian reached (all zeros) scores the same in every mode.
-    """
-    channels = channels.float()
-    if mode == "exact":
-        return relevancy(F.normalize(channels, dim=-1), positives, negatives)
-    return relevancy_from_coefficients(channels, basis.to(channels.device), positives, negatives)
-
-
 @dataclass
 class LanguageChannels:
     """One frame's language: the per-Gaussian channels to render, and how their render becomes relevancy."""
@@ -146,42 +129,42 @@ class QueryChannelSelector:
         self.max_error = max_error
         self._gram: tuple[tuple, torch.Tensor] | None = None
         self._subspace: tuple[tuple, torch.Tensor] | None = None
-        self._last: dict[int, tuple[tuple, torch.Tensor, torch.Tensor, LanguageChannels]] = {}
+        self._last: dict[int, tuple[tuple, TextEmbeddings, LanguageChannels]] = {}
         """Per number of extra channels (the model asks for both layouts), the last texts' channels."""
 
     def channels(
         self,
         baked: Float[torch.Tensor, "N D"],
         head: Float[torch.Tensor, "D h1"],
-        positives: Float[torch.Tensor, "Q D"],
-        negatives: Float[torch.Tensor, "Cn D"],
+        texts: TextEmbeddings,
         extra_channels: int = 0,
     ) -> LanguageChannels:
         """Channels for these texts; ``extra_channels`` are rendered in the same call (RGB and depth)."""
         key = (_tensor_key(baked), _tensor_key(head))
         last = self._last.get(extra_channels)
-        if last is not None and last[0] == key and _same(last[1], positives) and _same(last[2], negatives):
-            return last[3]
-        result = self._build(baked, head, positives, negatives, extra_channels)
-        self._last[extra_channels] = (key, positives.clone(), negatives.clone(), result)
+        if last is not None and last[0] == key and all(map(_same, last[1], texts)):
+            return last[2]
+        result = self._build(baked, head, texts, extra_channels)
+        self._last[extra_channels] = (key, texts.map(torch.clone), result)
         return result
 
-    def _build(self, baked, head, positives, negatives, extra_channels) -> LanguageChannels:
+    def _build(self, baked, head, texts: TextEmbeddings, extra_channels: int) -> LanguageChannels:
         subspace_basis = self._subspace_basis(head).to(baked.device)
-        text_basis = text_span_basis(torch.cat([positives, negatives]).float()).to(baked.device)
+        text_basis = text_span_basis(texts.stacked()).to(baked.device)
         # Strictly fewer channels than the exact subspace, or the exact subspace is both cheaper and exact.
         candidates = residual_rank_candidates(
             text_basis.shape[1], extra_channels, max_channels=extra_channels + subspace_basis.shape[1] - 1
         )
-        query = build_query_channels(baked, self._feature_gram(baked), positives, negatives, candidates, self.max_error)
+        query = build_query_channels(baked, self._feature_gram(baked), texts, candidates, self.max_error)
         if query is None:
             CONSOLE.log(
                 f"query channels: no k with fewer than {subspace_basis.shape[1]} channels keeps the relevancy error "
-                f"bound within {self.max_error} for these {positives.shape[0]} queries; rendering the exact subspace"
+                f"bound within {self.max_error} for these {texts.positives.shape[0]} queries; "
+                "rendering the exact subspace"
             )
             return LanguageChannels(
                 coefficients(baked, subspace_basis),
-                lambda rendered: relevancy_from_coefficients(rendered, subspace_basis, positives, negatives),
+                lambda rendered: relevancy_from_coefficients(rendered, subspace_basis, texts),
                 f"subspace k={subspace_basis.shape[1]} (query fallback)",
             )
         return LanguageChannels(
@@ -216,13 +199,19 @@ def stored_channels(
     mode: FeatureRenderMode,
     channels: Float[torch.Tensor, "N C"],
     basis: Float[torch.Tensor, "D k"],
-    positives: Float[torch.Tensor, "Q D"],
-    negatives: Float[torch.Tensor, "Cn D"],
+    texts: TextEmbeddings,
 ) -> LanguageChannels:
-    """``exact``, ``subspace`` and ``pca``: the checkpoint's channels, read by ``feature_relevancy``."""
+    """``exact``, ``subspace`` and ``pca``: the checkpoint's channels, and their render's relevancy: of the rendered
+    feature for ``exact``, from the rendered coefficients in ``basis`` otherwise.
+
+    Both normalise first, so a pixel no Gaussian reached (all zeros) scores the same in every mode.
+    """
 
     def to_relevancy(rendered: torch.Tensor) -> torch.Tensor:
-        return feature_relevancy(mode, rendered, basis, positives, negatives)
+        rendered = rendered.float()
+        if mode == "exact":
+            return relevancy(F.normalize(rendered, dim=-1), *texts)
+        return relevancy_from_coefficients(rendered, basis.to(rendered.device), texts)
 
     return LanguageChannels(channels, to_relevancy, mode)
 

@@ -39,7 +39,8 @@ from o3drf_nerfstudio.paper_constants import DEFAULT_CANONICAL_PHRASES, PAPER_SP
 from o3drf_nerfstudio.queries import relevancy_images, relevancy_outputs
 from o3drf_nerfstudio.query_model import QueryModel
 from o3drf_nerfstudio.query_types import SurfacePoints
-from o3drf_nerfstudio.relevancy import relevancy
+from o3drf_nerfstudio.relevancy import TextEmbeddings, relevancy
+from o3drf_splat.feature_subspace import relevancy_from_coefficients
 from o3drf_splat.init_points import InitialGaussians, nearest_neighbour_scales
 from o3drf_splat.language_features import (
     MODE_CODES,
@@ -49,7 +50,6 @@ from o3drf_splat.language_features import (
     bake_language,
     coefficients,
     feature_basis,
-    feature_relevancy,
     language_head,
     language_layout,
     stored_channels,
@@ -352,7 +352,7 @@ class O3DRFSplatModel(QueryModel, SplatfactoModel):
         if encoded is not None:
 
             def channels_of(extra: int) -> LanguageChannels:
-                return self.language_channels(encoded.positives, encoded.negatives, extra)
+                return self.language_channels(encoded.texts, extra)
 
             language, single_call = language_layout(
                 channels_of,
@@ -382,18 +382,16 @@ class O3DRFSplatModel(QueryModel, SplatfactoModel):
             outputs.update(relevancy_outputs(scores, outputs["rgb"], self.texts.threshold, encoded.queries))
         return outputs
 
-    def language_channels(
-        self, positives: Float[torch.Tensor, "Q D"], negatives: Float[torch.Tensor, "C D"], extra_channels: int = 0
-    ) -> LanguageChannels:
+    def language_channels(self, texts: TextEmbeddings, extra_channels: int = 0) -> LanguageChannels:
         """The per-Gaussian channels that render these texts' relevancy, and how to read their render.
         ``extra_channels`` are rendered in the same call (``query`` mode sizes k to fit them too)."""
         if self.config.feature_render_mode != "query":
-            return stored_channels(self.config.feature_render_mode, self.float_render_channels(), self.feature_basis,
-                                   positives, negatives)  # fmt: skip
+            return stored_channels(
+                self.config.feature_render_mode, self.float_render_channels(), self.feature_basis, texts
+            )
         if self._query_selector is None or self._query_selector.max_error != self.config.query_max_error:
             self._query_selector = QueryChannelSelector(self.config.query_max_error)
-        return self._query_selector.channels(self.baked_language, self.language_head, positives, negatives,
-                                             extra_channels)  # fmt: skip
+        return self._query_selector.channels(self.baked_language, self.language_head, texts, extra_channels)
 
     def get_image_metrics_and_images(self, outputs, batch):
         metrics, images = super().get_image_metrics_and_images(outputs, batch)
@@ -407,17 +405,14 @@ class O3DRFSplatModel(QueryModel, SplatfactoModel):
     ) -> Float[torch.Tensor, "Q N"]:
         """Paper eq. 3 on the baked feature at each selected centre: the stored features themselves in ``exact`` and
         ``query`` modes (so the default renders fast and loses nothing in 3D), the mode's coefficients otherwise."""
-        positives, negatives = self.texts.encode_now(queries, self.device)
+        texts = self.texts.encode_now(queries, self.device)
         if self.config.feature_render_mode in ("exact", "query"):
             # The stored features are F(x), unit-norm: score them as they are stored (fp16 on CUDA takes
             # relevancy's margin path, with no float32 copy of a 1M x 512 table).
-            scores = relevancy(self.baked_language, positives, negatives)
+            scores = relevancy(self.baked_language, *texts)
         else:
             # Scoring every centre and picking columns beats gathering a copy of the channels first.
-            channels = self.float_render_channels()
-            scores = feature_relevancy(
-                self.config.feature_render_mode, channels, self.feature_basis, positives, negatives
-            )
+            scores = relevancy_from_coefficients(self.float_render_channels(), self.feature_basis, texts)
         return scores[:, indices.to(scores.device)]
 
     @torch.no_grad()

@@ -35,8 +35,7 @@ from dataclasses import dataclass
 import torch
 from jaxtyping import Float
 
-from o3drf_nerfstudio.paper_constants import LERF_TEMPERATURE
-from o3drf_nerfstudio.relevancy import relevancy
+from o3drf_nerfstudio.relevancy import TextEmbeddings, relevancy
 
 LOG_NORM_SENSITIVITY = 0.22388
 """``max_y y sigmoid(y) (1 - sigmoid(y))`` = 0.223872 (at ``y = 1.5434``), rounded up: d relevancy / d ln(norm
@@ -140,8 +139,7 @@ def residual_rank_candidates(text_rank: int, extra_channels: int, max_channels: 
 def build_query_channels(
     features: Float[torch.Tensor, "N D"],
     gram: Float[torch.Tensor, "D D"],
-    positives: Float[torch.Tensor, "Q D"],
-    negatives: Float[torch.Tensor, "C D"],
+    texts: TextEmbeddings,
     candidates: Sequence[int],
     max_error: float = math.inf,
 ) -> QueryChannels | None:
@@ -153,8 +151,8 @@ def build_query_channels(
     """
     if not candidates:
         return None
-    texts = torch.cat([positives, negatives]).float().to(features.device)
-    text_basis = text_span_basis(texts)
+    stacked_texts = texts.stacked().to(features.device)
+    text_basis = text_span_basis(stacked_texts)
     residual_basis, _ = residual_directions(gram.to(features.device), text_basis, max(candidates))
     squared_norms = _squared_norms(features)
     blocks = [_project_chunked(features, text_basis)]
@@ -172,8 +170,8 @@ def build_query_channels(
                 channels=torch.cat([*blocks, residual_norms[:, None]], dim=1),
                 text_basis=text_basis,
                 residual_basis=residual_basis[:, :k],
-                text_coordinates=texts @ text_basis,
-                num_queries=int(positives.shape[0]),
+                text_coordinates=stacked_texts @ text_basis,
+                num_queries=int(texts.positives.shape[0]),
                 bound_quantile_value=bound,
             )
     return None
@@ -195,9 +193,7 @@ def error_bound(rendered: Float[torch.Tensor, "*batch c"]) -> Float[torch.Tensor
 
 
 def relevancy_from_query_channels(
-    rendered: Float[torch.Tensor, "*batch c"],
-    query_channels: QueryChannels,
-    temperature: float = LERF_TEMPERATURE,
+    rendered: Float[torch.Tensor, "*batch c"], query_channels: QueryChannels
 ) -> Float[torch.Tensor, " Q *batch"]:
     """LERF relevancy of the rendered embedding from its rendered query channels (norm: ``sqrt(L H)``)."""
     if rendered.shape[-1] != query_channels.num_channels:
@@ -210,7 +206,7 @@ def relevancy_from_query_channels(
     text_part = rendered[..., : query_channels.text_rank] / norm[..., None]
     coordinates = query_channels.text_coordinates.to(rendered.device)
     q = query_channels.num_queries
-    return relevancy(text_part, coordinates[:q], coordinates[q:], temperature)
+    return relevancy(text_part, coordinates[:q], coordinates[q:])
 
 
 def _project_chunked(features: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:

@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from o3drf_nerfstudio.relevancy import relevancy
+from o3drf_nerfstudio.relevancy import TextEmbeddings, relevancy
 from o3drf_splat.feature_subspace import (
     exact_span_basis,
     explained_energy,
@@ -85,7 +85,9 @@ def test_relevancy_from_coefficients_equals_relevancy_of_rendered_full_features(
     negatives = unit_texts(4, seed=8)
 
     full = relevancy(F.normalize(weights @ features, dim=-1), positives, negatives)
-    from_coefficients = relevancy_from_coefficients(weights @ project(features, basis), basis, positives, negatives)
+    from_coefficients = relevancy_from_coefficients(
+        weights @ project(features, basis), basis, TextEmbeddings(positives, negatives)
+    )
     assert full.shape == from_coefficients.shape == (3, 40)
     assert full.std() > 0.05, "relevancies should vary across pixels for the comparison to mean something"
     torch.testing.assert_close(from_coefficients, full, atol=1e-5, rtol=0)
@@ -113,7 +115,9 @@ def test_rendering_coefficients_gives_the_relevancy_of_rendering_features():
     positives = F.normalize(features[:2] + 0.3 * unit_texts(2, seed=12), dim=-1)
     negatives = unit_texts(4, seed=13)
     full = relevancy(F.normalize(rendered(features), dim=-1), positives, negatives)
-    from_coefficients = relevancy_from_coefficients(rendered(project(features, basis)), basis, positives, negatives)
+    from_coefficients = relevancy_from_coefficients(
+        rendered(project(features, basis)), basis, TextEmbeddings(positives, negatives)
+    )
     torch.testing.assert_close(from_coefficients, full, atol=1e-5, rtol=0)
 
 
@@ -127,4 +131,4 @@ def test_bad_arguments_raise():
         exact_span_basis(torch.zeros(D, HIDDEN))
     with pytest.raises(ValueError, match="channels"):
         basis = exact_span_basis(weight, bias)
-        relevancy_from_coefficients(torch.randn(5, 3), basis, unit_texts(1, 0), unit_texts(1, 1))
+        relevancy_from_coefficients(torch.randn(5, 3), basis, TextEmbeddings(unit_texts(1, 0), unit_texts(1, 1)))

@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 
 from o3drf_nerfstudio.head_space import head_space_relevancy, rendered_relevancy_reference
-from o3drf_nerfstudio.relevancy import relevancy
+from o3drf_nerfstudio.relevancy import TextEmbeddings, relevancy
 from tests.test_model_losses import _batch_and_rays, _FixedTextEncoder, _model
 
 
@@ -16,6 +16,14 @@ def random_head(hidden_width: int, dim: int, seed: int):
     weight = torch.randn(dim, hidden_width, generator=generator) / hidden_width**0.5
     bias = 0.5 * torch.randn(dim, generator=generator)
     return weight, bias
+
+
+def linear_layer(weight: torch.Tensor, bias: torch.Tensor) -> torch.nn.Linear:
+    layer = torch.nn.Linear(weight.shape[1], weight.shape[0])
+    with torch.no_grad():
+        layer.weight.copy_(weight)
+        layer.bias.copy_(bias)
+    return layer
 
 
 @pytest.mark.parametrize("hidden_width", [31, 64])
@@ -35,9 +43,9 @@ def test_head_space_equals_rendering_the_normalised_embedding(hidden_width):
     blended = F.normalize((weights * features).sum(1), dim=-1)
     pairwise = torch.stack([torch.softmax(10 * torch.stack([blended @ q, blended @ c], -1), -1)[..., 0]
                             for q in positives for c in negatives]).reshape(3, 4, rays).amin(1)  # fmt: skip
-    reference = rendered_relevancy_reference(features, weights, positives, negatives)
+    reference = rendered_relevancy_reference(features, weights, TextEmbeddings(positives, negatives))
     torch.testing.assert_close(reference, pairwise, atol=1e-6, rtol=0)
-    fast = head_space_relevancy(hidden, weights, weight, bias, positives, negatives)
+    fast = head_space_relevancy(hidden, weights, linear_layer(weight, bias), TextEmbeddings(positives, negatives))
     assert fast.shape == (3, rays)
     assert float(reference.max() - reference.min()) > 0.2
     torch.testing.assert_close(fast, reference, atol=1e-5, rtol=0)
@@ -48,7 +56,12 @@ def test_head_space_with_bias_only_features():
     # hidden = 0 everywhere: every feature is normalize(b), so the map is relevancy(normalize(b)) on every ray
     weight, bias = random_head(8, 16, seed=2)
     texts = F.normalize(torch.randn(5, 16, generator=torch.Generator().manual_seed(3)), dim=-1)
-    scores = head_space_relevancy(torch.zeros(4, 3, 8), torch.full((4, 3, 1), 0.2), weight, bias, texts[:1], texts[1:])
+    scores = head_space_relevancy(
+        torch.zeros(4, 3, 8),
+        torch.full((4, 3, 1), 0.2),
+        linear_layer(weight, bias),
+        TextEmbeddings(texts[:1], texts[1:]),
+    )
     expected = relevancy(F.normalize(bias, dim=0)[None], texts[:1], texts[1:])
     torch.testing.assert_close(scores, expected.expand(1, 4), atol=1e-6, rtol=0)
 

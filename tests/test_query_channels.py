@@ -8,7 +8,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from o3drf_nerfstudio.relevancy import relevancy
+from o3drf_nerfstudio.relevancy import TextEmbeddings, relevancy
 from o3drf_splat.query_channels import (
     LOG_NORM_SENSITIVITY,
     build_query_channels,
@@ -84,7 +84,7 @@ def test_text_span_and_residual_directions_are_orthonormal_and_orthogonal():
 def test_dot_products_are_exact_and_the_norm_is_bracketed():
     features = spectrum_features(300, seed=2)
     positives, negatives = texts_near(features, 2, 4, seed=3)
-    channels = build_query_channels(features, feature_gram(features), positives, negatives, [3])
+    channels = build_query_channels(features, feature_gram(features), TextEmbeddings(positives, negatives), [3])
     assert channels.num_channels == channels.text_rank + 3 + 1 == 10
     weights = blend(features, 60, seed=4)
     rendered = weights @ channels.channels
@@ -107,7 +107,7 @@ def test_relevancy_error_is_within_the_per_pixel_bound_and_shrinks_with_k():
     gram = feature_gram(features)
     errors, bounds = [], []
     for k in (0, 2, 6, 12, 24):
-        channels = build_query_channels(features, gram, positives, negatives, [k])
+        channels = build_query_channels(features, gram, TextEmbeddings(positives, negatives), [k])
         rendered = weights @ channels.channels
         error = (relevancy_from_query_channels(rendered, channels) - exact).abs()
         bound = error_bound(rendered)
@@ -117,7 +117,7 @@ def test_relevancy_error_is_within_the_per_pixel_bound_and_shrinks_with_k():
     assert errors[0] > 0.01 and errors[-1] < 0.01, errors
     assert bounds == sorted(bounds, reverse=True), bounds
     assert float(exact[:, -1].sub(0.5).abs().max()) < 1e-6  # an empty pixel scores 0.5 ...
-    channels = build_query_channels(features, gram, positives, negatives, [2])
+    channels = build_query_channels(features, gram, TextEmbeddings(positives, negatives), [2])
     empty = relevancy_from_query_channels((weights @ channels.channels)[-1:], channels)
     assert empty.flatten().tolist() == pytest.approx([0.5] * 3)  # ... in both
 
@@ -128,7 +128,7 @@ def test_masks_at_one_half_are_exact_whatever_k():
     positives, negatives = texts_near(features, 4, 4, seed=9)
     weights = blend(features, 300, seed=10)
     exact = relevancy(F.normalize(weights @ features, dim=-1), positives, negatives)
-    channels = build_query_channels(features, feature_gram(features), positives, negatives, [0])
+    channels = build_query_channels(features, feature_gram(features), TextEmbeddings(positives, negatives), [0])
     approx = relevancy_from_query_channels(weights @ channels.channels, channels)
     assert float((approx - exact).abs().max()) > 0.02  # k = 0 is a poor norm estimate ...
     decided = (exact - 0.5).abs() > 1e-5
@@ -140,7 +140,7 @@ def test_features_in_the_rendered_span_are_exact():
     features = F.normalize(torch.randn(200, 5, generator=generator) @ torch.randn(5, D, generator=generator), dim=-1)
     positives, negatives = texts_near(features, 1, 4, seed=12)
     weights = blend(features, 50, seed=13)
-    channels = build_query_channels(features, feature_gram(features), positives, negatives, [10])
+    channels = build_query_channels(features, feature_gram(features), TextEmbeddings(positives, negatives), [10])
     assert channels.residual_rank <= 5  # directions with no energy are dropped
     rendered = weights @ channels.channels
     exact = relevancy(F.normalize(weights @ features, dim=-1), positives, negatives)
@@ -153,12 +153,18 @@ def test_k_is_the_smallest_candidate_meeting_the_target():
     positives, negatives = texts_near(features, 1, 4, seed=15)
     gram = feature_gram(features)
     candidates = [0, 2, 4, 8, 16, 24]
-    by_k = {k: build_query_channels(features, gram, positives, negatives, [k]).bound_quantile_value for k in candidates}
+    by_k = {
+        k: build_query_channels(features, gram, TextEmbeddings(positives, negatives), [k]).bound_quantile_value
+        for k in candidates
+    }
     assert by_k[0] > by_k[8] > by_k[24], by_k
     target = (by_k[4] + by_k[8]) / 2  # between what k = 4 and k = 8 achieve
-    chosen = build_query_channels(features, gram, positives, negatives, candidates, max_error=target)
+    chosen = build_query_channels(features, gram, TextEmbeddings(positives, negatives), candidates, max_error=target)
     assert chosen.residual_rank == 8
-    assert build_query_channels(features, gram, positives, negatives, candidates, max_error=by_k[24] / 2) is None
+    assert (
+        build_query_channels(features, gram, TextEmbeddings(positives, negatives), candidates, max_error=by_k[24] / 2)
+        is None
+    )
 
 
 def test_candidates_fill_gsplat_passes():

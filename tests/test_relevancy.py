@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from o3drf_nerfstudio.relevancy import parse_queries, relevancy, relevancy_by_margins
+from o3drf_nerfstudio.relevancy import parse_queries, relevancy
 
 
 def test_relevancy_by_hand():
@@ -54,7 +54,7 @@ def test_margin_form_equals_the_reference():
     queries = torch.nn.functional.normalize(torch.randn(3, 16), dim=-1)
     canonical = torch.nn.functional.normalize(torch.randn(4, 16), dim=-1)
     reference = relevancy(embeddings, queries, canonical)
-    assert torch.allclose(relevancy_by_margins(embeddings, queries, canonical), reference, atol=1e-6)
+    assert torch.allclose(relevancy(embeddings, queries, canonical, by_margins=True), reference, atol=1e-6)
     # in half precision (the baked features' storage) it stays within the 3D query's 1e-3
-    half = relevancy_by_margins(embeddings.half(), queries, canonical)
+    half = relevancy(embeddings.half(), queries, canonical, by_margins=True)
     assert half.dtype == torch.float32 and torch.allclose(half, reference, atol=1e-3)

@@ -16,6 +16,7 @@ import torch
 import o3drf_splat.rasterizer as splat_rasterizer
 from o3drf_nerfstudio.queries import is_relevancy_output
 from o3drf_nerfstudio.queries import relevancy_maps as relevancy_maps_of
+from o3drf_nerfstudio.relevancy import TextEmbeddings
 from o3drf_splat.language_features import MODE_CODES
 from tests.splat_helpers import EMBEDDING_DIM, tiny_splat_config, train_tiny_nerf
 from tests.test_query_channels import spectrum_features, texts_near
@@ -148,7 +149,7 @@ def test_many_queries_render_the_features_once(baked_exact, cameras, monkeypatch
     model.set_queries([])
 
 
-def current_texts(model) -> tuple[torch.Tensor, torch.Tensor]:
+def current_texts(model) -> TextEmbeddings:
     """(positives, negatives) of the model's current queries, as a frame encodes them."""
     return model.texts.encode_now(model.texts.queries, "cpu")
 
@@ -177,7 +178,7 @@ def test_default_query_mode_matches_exact_and_one_call_equals_two(baked_exact, c
         b = separate.get_outputs_for_camera(cameras[index : index + 1])
         for name in ("rgb", "depth", "accumulation", "relevancy: floor", "relevancy: green cylinder"):
             torch.testing.assert_close(a[name], b[name], atol=1e-5, rtol=1e-5)
-    assert single.language_channels(*current_texts(single), extra_channels=4).description.startswith("query")
+    assert single.language_channels(current_texts(single), extra_channels=4).description.startswith("query")
     single.set_queries([])
     separate.set_queries([])
 
@@ -220,7 +221,7 @@ def test_query_mode_on_realistic_features_meets_the_targets(baked_exact, cameras
     error, iou = score(relevancy_maps(fast, cameras), reference)
     assert error <= 0.01 and iou >= 0.99
     fast.set_queries(QUERIES[:1])
-    chosen = fast.language_channels(*current_texts(fast), extra_channels=4)
+    chosen = fast.language_channels(current_texts(fast), extra_channels=4)
     fast.set_queries([])
     # 1 query: 5 text channels + k + 1 in one 16-channel pass with RGB and depth (k = 6) would miss the
     # target on these features; the rule takes the next candidate that fills a pass (32 channels, k = 22).
@@ -237,7 +238,7 @@ def test_query_mode_falls_back_to_the_exact_subspace(baked_exact, cameras, exact
     model = model_with_mode(baked_exact, feature_render_mode="query", query_max_error=1e-9)
     maps = relevancy_maps(model, cameras)
     model.set_queries(QUERIES)
-    fallback = model.language_channels(*current_texts(model), extra_channels=4)
+    fallback = model.language_channels(current_texts(model), extra_channels=4)
     assert fallback.description == f"subspace k={LANGUAGE_RANK} (query fallback)"
     model.set_queries([])
     assert float((maps - exact_maps).abs().max()) <= 1e-4
@@ -246,11 +247,11 @@ def test_query_mode_falls_back_to_the_exact_subspace(baked_exact, cameras, exact
 def test_query_channels_are_rebuilt_only_when_the_texts_change(baked_exact):
     model = model_with_mode(baked_exact, feature_render_mode="query")
     model.set_queries(QUERIES[:2])
-    first = model.language_channels(*current_texts(model), extra_channels=4)
-    assert model.language_channels(*current_texts(model), extra_channels=4) is first  # the next frame
-    assert model.language_channels(*current_texts(model)) is not first  # the other layout: its own cache
+    first = model.language_channels(current_texts(model), extra_channels=4)
+    assert model.language_channels(current_texts(model), extra_channels=4) is first  # the next frame
+    assert model.language_channels(current_texts(model)) is not first  # the other layout: its own cache
     model.set_queries(QUERIES[:3])
-    assert model.language_channels(*current_texts(model), extra_channels=4) is not first
+    assert model.language_channels(current_texts(model), extra_channels=4) is not first
     model.set_queries([])
 
 
