@@ -240,13 +240,10 @@ class O3DRFModel(QueryModel, NerfactoModel):
                 outputs["language"], target, valid
             )
         if "dino" in batch and "dino_points" in outputs:
-            every_ray = torch.ones_like(valid)
             if self.config.language_loss == "pointwise":
-                dino = pointwise_dino_loss(
-                    outputs["language_weights"], outputs["dino_points"], batch["dino"], every_ray
-                )
+                dino = pointwise_dino_loss(outputs["language_weights"], outputs["dino_points"], batch["dino"])
             else:
-                dino = rendered_dino_loss(outputs["dino"], batch["dino"], every_ray)
+                dino = rendered_dino_loss(outputs["dino"], batch["dino"])
             loss_dict["dino_loss"] = self.config.dino_loss_mult * dino
         return loss_dict
 

@@ -51,7 +51,7 @@ def test_pointwise_dino_loss_by_hand():
     feats = torch.tensor([[[1.0, 2.0], [0.0, 0.0]], [[3.0, 0.0], [9.0, 9.0]]])
     targets = torch.tensor([[1.0, 0.0], [1.0, 0.0]])
     # ray 0: 0.5 * 4 + 0.25 * 1 = 2.25 ; ray 1: 1.0 * 4 + 0 = 4 ; mean 3.125
-    loss = pointwise_dino_loss(weights, feats, targets, torch.tensor([True, True]))
+    loss = pointwise_dino_loss(weights, feats, targets)
     assert loss.item() == pytest.approx(3.125)
 
 
@@ -67,4 +67,4 @@ def test_rendered_language_loss_is_lerf_huber():
 def test_rendered_dino_loss_by_hand():
     rendered = torch.tensor([[1.0, 2.0]])
     targets = torch.tensor([[0.0, 0.0]])
-    assert rendered_dino_loss(rendered, targets, torch.tensor([True])).item() == pytest.approx(5.0)
+    assert rendered_dino_loss(rendered, targets).item() == pytest.approx(5.0)
