@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import sys
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Protocol
@@ -20,17 +19,23 @@ from rich.table import Table
 
 from o3drf_eval import eval2d, replica_eval, replica_ground_truth
 from o3drf_eval.atomic import write_text_atomic
-from o3drf_eval.reports import MissingInputError, check_grid_numbers, check_output_file, fail, require_file
+from o3drf_eval.reports import (
+    MissingInputError,
+    check_grid_numbers,
+    check_output_file,
+    check_pitch_resolves,
+    fail,
+    require_file,
+)
 from o3drf_eval.volume import (
     DEFAULT_MAX_GRID_POINTS,
     DEFAULT_PITCH,
     DEFAULT_RADIUS,
-    MIN_STEPS_ACROSS,
-    EmptyVolumeWarning,
     GridTooLargeError,
     MeshInputError,
     as_vertices_faces,
     coarsest_resolving_pitch,
+    empty_volumes_unwarned,
     volume_f1,
 )
 from o3drf_eval.volume_mode import ShellMode, uses_shell
@@ -66,8 +71,7 @@ class VolumeF1Command:
     def main(self) -> int:
         try:
             pred, gt = self._checked_meshes()
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", EmptyVolumeWarning)  # the note below says it
+            with empty_volumes_unwarned():  # the note below says it
                 result = volume_f1(
                     pred,
                     gt,
@@ -119,13 +123,7 @@ class VolumeF1Command:
         coarsest = coarsest_resolving_pitch(gt)
         if coarsest is None:
             raise MissingInputError(f"the ground-truth mesh {self.gt} has no faces: there is nothing to score against")
-        if self.pitch > coarsest:
-            raise MissingInputError(
-                f"--pitch {self.pitch:g} is coarse against the ground-truth mesh (its longest side is "
-                f"{coarsest * MIN_STEPS_ACROSS:.3g}): it would span fewer than {MIN_STEPS_ACROSS} grid steps and the "
-                f"score would mean nothing; use --pitch {coarsest:.2g} or finer (the default {DEFAULT_PITCH:g} "
-                "suits scenes in metres)"
-            )
+        check_pitch_resolves(self.pitch, coarsest, "the ground-truth mesh")
         return pred, gt
 
 

@@ -13,7 +13,6 @@ paper's table 1 number is the mean over its eight scenes.
 from __future__ import annotations
 
 import math
-import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -32,6 +31,7 @@ from o3drf_eval.reports import (
     MissingInputError,
     check_grid_numbers,
     check_output_dir,
+    check_pitch_resolves,
     check_segmentation_numbers,
     fail,
     format_number,
@@ -45,12 +45,12 @@ from o3drf_eval.volume import (
     DEFAULT_PITCH,
     DEFAULT_RADIUS,
     MIN_STEPS_ACROSS,
-    EmptyVolumeWarning,
     GridTooLargeError,
     MeshInputError,
     VolumeF1,
     check_grid_budget,
     coarsest_resolving_pitch,
+    empty_volumes_unwarned,
     volume_f1,
 )
 from o3drf_eval.volume_mode import ShellMode, uses_shell
@@ -240,8 +240,7 @@ def _score_class(
     if coarsest is not None and pitch > coarsest:
         notes.append(f"the ground truth spans fewer than {MIN_STEPS_ACROSS} grid steps: a coarse score")
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", EmptyVolumeWarning)
+        with empty_volumes_unwarned():
             result = volume_f1(
                 mesh, gt_mesh, pitch=pitch, radius=radius, shell=shell_counted, max_grid_points=max_grid_points
             )
@@ -301,12 +300,7 @@ class _ReplicaScoringOptions(ReplicaGroundTruthOptions):
     def check_grid(self, ground_truth: dict[str, trimesh.Trimesh], classes: Sequence[str]) -> None:
         """Before any model is loaded: the pitch resolves some class, and every class fits the grid budget."""
         coarsest = max(coarsest_resolving_pitch(ground_truth[name]) or 0.0 for name in classes)
-        if self.pitch > coarsest:
-            raise MissingInputError(
-                f"--pitch {self.pitch:g} is coarse against every ground-truth class (the largest spans "
-                f"{coarsest * MIN_STEPS_ACROSS:.3g} m): use --pitch {coarsest:.2g} or finer (the default "
-                f"{DEFAULT_PITCH:g} m is the paper's scale)"
-            )
+        check_pitch_resolves(self.pitch, coarsest, "every ground-truth class")
         for name in classes:
             try:
                 shell = uses_shell(self.shell, ground_truth[name].vertices, ground_truth[name].faces)

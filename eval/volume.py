@@ -22,10 +22,11 @@ Replica is, and so is the synthetic scene of ``o3drf_eval.synthetic``: the same 
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
@@ -69,6 +70,14 @@ class GridTooLargeError(ValueError):
 
 class EmptyVolumeWarning(RuntimeWarning):
     """One side of a volume F1 has no grid point, so the score is 0 by convention."""
+
+
+@contextlib.contextmanager
+def empty_volumes_unwarned() -> Iterator[None]:
+    """Inside: no :class:`EmptyVolumeWarning`, for a caller that notes an empty volume in its own report."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", EmptyVolumeWarning)
+        yield
 
 
 class CheckedMesh(NamedTuple):

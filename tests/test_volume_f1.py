@@ -5,6 +5,8 @@ are tested in ``test_volume_shell.py``."""
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import trimesh
@@ -16,6 +18,7 @@ from o3drf_eval.volume import (
     MeshInputError,
     VolumeF1,
     as_vertices_faces,
+    empty_volumes_unwarned,
     inside_grid_points,
     inside_mesh,
     volume_f1,
@@ -180,6 +183,19 @@ def test_empty_prediction_scores_zero_with_a_warning():
         assert volume_f1(empty, empty, pitch=0.25) == VolumeF1(0.0, 0.0, 0.0, 0, 0)
     with pytest.warns(EmptyVolumeWarning, match="ground truth"):
         assert volume_f1_points(np.ones((3, 3)), np.zeros((0, 3)), radius=1.0) == VolumeF1(0.0, 0.0, 0.0, 3, 0)
+
+
+def test_empty_volumes_unwarned_silences_only_the_empty_volume_warning():
+    box = _box([0, 0, 0], [1, 1, 1])
+    empty = trimesh.Trimesh(vertices=np.zeros((0, 3)), faces=np.zeros((0, 3), dtype=np.int64))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # any warning fails the test
+        with empty_volumes_unwarned():
+            assert volume_f1(empty, box, pitch=0.25, radius=0.1, shell=False) == VolumeF1(0.0, 0.0, 0.0, 0, 64)
+        with pytest.raises(UserWarning, match="other"), empty_volumes_unwarned():
+            warnings.warn("other", UserWarning, stacklevel=1)
+    with pytest.warns(EmptyVolumeWarning):  # and the filter ends with the block
+        volume_f1(empty, box, pitch=0.25, radius=0.1, shell=False)
 
 
 def test_volume_f1_points_on_hand_made_points():
