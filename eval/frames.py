@@ -15,13 +15,14 @@ with a reflection) into it, so the inverse here is the general matrix inverse, n
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from jaxtyping import Float
+
+from o3drf_nerfstudio.json_files import read_json_file
 
 
 def _homogeneous(transform: Float[np.ndarray, "3 4"]) -> Float[np.ndarray, "4 4"]:
@@ -65,17 +66,15 @@ class DataparserTransform:
 
     @classmethod
     def load(cls, path: Path) -> "DataparserTransform":
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(
-                f"{path} not found: nerfstudio writes dataparser_transforms.json next to the run's config.yml "
-                "when training starts; point at the run folder of a trained model"
-            )
+        data = read_json_file(
+            path,
+            "nerfstudio writes dataparser_transforms.json next to the run's config.yml when training starts; "
+            "point at the run folder of a trained model",
+        )
         try:
-            data = json.loads(path.read_text(encoding="utf-8"))
             transform = np.asarray(data["transform"], dtype=np.float64)
             scale = float(data["scale"])
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as error:
+        except (KeyError, TypeError, ValueError) as error:
             raise ValueError(
                 f"{path} is not a nerfstudio dataparser_transforms.json "
                 f'({{"transform": 3x4 list, "scale": number}}): {error}'

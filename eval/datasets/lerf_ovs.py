@@ -12,13 +12,14 @@ category in a frame are OR-ed into one mask. Polygons are rasterised as LangSpla
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 from jaxtyping import Bool
+
+from o3drf_nerfstudio.json_files import read_json_file
 
 # The scenes and order of the paper's per-scene LERF table.
 LERF_SCENES = ("figurines", "ramen", "teatime", "waldo_kitchen")
@@ -65,14 +66,12 @@ def polygon_mask(height: int, width: int, polygons: list[np.ndarray]) -> Bool[np
 
 def read_lerf_label(path: Path) -> LabelledFrame:
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"label file {path} not found")
+    data = read_json_file(path, "a LERF-OVS label file")
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
         info = data["info"]
         height, width = int(info["height"]), int(info["width"])
         objects = data["objects"]
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as error:
+    except (KeyError, TypeError, ValueError) as error:
         raise ValueError(
             f"{path} is not a LERF-OVS label file ({{'info': {{'name', 'height', 'width'}}, "
             f"'objects': [{{'category', 'segmentation'}}]}}): {error}"

@@ -30,6 +30,7 @@ from jaxtyping import Float, Int
 from plyfile import PlyData
 
 from o3drf_eval.atomic import write_bytes_atomic
+from o3drf_nerfstudio.json_files import read_json_file
 
 logger = logging.getLogger(__name__)
 
@@ -110,10 +111,7 @@ def load_transform(path: Path) -> Float[np.ndarray, "4 4"]:
 
 def read_info_semantic(path: Path) -> dict[int, str]:
     """``info_semantic.json`` -> {object id: class name}."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found (Replica's habitat/info_semantic.json)")
-    data = json.loads(path.read_text(encoding="utf-8"))
+    data = read_json_file(path, "Replica's habitat/info_semantic.json")
     if not isinstance(data, dict) or not isinstance(data.get("objects"), list):
         raise ValueError(f"{path}: expected an 'objects' list of {{id, class_id, class_name}}")
     class_names = {int(entry["id"]): str(entry["name"]) for entry in data.get("classes", [])}

@@ -21,13 +21,14 @@ nerfstudio values (``cx + 0.5``, ``cy + 0.5``), which is what the dataparser han
 
 from __future__ import annotations
 
-import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from jaxtyping import Float, Int
+
+from o3drf_nerfstudio.json_files import read_json_file
 
 # The camera every scene of the release was rendered with (cam_params.json's convention), used when no
 # cam_params.json is found.
@@ -75,13 +76,7 @@ DEFAULT_REPLICA_CAMERA = ReplicaCamera.from_camera_dict(_DEFAULT_CAMERA, "built-
 
 def read_cam_params(path: Path) -> ReplicaCamera:
     """Parse a ``cam_params.json`` (``{"camera": {"w", "h", "fx", "fy", "cx", "cy", "scale"}}``)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"camera parameters {path} not found")
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as error:
-        raise ValueError(f"{path} is not valid JSON: {error}") from error
+    data = read_json_file(path, "Replica camera parameters, cam_params.json")
     if not isinstance(data, dict) or not isinstance(data.get("camera"), dict):
         raise ValueError(f'{path}: expected {{"camera": {{"w", "h", "fx", "fy", "cx", "cy", "scale"}}}}')
     return ReplicaCamera.from_camera_dict(data["camera"], str(path))
