@@ -7,6 +7,7 @@ one core), so its checks share one end-to-end build of targets.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +25,7 @@ from o3drf_nerfstudio.encoders.dino import (
     resized_size,
 )
 from o3drf_nerfstudio.encoders.openclip import OpenCLIPEncoderConfig, clip_input, resolve_openclip_weights
-from o3drf_nerfstudio.encoders.sam import SAMSegmenterConfig, sam_settings
+from o3drf_nerfstudio.encoders.sam import SAM_GENERATOR_OPTIONS, SAMSegmenterConfig, generator_kwargs, sam_settings
 from o3drf_nerfstudio.targets.builder import build_image_targets
 from o3drf_nerfstudio.targets.lazy_backends import lazy_weights_backend
 
@@ -197,6 +198,18 @@ def test_sam_and_clip_targets_are_consistent(sam_build):
     np.testing.assert_allclose(np.linalg.norm(targets.table.astype(np.float32), axis=1), 1.0, atol=1e-2)
     # A pixel is -1 exactly where SAM put no mask.
     np.testing.assert_array_equal(targets.mask_ids == -1, ~segmentation.masks.any(axis=0))
+
+
+def test_every_configurable_sam_generator_argument_is_a_config_field_passed_by_name():
+    from segment_anything import SamAutomaticMaskGenerator
+
+    arguments = set(inspect.signature(SamAutomaticMaskGenerator).parameters)
+    # the model is built from the checkpoint; prompt grids and the RLE output mode are not options of ours
+    assert set(SAM_GENERATOR_OPTIONS) == arguments - {"model", "point_grids", "output_mode"}
+    config = dataclasses.replace(SAM_TEST_CONFIG, crop_nms_thresh=0.45, min_mask_region_area=7)
+    kwargs = generator_kwargs(config)
+    assert kwargs == {name: getattr(config, name) for name in arguments & set(kwargs)}
+    assert (kwargs["crop_nms_thresh"], kwargs["min_mask_region_area"]) == (0.45, 7)
 
 
 def test_sam_cache_key_ignores_only_the_batch_size():

@@ -114,6 +114,14 @@ def weights_fingerprint(path: Path) -> str:
     return f"{size}-{digest.hexdigest()}"
 
 
+class NamedByTarget:
+    """Mixin of a backend config: its ``backend_name`` is the class name of the backend it instantiates."""
+
+    @property
+    def backend_name(self) -> str:
+        return self._target.__name__  # type: ignore[attr-defined]  (every InstantiateConfig has one)
+
+
 class WeightsBackendConfig(Protocol):
     """The config of a backend with weights (SAM, OpenCLIP, DINO): what keys its targets, known WITHOUT loading.
 

@@ -26,7 +26,12 @@ from jaxtyping import Float, UInt8
 from nerfstudio.configs.base_config import InstantiateConfig
 from PIL import Image
 
-from o3drf_nerfstudio.encoders.base import DenseFeatureExtractor, weights_fingerprint, weights_missing_error
+from o3drf_nerfstudio.encoders.base import (
+    DenseFeatureExtractor,
+    NamedByTarget,
+    weights_fingerprint,
+    weights_missing_error,
+)
 
 RANDOM_WEIGHTS_SEED = 0
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -69,7 +74,7 @@ DINO_VARIANTS = {
 
 
 @dataclass
-class DINOExtractorConfig(InstantiateConfig):
+class DINOExtractorConfig(NamedByTarget, InstantiateConfig):
     """DINO ViT dense features (LERF's regulariser target)."""
 
     _target: type = field(default_factory=lambda: DINOExtractor)
@@ -87,10 +92,6 @@ class DINOExtractorConfig(InstantiateConfig):
     @property
     def feature_dim(self) -> int:
         return DINO_VARIANTS[self.model_type].feature_dim
-
-    @property
-    def backend_name(self) -> str:
-        return self._target.__name__
 
     def cache_settings(self) -> dict[str, Any]:
         """What determines the features besides the weights' content (not the checkpoint's path)."""

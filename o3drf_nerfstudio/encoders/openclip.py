@@ -22,7 +22,13 @@ from jaxtyping import Float, UInt8
 from nerfstudio.configs.base_config import InstantiateConfig
 from PIL import Image
 
-from o3drf_nerfstudio.encoders.base import ImageTextEncoder, Segmentation, weights_fingerprint, weights_missing_error
+from o3drf_nerfstudio.encoders.base import (
+    ImageTextEncoder,
+    NamedByTarget,
+    Segmentation,
+    weights_fingerprint,
+    weights_missing_error,
+)
 from o3drf_nerfstudio.targets.crops import masked_square_crops
 
 RANDOM_WEIGHTS_SEED = 0
@@ -35,7 +41,7 @@ RESAMPLING = {"bicubic": Image.Resampling.BICUBIC, "bilinear": Image.Resampling.
 
 
 @dataclass
-class OpenCLIPEncoderConfig(InstantiateConfig):
+class OpenCLIPEncoderConfig(NamedByTarget, InstantiateConfig):
     """OpenCLIP image-text encoder (the paper and LERF: ViT-B/16 trained on LAION-2B)."""
 
     _target: type = field(default_factory=lambda: OpenCLIPEncoder)
@@ -49,10 +55,6 @@ class OpenCLIPEncoderConfig(InstantiateConfig):
     """Seeded random weights: for tests and benchmarks only (embeddings carry no meaning)."""
     batch_size: int = 64
     """Crops encoded per forward pass."""
-
-    @property
-    def backend_name(self) -> str:
-        return self._target.__name__
 
     def cache_settings(self) -> dict[str, Any]:
         return openclip_settings(self)

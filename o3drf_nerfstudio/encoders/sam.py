@@ -16,7 +16,13 @@ from jaxtyping import UInt8
 from nerfstudio.configs.base_config import InstantiateConfig
 from segment_anything import SamAutomaticMaskGenerator, sam_model_registry
 
-from o3drf_nerfstudio.encoders.base import Segmentation, Segmenter, weights_fingerprint, weights_missing_error
+from o3drf_nerfstudio.encoders.base import (
+    NamedByTarget,
+    Segmentation,
+    Segmenter,
+    weights_fingerprint,
+    weights_missing_error,
+)
 
 RANDOM_WEIGHTS_SEED = 0
 SAM_CHECKPOINT_URLS = {
@@ -27,7 +33,7 @@ SAM_CHECKPOINT_URLS = {
 
 
 @dataclass
-class SAMSegmenterConfig(InstantiateConfig):
+class SAMSegmenterConfig(NamedByTarget, InstantiateConfig):
     """Segment Anything, automatic mask generation."""
 
     _target: type = field(default_factory=lambda: SAMSegmenter)
@@ -60,10 +66,6 @@ class SAMSegmenterConfig(InstantiateConfig):
     min_mask_region_area: int = 0
     """If > 0, holes and islands smaller than this many pixels are removed (uses OpenCV)."""
 
-    @property
-    def backend_name(self) -> str:
-        return self._target.__name__
-
     def cache_settings(self) -> dict[str, Any]:
         return sam_settings(self)
 
@@ -79,21 +81,25 @@ class SAMSegmenterConfig(InstantiateConfig):
             raise weights_missing_error(f"SAM {self.model_type}", checkpoint.absolute(), f"wget {url}")
 
 
+SAM_GENERATOR_OPTIONS = (
+    "points_per_side",
+    "points_per_batch",
+    "pred_iou_thresh",
+    "stability_score_thresh",
+    "stability_score_offset",
+    "box_nms_thresh",
+    "crop_n_layers",
+    "crop_nms_thresh",
+    "crop_overlap_ratio",
+    "crop_n_points_downscale_factor",
+    "min_mask_region_area",
+)
+"""The config fields that are ``SamAutomaticMaskGenerator`` arguments of the same name."""
+
+
 def generator_kwargs(config: SAMSegmenterConfig) -> dict[str, Any]:
     """The config's ``SamAutomaticMaskGenerator`` arguments."""
-    return {
-        "points_per_side": config.points_per_side,
-        "points_per_batch": config.points_per_batch,
-        "pred_iou_thresh": config.pred_iou_thresh,
-        "stability_score_thresh": config.stability_score_thresh,
-        "stability_score_offset": config.stability_score_offset,
-        "box_nms_thresh": config.box_nms_thresh,
-        "crop_n_layers": config.crop_n_layers,
-        "crop_nms_thresh": config.crop_nms_thresh,
-        "crop_overlap_ratio": config.crop_overlap_ratio,
-        "crop_n_points_downscale_factor": config.crop_n_points_downscale_factor,
-        "min_mask_region_area": config.min_mask_region_area,
-    }
+    return {name: getattr(config, name) for name in SAM_GENERATOR_OPTIONS}
 
 
 def sam_settings(config: SAMSegmenterConfig) -> dict[str, Any]:
