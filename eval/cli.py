@@ -23,7 +23,6 @@ from o3drf_eval.reports import (
     MissingInputError,
     check_grid_numbers,
     check_output_file,
-    check_pitch_resolves,
     fail,
     require_file,
 )
@@ -34,6 +33,7 @@ from o3drf_eval.volume import (
     GridTooLargeError,
     MeshInputError,
     as_vertices_faces,
+    check_pitch_resolves,
     coarsest_resolving_pitch,
     empty_volumes_unwarned,
     volume_f1,

@@ -13,7 +13,6 @@ from rich.markup import escape
 from rich.table import Table
 
 from o3drf_eval.atomic import write_text_atomic
-from o3drf_eval.volume import DEFAULT_PITCH, MIN_STEPS_ACROSS
 from o3drf_nerfstudio.paper_constants import PAPER_NERF_THRESHOLD, PAPER_SPLAT_THRESHOLD
 
 EXIT_BAD_INPUT = 2
@@ -67,17 +66,6 @@ def check_grid_numbers(pitch: float, radius: float, max_grid_points: int) -> Non
         raise MissingInputError(f"--radius must be a finite number >= 0, got {radius}")
     if max_grid_points < 1:
         raise MissingInputError(f"--max-grid-points must be >= 1, got {max_grid_points}")
-
-
-def check_pitch_resolves(pitch: float, coarsest: float, against: str) -> None:
-    """Refuse a ``--pitch`` coarser than ``coarsest`` (``volume.coarsest_resolving_pitch``: the ground truth would
-    span fewer than ``MIN_STEPS_ACROSS`` grid steps, and the score mean nothing)."""
-    if pitch > coarsest:
-        raise MissingInputError(
-            f"--pitch {pitch:g} is coarse against {against} (the longest side is {coarsest * MIN_STEPS_ACROSS:.3g}): "
-            f"it would span fewer than {MIN_STEPS_ACROSS} grid steps and the score would mean nothing; use --pitch "
-            f"{coarsest:.2g} or finer (the default {DEFAULT_PITCH:g} is the paper's 1 cm in a scene in metres)"
-        )
 
 
 def check_output_dir(path: Path, what: str) -> Path:

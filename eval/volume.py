@@ -38,6 +38,7 @@ from rich.progress import Progress
 from scipy.spatial import cKDTree
 
 from o3drf_eval.lattice import RegularGrid, max_squared_steps, share_within_steps, volume_grid
+from o3drf_eval.reports import MissingInputError
 from o3drf_eval.surface_shell import estimate_shell_candidates, shell_indices, shell_reach_cells
 from o3drf_eval.volume_mode import ShellMode, uses_shell
 
@@ -331,6 +332,17 @@ def coarsest_resolving_pitch(gt_mesh: MeshLike) -> float | None:
     if bounds is None:
         return None
     return float(np.max(bounds[1] - bounds[0])) / MIN_STEPS_ACROSS
+
+
+def check_pitch_resolves(pitch: float, coarsest: float, against: str) -> None:
+    """Refuse a ``--pitch`` coarser than ``coarsest`` (``volume.coarsest_resolving_pitch``: the ground truth would
+    span fewer than ``MIN_STEPS_ACROSS`` grid steps, and the score mean nothing)."""
+    if pitch > coarsest:
+        raise MissingInputError(
+            f"--pitch {pitch:g} is coarse against {against} (the longest side is {coarsest * MIN_STEPS_ACROSS:.3g}): "
+            f"it would span fewer than {MIN_STEPS_ACROSS} grid steps and the score would mean nothing; use --pitch "
+            f"{coarsest:.2g} or finer (the default {DEFAULT_PITCH:g} is the paper's 1 cm in a scene in metres)"
+        )
 
 
 def volume_f1(
