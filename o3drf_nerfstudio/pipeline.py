@@ -32,32 +32,52 @@ class O3DRFPipelineConfig(VanillaPipelineConfig):
     """Segmenter, image-text encoder, DINO and the target cache."""
 
 
-class O3DRFPipeline(VanillaPipeline):
+class O3DRFPipelineBase(VanillaPipeline):
+    """Both o3drf pipelines. ``__init__`` is adapted from nerfstudio 1.1.5's VanillaPipeline.__init__ (the same steps
+    in its order), with the method's own checks first (``check_config``) and its inputs in the model step
+    (``build_model``); the model gets the text encoder of the configured backends, and DDP gets ``device_ids`` only
+    on CUDA (``distribute_model``)."""
+
     config: O3DRFPipelineConfig
 
     def __init__(
         self,
-        config: O3DRFPipelineConfig,
+        config: VanillaPipelineConfig,
         device: str,
         test_mode: Literal["test", "val", "inference"] = "val",
         world_size: int = 1,
         local_rank: int = 0,
         grad_scaler: GradScaler | None = None,
     ):
-        if not isinstance(config.datamanager, O3DRFDataManagerConfig):
-            raise TypeError(f"o3drf-nerf needs an O3DRFDataManagerConfig, got {type(config.datamanager).__name__}")
-        config.datamanager.backends = config.backends
-        # Adapted from nerfstudio 1.1.5's VanillaPipeline.__init__ (same steps, same DDP settings), except that DDP
-        # gets device_ids only on CUDA (``distribute_model``).
+        self.check_config(config, test_mode)
         start_pipeline(self, config, device, test_mode, world_size, local_rank)
-        metadata = self.datamanager.train_dataparser_outputs.metadata
-        seed_points = (metadata["points3D_xyz"], metadata["points3D_rgb"]) if "points3D_xyz" in metadata else None
         self.datamanager.to(device)
         assert self.datamanager.train_dataset is not None, "Missing input dataset"
-        setup_model(self, config, device, grad_scaler, seed_points=seed_points)
+        self.build_model(device, grad_scaler)
         self.model.to(device)
-        distribute_model(self, device, world_size, local_rank)
         self.model.set_text_encoder_factory(partial(config.backends.make_image_text_encoder, str(device)))
+        distribute_model(self, device, world_size, local_rank)
+
+    def check_config(self, config: VanillaPipelineConfig, test_mode: str) -> None:
+        """Refuse a config this method cannot run, before anything is built."""
+
+    def build_model(self, device: str, grad_scaler: GradScaler | None) -> None:
+        """``setup_model`` with the method's inputs."""
+        raise NotImplementedError
+
+
+class O3DRFPipeline(O3DRFPipelineBase):
+    config: O3DRFPipelineConfig
+
+    def check_config(self, config: VanillaPipelineConfig, test_mode: str) -> None:
+        if not isinstance(config.datamanager, O3DRFDataManagerConfig):
+            raise TypeError(f"o3drf-nerf needs an O3DRFDataManagerConfig, got {type(config.datamanager).__name__}")
+        config.datamanager.backends = config.backends  # the datamanager builds the targets with them
+
+    def build_model(self, device: str, grad_scaler: GradScaler | None) -> None:
+        metadata = self.datamanager.train_dataparser_outputs.metadata
+        seed_points = (metadata["points3D_xyz"], metadata["points3D_rgb"]) if "points3D_xyz" in metadata else None
+        setup_model(self, self.config, device, grad_scaler, seed_points=seed_points)
 
 
 def start_pipeline(

@@ -9,16 +9,15 @@ sizes the Gaussians and holds the baked features, and the NeRF is touched only i
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import partial
 from pathlib import Path
 from typing import Literal
 
-from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
+from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
 from nerfstudio.utils.rich_utils import CONSOLE
 from torch.cuda.amp.grad_scaler import GradScaler
 
 from o3drf_nerfstudio.backends import BackendsConfig
-from o3drf_nerfstudio.pipeline import distribute_model, setup_model, start_pipeline
+from o3drf_nerfstudio.pipeline import O3DRFPipelineBase, setup_model
 from o3drf_splat.density_init import densest_points
 from o3drf_splat.init_points import InitialGaussians, exported_point_cloud
 from o3drf_splat.nerf_source import NeRFSource, check_same_frame
@@ -50,28 +49,20 @@ class O3DRFSplatPipelineConfig(VanillaPipelineConfig):
     """Seed of the initialisation rays."""
 
 
-class O3DRFSplatPipeline(VanillaPipeline):
+class O3DRFSplatPipeline(O3DRFPipelineBase):
     config: O3DRFSplatPipelineConfig
 
-    def __init__(
-        self,
-        config: O3DRFSplatPipelineConfig,
-        device: str,
-        test_mode: Literal["test", "val", "inference"] = "val",
-        world_size: int = 1,
-        local_rank: int = 0,
-        grad_scaler: GradScaler | None = None,
-    ):
-        # Adapted from nerfstudio 1.1.5's VanillaPipeline.__init__ (same steps), except that the model gets the
-        # Gaussians initialised from the NeRF where VanillaPipeline would pass SfM seed points.
+    def check_config(self, config: VanillaPipelineConfig, test_mode: str) -> None:
         if test_mode == "val" and config.load_nerf is None:
             raise ValueError("o3drf-splat starts from a trained NeRF: ns-train o3drf-splat --load-nerf PATH/config.yml")
-        start_pipeline(self, config, device, test_mode, world_size, local_rank)
-        self.datamanager.to(device)
-        assert self.datamanager.train_dataset is not None, "Missing input dataset"
+
+    def build_model(self, device: str, grad_scaler: GradScaler | None) -> None:
+        """The Gaussians initialised from the NeRF when training (where nerfstudio would pass SfM seed points); the
+        NeRF goes with the model, which bakes its language field and then no longer needs it."""
+        config = self.config
         nerf_source = NeRFSource(config.load_nerf, device)
         initial_gaussians = None
-        if test_mode == "val":
+        if self.test_mode == "val":
             outputs = self.datamanager.train_dataparser_outputs
             check_same_frame(config.load_nerf, outputs.dataparser_transform, outputs.dataparser_scale)
             CONSOLE.log(f"Initialising {config.num_gaussians} Gaussians ({config.init_method}) from {config.load_nerf}")
@@ -80,9 +71,6 @@ class O3DRFSplatPipeline(VanillaPipeline):
             )
         setup_model(self, config, device, grad_scaler, initial_gaussians=initial_gaussians, nerf_source=nerf_source)
         nerf_source.release()  # built and baked: the NeRF is no longer needed
-        self.model.to(device)
-        self.model.set_text_encoder_factory(partial(config.backends.make_image_text_encoder, str(device)))
-        distribute_model(self, device, world_size, local_rank)
 
 
 def initial_gaussians_from_nerf(config: O3DRFSplatPipelineConfig, nerf_model, cameras) -> InitialGaussians:

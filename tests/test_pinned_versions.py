@@ -39,8 +39,7 @@ def test_the_copied_code_the_pin_and_the_install_agree(package):
 
 def test_the_adapted_methods_say_so():
     notes = {
-        "o3drf_nerfstudio/pipeline.py": "Adapted from nerfstudio 1.1.5's VanillaPipeline.__init__",
-        "o3drf_splat/pipeline.py": "Adapted from nerfstudio 1.1.5's VanillaPipeline.__init__",
+        "o3drf_nerfstudio/pipeline.py": "adapted from nerfstudio 1.1.5's VanillaPipeline.__init__",
         "o3drf_nerfstudio/model.py": "Adapted from nerfstudio 1.1.5's NerfactoModel.get_outputs",
         "o3drf_splat/model.py": "Adapted from nerfstudio 1.1.5's SplatfactoModel.get_outputs",
         "o3drf_splat/reference_rasterizer.py": "gsplat 1.4.0",
