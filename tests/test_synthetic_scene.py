@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+import inspect
 import json
 import os
 from pathlib import Path
@@ -15,7 +17,7 @@ import tyro
 from trimesh.ray.ray_pyembree import RayMeshIntersector
 
 from o3drf_eval.synthetic import generate_scene
-from o3drf_eval.synthetic.cli import SynthArgs, main
+from o3drf_eval.synthetic.cli import SynthArgs, main, scene_options
 from o3drf_eval.synthetic.dataset import SceneFolderError
 from o3drf_eval.synthetic.render import BACKGROUND_RGB, PinholeIntrinsics, SceneRayCaster, hemisphere_poses
 from o3drf_eval.synthetic.scene import build_scene
@@ -248,6 +250,16 @@ def test_existing_scene_is_reused_and_conflicts_are_errors(tmp_path: Path) -> No
         assert "--overwrite" not in str(error.value)
     assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
     assert (foreign / "notes.txt").read_text() == "keep me"
+
+
+def test_every_generate_scene_option_is_a_flag_of_o3drf_synth() -> None:
+    # main passes every flag but --out by name, so a new option of generate_scene needs its flag (and the reverse)
+    flags = {field.name for field in dataclasses.fields(SynthArgs)} - {"out"}
+    assert flags == set(inspect.signature(generate_scene).parameters) - {"out_dir"}
+    args = SynthArgs(out=Path("x"), layout="room", seed=3, overwrite=True)
+    assert scene_options(args) == {
+        "layout": "room", "seed": 3, "num_views": None, "width": None, "height": None, "overwrite": True
+    }  # fmt: skip
 
 
 def test_cli_parses_the_documented_flags(tmp_path: Path) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,16 +34,13 @@ class SynthArgs:
     only the files its scene.json lists are removed. A folder o3drf-synth did not write is never touched."""
 
 
+def scene_options(args: SynthArgs) -> dict:
+    """Every flag but ``--out``: ``generate_scene``'s keyword arguments of the same names."""
+    return {field.name: getattr(args, field.name) for field in dataclasses.fields(args) if field.name != "out"}
+
+
 def main(args: SynthArgs) -> Path:
-    out = generate_scene(
-        args.out,
-        seed=args.seed,
-        num_views=args.num_views,
-        width=args.width,
-        height=args.height,
-        overwrite=args.overwrite,
-        layout=args.layout,
-    )
+    out = generate_scene(args.out, **scene_options(args))
     print(f"Synthetic {args.layout} (seed {args.seed}) in {out}")
     return out
 

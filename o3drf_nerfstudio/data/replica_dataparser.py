@@ -161,16 +161,7 @@ class ReplicaDataParser(DataParser):
         indices = select_split(train, evaluation, split)
         index_tensor = torch.from_numpy(indices)
 
-        cameras = Cameras(
-            camera_to_worlds=poses.camera_to_world[index_tensor],
-            fx=camera.fx,
-            fy=camera.fy,
-            cx=camera.cx,
-            cy=camera.cy,
-            width=camera.width,
-            height=camera.height,
-            camera_type=CameraType.PERSPECTIVE,
-        )
+        cameras = Cameras(poses.camera_to_world[index_tensor], *camera.pinhole, camera_type=CameraType.PERSPECTIVE)
         if fit is not None:
             half = torch.from_numpy(fit.half_extent * poses.scale).float()
         else:

@@ -54,6 +54,11 @@ class ReplicaCamera:
     cy: float
     depth_scale: float
 
+    @property
+    def pinhole(self) -> tuple[float, float, float, float, int, int]:
+        """``(fx, fy, cx, cy, width, height)``: nerfstudio ``Cameras``' positional order after the poses."""
+        return self.fx, self.fy, self.cx, self.cy, self.width, self.height
+
     @classmethod
     def from_camera_dict(cls, camera: dict, source: str) -> "ReplicaCamera":
         """From a ``cam_params.json`` ``camera`` entry (NICE-SLAM's convention: integer pixel centres)."""
