@@ -15,23 +15,17 @@ from typing import Literal
 import numpy as np
 import torch
 from nerfstudio.cameras.cameras import Cameras, CameraType
-from nerfstudio.data.dataparsers.base_dataparser import DataParser, DataParserConfig, DataparserOutputs
+from nerfstudio.data.dataparsers.base_dataparser import DataParser, DataparserOutputs
 from nerfstudio.data.scene_box import SceneBox
 from nerfstudio.plugins.registry_dataparser import DataParserSpecification
 from PIL import Image
 
 from o3drf_nerfstudio.data.llff_format import list_images, read_poses_bounds, segmentation_view_indices
-from o3drf_nerfstudio.data.pose_normalisation import (
-    CenterMethod,
-    OrientationMethod,
-    normalise_poses,
-    select_split,
-    split_indices,
-)
+from o3drf_nerfstudio.data.pose_normalisation import PoseNormalisationConfig, select_split, split_indices
 
 
 @dataclass
-class OVS3DDataParserConfig(DataParserConfig):
+class OVS3DDataParserConfig(PoseNormalisationConfig):
     """An LLFF-layout scene folder (``images/``, ``poses_bounds.npy``; 3D-OVS adds ``segmentations/``)."""
 
     _target: type = field(default_factory=lambda: OVS3DDataParser)
@@ -44,16 +38,6 @@ class OVS3DDataParserConfig(DataParserConfig):
     interval: every eval_interval-th view; all: every view in both splits."""
     eval_interval: int = 8
     """With eval_mode interval: views 0, n, 2n, ... are held out."""
-    orientation_method: OrientationMethod = "up"
-    """nerfstudio's orientation methods (COLMAP's world has no particular up)."""
-    center_method: CenterMethod = "poses"
-    """nerfstudio's centring methods."""
-    auto_scale_poses: bool = True
-    """Scale the poses to fit in the unit cube (as nerfstudio's dataparser)."""
-    scale_factor: float = 1.0
-    """A further scale applied to the poses."""
-    scene_scale: float = 1.0
-    """Half the side of the scene box, in the scaled frame."""
 
 
 @dataclass
@@ -97,13 +81,7 @@ class OVS3DDataParser(DataParser):
         fx = torch.from_numpy(llff.focal * width / llff.width).float()[:, None]
         fy = torch.from_numpy(llff.focal * height / llff.height).float()[:, None]
 
-        poses = normalise_poses(
-            llff.camera_to_world,
-            orientation_method=self.config.orientation_method,
-            center_method=self.config.center_method,
-            auto_scale_poses=self.config.auto_scale_poses,
-            scale_factor=self.config.scale_factor,
-        )
+        poses = self.config.normalise(llff.camera_to_world)
         indices = self._split(len(images), split)
         index_tensor = torch.from_numpy(indices)
         cameras = Cameras(

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from jaxtyping import Float, Int
 from nerfstudio.cameras import camera_utils
+from nerfstudio.data.dataparsers.base_dataparser import DataParserConfig
 from nerfstudio.data.utils.dataparsers_utils import get_train_eval_split_all, get_train_eval_split_interval
 
 OrientationMethod = Literal["pca", "up", "vertical", "none"]
@@ -81,6 +82,33 @@ def normalise_poses(
         scale *= scale_factor
     poses[:, :3, 3] *= scale
     return NormalisedPoses(camera_to_world=poses[:, :3, :4], transform=transform, scale=scale)
+
+
+@dataclass
+class PoseNormalisationConfig(DataParserConfig):
+    """The options of our dataparsers' fit of the poses (``normalise_poses``): nerfstudio's, with its defaults."""
+
+    orientation_method: OrientationMethod = "up"
+    """nerfstudio's orientation methods (a depth fit, Replica's scene_bounds depth, keeps the world's axes)."""
+    center_method: CenterMethod = "poses"
+    """nerfstudio's centring methods (not used by a depth fit, which centres the fitted box)."""
+    auto_scale_poses: bool = True
+    """Scale the camera centres into [-1, 1], as nerfstudio's dataparsers do (a depth fit scales the box instead)."""
+    scale_factor: float = 1.0
+    """A further scale applied to the poses, on top of the automatic one."""
+    scene_scale: float = 1.0
+    """Half the side of the scene box, in the scaled frame (a depth fit's scene box is the fitted box)."""
+
+    def normalise(self, camera_to_world: Float[np.ndarray, "N 4 4"], fit: FitBox | None = None) -> NormalisedPoses:
+        """``normalise_poses`` with these options; with a ``fit`` the world's axes are kept."""
+        return normalise_poses(
+            camera_to_world,
+            orientation_method="none" if fit is not None else self.orientation_method,
+            center_method=self.center_method,
+            auto_scale_poses=self.auto_scale_poses,
+            scale_factor=self.scale_factor,
+            fit=fit,
+        )
 
 
 def depth_points(

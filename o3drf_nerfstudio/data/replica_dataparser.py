@@ -21,19 +21,18 @@ from typing import Literal
 import numpy as np
 import torch
 from nerfstudio.cameras.cameras import Cameras, CameraType
-from nerfstudio.data.dataparsers.base_dataparser import DataParser, DataParserConfig, DataparserOutputs
+from nerfstudio.data.dataparsers.base_dataparser import DataParser, DataparserOutputs
 from nerfstudio.data.scene_box import SceneBox
 from nerfstudio.plugins.registry_dataparser import DataParserSpecification
 from nerfstudio.utils.rich_utils import CONSOLE
 from PIL import Image
 
 from o3drf_nerfstudio.data.pose_normalisation import (
-    CenterMethod,
     FitBox,
     OrientationMethod,
+    PoseNormalisationConfig,
     depth_points,
     fit_box,
-    normalise_poses,
     select_split,
     split_indices,
 )
@@ -50,7 +49,7 @@ from o3drf_nerfstudio.data.replica_format import (
 
 
 @dataclass
-class ReplicaDataParserConfig(DataParserConfig):
+class ReplicaDataParserConfig(PoseNormalisationConfig):
     """A scene folder of the NICE-SLAM Replica release (``results/``, ``traj.txt``)."""
 
     _target: type = field(default_factory=lambda: ReplicaDataParser)
@@ -76,14 +75,6 @@ class ReplicaDataParserConfig(DataParserConfig):
     """scene_bounds depth: the box's half extents are enlarged by this share of the largest one."""
     orientation_method: OrientationMethod = "none"
     """scene_bounds cameras: nerfstudio's orientation methods; the release is already z-up, hence none."""
-    center_method: CenterMethod = "poses"
-    """scene_bounds cameras: how the poses are centred."""
-    auto_scale_poses: bool = True
-    """scene_bounds cameras: scale the camera centres into [-1, 1]."""
-    scale_factor: float = 1.0
-    """Extra scale on top of the automatic one."""
-    scene_scale: float = 1.0
-    """scene_bounds cameras: half side of the scene box in the dataparser frame."""
     load_depth: bool = True
     """Pass results/depth*.png on (read by depth-supervised models; ignored by the others)."""
 
@@ -148,14 +139,7 @@ class ReplicaDataParser(DataParser):
         depth_filenames = [frames.depths[i] for i in chosen] if frames.depths and self.config.load_depth else None
         camera_to_world = opencv_to_opengl(trajectory[frames.indices[chosen]])
         fit = self._depth_box(camera_to_world, [frames.depths[i] for i in chosen] if frames.depths else None, camera)
-        poses = normalise_poses(
-            camera_to_world,
-            orientation_method="none" if fit is not None else self.config.orientation_method,
-            center_method=self.config.center_method,
-            auto_scale_poses=self.config.auto_scale_poses,
-            scale_factor=self.config.scale_factor,
-            fit=fit,
-        )
+        poses = self.config.normalise(camera_to_world, fit)
 
         train, evaluation = split_indices(len(chosen), self.config.eval_mode, self.config.eval_interval)
         indices = select_split(train, evaluation, split)
