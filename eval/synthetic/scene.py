@@ -159,6 +159,9 @@ class Scene:
         return meshes
 
 
+MeshMaker = Callable[[np.random.Generator], trimesh.Trimesh]
+
+
 @dataclass(frozen=True)
 class _Blueprint:
     """How to build one object class before it is placed."""
@@ -166,7 +169,7 @@ class _Blueprint:
     name: str
     albedo: tuple[float, float, float]
     checker_cell: float
-    make_mesh: Callable[[np.random.Generator], trimesh.Trimesh]
+    make_mesh: MeshMaker
     """Mesh centred on the origin in x, y, at its final orientation except the random yaw."""
 
 
@@ -180,72 +183,62 @@ def _lying_along_x(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     return mesh
 
 
-def _blueprints() -> list[_Blueprint]:
-    # Order fixes the instance ids and the draw order from the generator, hence the scene of a seed.
-    c = trimesh.creation
-    return [
-        _Blueprint(
-            "red box",
-            (0.85, 0.15, 0.12),
-            0.04,
-            lambda r: c.box((_jitter(r, 0.16), _jitter(r, 0.12), _jitter(r, 0.10))),
-        ),
-        _Blueprint(
-            "blue sphere",
-            (0.15, 0.30, 0.85),
-            0.035,
-            lambda r: c.icosphere(subdivisions=3, radius=_jitter(r, 0.08)),
-        ),
-        _Blueprint(
-            "green cylinder",
-            (0.15, 0.70, 0.25),
-            0.04,
-            lambda r: c.cylinder(radius=_jitter(r, 0.05), height=_jitter(r, 0.24), sections=32),
-        ),
-        _Blueprint(
-            "yellow torus",
-            (0.92, 0.82, 0.15),
-            0.03,
-            lambda r: c.torus(
-                major_radius=_jitter(r, 0.08), minor_radius=_jitter(r, 0.025), major_sections=48, minor_sections=16
-            ),
-        ),
-        # Thin: about 2 pixels wide at the default resolution and camera distance.
-        _Blueprint(
-            "pencil",
-            (0.35, 0.25, 0.18),
-            0.03,
-            lambda r: _lying_along_x(
-                c.cylinder(radius=_jitter(r, 0.01, 0.1), height=_jitter(r, 0.30, 0.1), sections=12)
-            ),
-        ),
-        # Small: about 4 pixels across.
-        _Blueprint(
-            "marble",
-            (0.55, 0.85, 0.95),
-            0.015,
-            lambda r: c.icosphere(subdivisions=2, radius=_jitter(r, 0.022, 0.1)),
-        ),
-        _Blueprint(
-            "purple cone",
-            (0.55, 0.20, 0.70),
-            0.035,
-            lambda r: c.cone(radius=_jitter(r, 0.06), height=_jitter(r, 0.16), sections=32),
-        ),
-        _Blueprint(
-            "orange capsule",
-            (0.95, 0.50, 0.10),
-            0.03,
-            lambda r: _lying_along_x(c.capsule(height=_jitter(r, 0.11), radius=_jitter(r, 0.035), count=[16, 16])),
-        ),
-        # Tall and narrow: hides parts of other objects from many views.
-        _Blueprint(
-            "grey pillar",
-            (0.60, 0.60, 0.62),
-            0.05,
-            lambda r: c.box((_jitter(r, 0.07), _jitter(r, 0.07), _jitter(r, 0.40))),
-        ),
-    ]
+# The makers below draw their jitters in the order of their arguments: that order is part of a seed's scene.
+
+
+def _box(x: float, y: float, z: float) -> MeshMaker:
+    return lambda r: trimesh.creation.box((_jitter(r, x), _jitter(r, y), _jitter(r, z)))
+
+
+def _sphere(radius: float, subdivisions: int, spread: float = 0.15) -> MeshMaker:
+    return lambda r: trimesh.creation.icosphere(subdivisions=subdivisions, radius=_jitter(r, radius, spread))
+
+
+def _cylinder(radius: float, height: float, sections: int, spread: float = 0.15) -> MeshMaker:
+    return lambda r: trimesh.creation.cylinder(
+        radius=_jitter(r, radius, spread), height=_jitter(r, height, spread), sections=sections
+    )
+
+
+def _cone(radius: float, height: float, sections: int) -> MeshMaker:
+    return lambda r: trimesh.creation.cone(radius=_jitter(r, radius), height=_jitter(r, height), sections=sections)
+
+
+def _torus(major_radius: float, minor_radius: float, major_sections: int, minor_sections: int) -> MeshMaker:
+    return lambda r: trimesh.creation.torus(
+        major_radius=_jitter(r, major_radius),
+        minor_radius=_jitter(r, minor_radius),
+        major_sections=major_sections,
+        minor_sections=minor_sections,
+    )
+
+
+def _capsule(height: float, radius: float, count: int) -> MeshMaker:
+    return lambda r: trimesh.creation.capsule(
+        height=_jitter(r, height), radius=_jitter(r, radius), count=[count, count]
+    )
+
+
+def _along_x(make: MeshMaker) -> MeshMaker:
+    return lambda r: _lying_along_x(make(r))
+
+
+_BLUEPRINTS = (
+    # The order fixes the instance ids and the draw order from the generator, hence the scene of a seed.
+    # name, albedo, checker cell (m), mesh (its sizes in m, each jittered)
+    _Blueprint("red box", (0.85, 0.15, 0.12), 0.04, _box(0.16, 0.12, 0.10)),
+    _Blueprint("blue sphere", (0.15, 0.30, 0.85), 0.035, _sphere(0.08, subdivisions=3)),
+    _Blueprint("green cylinder", (0.15, 0.70, 0.25), 0.04, _cylinder(0.05, 0.24, sections=32)),
+    _Blueprint("yellow torus", (0.92, 0.82, 0.15), 0.03, _torus(0.08, 0.025, 48, 16)),
+    # Thin: about 2 pixels wide at the default resolution and camera distance.
+    _Blueprint("pencil", (0.35, 0.25, 0.18), 0.03, _along_x(_cylinder(0.01, 0.30, sections=12, spread=0.1))),
+    # Small: about 4 pixels across.
+    _Blueprint("marble", (0.55, 0.85, 0.95), 0.015, _sphere(0.022, subdivisions=2, spread=0.1)),
+    _Blueprint("purple cone", (0.55, 0.20, 0.70), 0.035, _cone(0.06, 0.16, sections=32)),
+    _Blueprint("orange capsule", (0.95, 0.50, 0.10), 0.03, _along_x(_capsule(0.11, 0.035, count=16))),
+    # Tall and narrow: hides parts of other objects from many views.
+    _Blueprint("grey pillar", (0.60, 0.60, 0.62), 0.05, _box(0.07, 0.07, 0.40)),
+)
 
 
 def _as_float32_geometry(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
@@ -277,7 +270,7 @@ def build_scene(seed: int, max_placement_tries: int = 2000) -> Scene:
     rng = np.random.default_rng(seed)
     objects: list[SceneObject] = [_floor(rng)]
     placed: list[tuple[np.ndarray, float]] = []
-    for instance_id, blueprint in enumerate(_blueprints(), start=2):
+    for instance_id, blueprint in enumerate(_BLUEPRINTS, start=2):
         mesh = blueprint.make_mesh(rng)
         mesh.apply_transform(trimesh.transformations.rotation_matrix(rng.uniform(0.0, 2 * np.pi), [0.0, 0.0, 1.0]))
         mesh.apply_translation((0.0, 0.0, -mesh.bounds[0, 2]))
