@@ -111,13 +111,14 @@ class SceneScore:
     pitch: float
     radius: float
     num_points: int
-    classes: list[ClassScore] = field(default_factory=list)
     num_rays: int = DEFAULT_NUM_RAYS
     seed: int = 0
     cleanup: bool = True
     shell: ShellMode = "auto"
     complete: bool = True
     """False in the reports written while the classes are being scored."""
+    classes: list[ClassScore] = field(default_factory=list)
+    """The scores, after the settings they were measured with."""
 
     def mean(self, metric: Literal["precision", "recall", "f1"]) -> float:
         values = [getattr(score, metric) for score in self.classes]
