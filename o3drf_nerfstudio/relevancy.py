@@ -26,7 +26,7 @@ class TextEmbeddings(NamedTuple):
     """Unit-norm canonical-phrase embeddings."""
 
     def map(self, transform: Callable[[torch.Tensor], torch.Tensor]) -> TextEmbeddings:
-        """Both sets through one linear map (a head or a basis): what the fast paths score against."""
+        """Both sets through one function: a linear map (a head, a basis) gives what a fast path scores against."""
         return TextEmbeddings(transform(self.positives), transform(self.negatives))
 
     def stacked(self) -> Float[torch.Tensor, "Q+C D"]:
