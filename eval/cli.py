@@ -19,13 +19,7 @@ from rich.table import Table
 
 from o3drf_eval import eval2d, replica_eval, replica_ground_truth
 from o3drf_eval.atomic import write_text_atomic
-from o3drf_eval.reports import (
-    MissingInputError,
-    check_grid_numbers,
-    check_output_file,
-    fail,
-    require_file,
-)
+from o3drf_eval.reports import MissingInputError, check_grid_numbers, check_output_file, fail, require_file
 from o3drf_eval.volume import (
     DEFAULT_MAX_GRID_POINTS,
     DEFAULT_PITCH,

@@ -38,8 +38,6 @@ class O3DRFPipelineBase(VanillaPipeline):
     (``build_model``); the model gets the text encoder of the configured backends, and DDP gets ``device_ids`` only
     on CUDA (``distribute_model``)."""
 
-    config: O3DRFPipelineConfig
-
     def __init__(
         self,
         config: VanillaPipelineConfig,
