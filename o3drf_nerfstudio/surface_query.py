@@ -27,6 +27,9 @@ from o3drf_nerfstudio.paper_constants import PAPER_NERF_THRESHOLD, PAPER_NUM_POI
 from o3drf_nerfstudio.point_cleanup import CleanupConfig, clean_points
 from o3drf_nerfstudio.query_types import SurfacePoints
 
+RAYS_PER_BATCH = 1 << 14
+"""Training rays per NeRF evaluation when rays are cast for points (the 3D query, the splat's initialisation)."""
+
 
 def sample_pixel_indices(cameras: Cameras, count: int, generator: torch.Generator) -> torch.Tensor:
     """[count, 3] (camera, y, x), uniform over all pixels of all cameras (sizes may differ)."""
@@ -43,7 +46,7 @@ def surface_points(
     model,
     cameras: Cameras,
     num_rays: int = 1 << 20,
-    rays_per_batch: int = 1 << 14,
+    rays_per_batch: int = RAYS_PER_BATCH,
     min_accumulation: float = 0.5,
     seed: int = 0,
     crop: OrientedBox | None = None,

@@ -23,6 +23,7 @@ from nerfstudio.field_components.field_heads import FieldHeadNames
 from nerfstudio.model_components.ray_generators import RayGenerator
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+from o3drf_nerfstudio.surface_query import RAYS_PER_BATCH
 from o3drf_splat.init_points import InitialGaussians
 
 LOGGER = logging.getLogger(__name__)
@@ -111,7 +112,7 @@ def densest_points(
     cameras: Cameras,
     num_points: int,
     num_rays: int,
-    rays_per_batch: int = 1 << 14,
+    rays_per_batch: int = RAYS_PER_BATCH,
     seed: int = 0,
     progress: bool = True,
 ) -> tuple[InitialGaussians, Float[torch.Tensor, " N"]]:

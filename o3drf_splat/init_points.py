@@ -22,7 +22,7 @@ from nerfstudio.cameras.cameras import Cameras
 
 from o3drf_nerfstudio.point_cleanup import statistical_inliers
 from o3drf_nerfstudio.query_types import SurfacePoints
-from o3drf_nerfstudio.surface_query import surface_points
+from o3drf_nerfstudio.surface_query import RAYS_PER_BATCH, surface_points
 
 LOGGER = logging.getLogger(__name__)
 
@@ -54,7 +54,7 @@ def exported_point_cloud(
     cameras: Cameras,
     num_points: int,
     max_rays: int,
-    rays_per_batch: int = 1 << 14,
+    rays_per_batch: int = RAYS_PER_BATCH,
     seed: int = 0,
     progress: bool = True,
 ) -> InitialGaussians:

@@ -18,6 +18,7 @@ from torch.cuda.amp.grad_scaler import GradScaler
 
 from o3drf_nerfstudio.backends import BackendsConfig
 from o3drf_nerfstudio.pipeline import O3DRFPipelineBase, setup_model
+from o3drf_nerfstudio.surface_query import RAYS_PER_BATCH
 from o3drf_splat.density_init import densest_points
 from o3drf_splat.init_points import InitialGaussians, exported_point_cloud
 from o3drf_splat.nerf_source import NeRFSource, check_same_frame
@@ -43,7 +44,7 @@ class O3DRFSplatPipelineConfig(VanillaPipelineConfig):
     """Ray budget of the initialisation. ``surface``: rays are cast until N points are collected or this many are
     spent (fewer Gaussians then, with a warning); ``density``: this many distinct training rays' samples compete
     for the N places (capped at the number of training pixels)."""
-    init_rays_per_batch: int = 1 << 14
+    init_rays_per_batch: int = RAYS_PER_BATCH
     """Rays per NeRF evaluation during initialisation (bounds memory with the running top-k)."""
     init_seed: int = 0
     """Seed of the initialisation rays."""
