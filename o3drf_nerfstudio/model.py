@@ -24,7 +24,7 @@ from o3drf_nerfstudio.losses import (
 )
 from o3drf_nerfstudio.offline import deferred_lpips
 from o3drf_nerfstudio.paper_constants import DEFAULT_CANONICAL_PHRASES, PAPER_NERF_THRESHOLD
-from o3drf_nerfstudio.queries import relevancy_images, relevancy_outputs
+from o3drf_nerfstudio.queries import relevancy_outputs
 from o3drf_nerfstudio.query_model import QueryModel
 from o3drf_nerfstudio.query_types import SurfacePoints
 from o3drf_nerfstudio.relevancy import relevancy
@@ -246,11 +246,6 @@ class O3DRFModel(QueryModel, NerfactoModel):
                 dino = rendered_dino_loss(outputs["dino"], batch["dino"])
             loss_dict["dino_loss"] = self.config.dino_loss_mult * dino
         return loss_dict
-
-    def get_image_metrics_and_images(self, outputs, batch):
-        metrics, images = super().get_image_metrics_and_images(outputs, batch)
-        images.update(relevancy_images(outputs))
-        return metrics, images
 
     # -------------------------------------------------------------------------------------------- 3D query
     @torch.no_grad()

@@ -18,7 +18,7 @@ from jaxtyping import Float
 from o3drf_nerfstudio.encoders.base import ImageTextEncoder
 from o3drf_nerfstudio.paper_constants import PAPER_NUM_POINTS, paper_threshold
 from o3drf_nerfstudio.point_cleanup import CleanupConfig
-from o3drf_nerfstudio.queries import QueryTexts
+from o3drf_nerfstudio.queries import QueryTexts, relevancy_images
 from o3drf_nerfstudio.query_types import SurfacePoints
 from o3drf_nerfstudio.surface_query import segment_queries
 from o3drf_nerfstudio.viewer_panel import QueryPanel, QueryViewMixin
@@ -46,6 +46,13 @@ class QueryModel(QueryViewMixin, abc.ABC):
     def set_queries(self, queries: Sequence[str] | str) -> None:
         """The texts the next renders show relevancy maps for (``;``-separated in a string)."""
         self.texts.set_queries(queries)
+
+    def get_image_metrics_and_images(self, outputs, batch):
+        """The method's metrics and images (``super()``: nerfacto's, splatfacto's), with each query's relevancy map
+        as an image nerfstudio logs."""
+        metrics, images = super().get_image_metrics_and_images(outputs, batch)  # type: ignore[misc]
+        images.update(relevancy_images(outputs))
+        return metrics, images
 
     @abc.abstractmethod
     def relevancy_at_points(

@@ -36,7 +36,7 @@ from torch.nn import Parameter
 
 from o3drf_nerfstudio.offline import deferred_lpips
 from o3drf_nerfstudio.paper_constants import DEFAULT_CANONICAL_PHRASES, PAPER_SPLAT_THRESHOLD
-from o3drf_nerfstudio.queries import relevancy_images, relevancy_outputs
+from o3drf_nerfstudio.queries import relevancy_outputs
 from o3drf_nerfstudio.query_model import QueryModel
 from o3drf_nerfstudio.query_types import SurfacePoints
 from o3drf_nerfstudio.relevancy import TextEmbeddings, relevancy
@@ -392,11 +392,6 @@ class O3DRFSplatModel(QueryModel, SplatfactoModel):
         if self._query_selector is None or self._query_selector.max_error != self.config.query_max_error:
             self._query_selector = QueryChannelSelector(self.config.query_max_error)
         return self._query_selector.channels(self.baked_language, self.language_head, texts, extra_channels)
-
-    def get_image_metrics_and_images(self, outputs, batch):
-        metrics, images = super().get_image_metrics_and_images(outputs, batch)
-        images.update(relevancy_images(outputs))
-        return metrics, images
 
     # -------------------------------------------------------------------------------------------- 3D query
     @torch.no_grad()

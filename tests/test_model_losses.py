@@ -1,10 +1,12 @@
 """Model-level behaviour of the language losses: what they train and what they leave alone."""
 
+import matplotlib
 import pytest
 import torch
 from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.data.scene_box import SceneBox
 
+from o3drf_nerfstudio.queries import relevancy_output_name
 from tests.tiny import tiny_model_config
 
 EMBED, DINO = 8, 4
@@ -134,3 +136,21 @@ def test_viewer_query_box_drives_relevancy_outputs():
     assert not any(name.startswith("relevancy") for name in again)
     model.viewer_panel.on_query("   ")
     assert not model.texts.has_queries
+
+
+def test_logged_images_add_each_querys_relevancy_map_to_the_methods_own(monkeypatch):
+    from nerfstudio.models.nerfacto import NerfactoModel
+
+    model = _model()
+    # nerfacto's own metrics and images (their LPIPS would need AlexNet's weights); what QueryModel adds is tested
+    monkeypatch.setattr(NerfactoModel, "get_image_metrics_and_images", lambda self, o, b: ({"psnr": 9.0}, {"img": 1}))
+    ramp = torch.linspace(0.0, 1.0, 6).reshape(2, 3, 1)
+    outputs = {"rgb": torch.zeros(2, 3, 3), relevancy_output_name("mug"): ramp}
+    metrics, images = model.get_image_metrics_and_images(outputs, batch={})
+    assert metrics == {"psnr": 9.0} and set(images) == {"img", relevancy_output_name("mug")}
+    shown = images[relevancy_output_name("mug")]
+    assert shown.shape == (2, 3, 3)
+    # turbo on the fixed 0-1 scale: its two ends, and not the grey of an unmapped value
+    turbo = torch.tensor(matplotlib.colormaps["turbo"]([0.0, 1.0])[:, :3], dtype=torch.float32)
+    torch.testing.assert_close(shown[0, 0], turbo[0], atol=1e-2, rtol=0)
+    torch.testing.assert_close(shown[1, 2], turbo[1], atol=1e-2, rtol=0)
