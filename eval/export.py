@@ -357,27 +357,44 @@ def write_segmented(segmented: Segmented, output_dir: Path) -> dict:
     return written
 
 
-@dataclass
-class ExportArgs:
-    """Segment a text query in 3D and write its points and Poisson mesh (original dataset frame)."""
+@dataclass(kw_only=True)
+class SegmentationOptions:
+    """The flags of a command that segments queries in 3D (``LoadedScene.segment_many``): o3drf-export's and the
+    Replica evaluation's."""
 
-    load_config: Path
-    """config.yml of a trained o3drf-nerf or o3drf-splat run."""
-    query: str
-    """The text to segment; several separated by ';'."""
-    output_dir: Path = Path("exports")
-    """Folder for <slug>_<hash>_points.ply / _mesh.ply per query and manifest.json."""
     threshold: float | None = None
-    """Relevancy threshold in (0, 1); default the paper's (0.55 NeRF, 0.6 3DGS)."""
+    """Relevancy threshold in (0, 1); default: the paper's (0.55 for o3drf-nerf, 0.6 for o3drf-splat)."""
     num_points: int = PAPER_NUM_POINTS
     """At most this many segmented points per query (the paper exports 30K)."""
     num_rays: int = DEFAULT_NUM_RAYS
-    """NeRF: rays cast over the training cameras for the surface-point pool (cached next to the run)."""
+    """NeRF: rays cast over the training cameras for the surface-point pool (one pool per run, cached next to it)."""
     seed: int = 0
     """Seed of the rays and of the subset of points kept."""
     cleanup: bool = True
     """Remove each query's stray points before meshing (statistical outliers, negligible clusters);
     --no-cleanup is the paper's protocol."""
+
+    def check_segmentation(self) -> None:
+        """Refuse out-of-range numbers before anything is loaded."""
+        check_segmentation_numbers(self.threshold, self.num_points, self.num_rays)
+
+
+@dataclass(kw_only=True)
+class _ExportInputs:
+    """What o3drf-export must be given (a base of ``ExportArgs`` so that its help lists them first)."""
+
+    load_config: Path
+    """config.yml of a trained o3drf-nerf or o3drf-splat run."""
+    query: str
+    """The text to segment; several separated by ';'."""
+
+
+@dataclass(kw_only=True)
+class ExportArgs(SegmentationOptions, _ExportInputs):
+    """Segment a text query in 3D and write its points and Poisson mesh (original dataset frame)."""
+
+    output_dir: Path = Path("exports")
+    """Folder for <slug>_<hash>_points.ply / _mesh.ply per query and manifest.json."""
     obb_center: tuple[float, float, float] | None = None
     """Optional crop box centre, in the model's frame (as ns-export pointcloud --obb-center)."""
     obb_rotation: tuple[float, float, float] | None = None
@@ -394,7 +411,7 @@ def main(args: ExportArgs) -> list[dict]:
     queries = parse_queries(args.query)
     if not queries:
         raise MissingInputError("--query is empty: give the text of the object to segment, e.g. --query 'chair'")
-    check_segmentation_numbers(args.threshold, args.num_points, args.num_rays)
+    args.check_segmentation()
     check_output_dir(args.output_dir, "--output-dir")
     crop = CropBox.from_flags(args.obb_center, args.obb_rotation, args.obb_scale)
     scene = LoadedScene.load(args.load_config)

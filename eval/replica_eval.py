@@ -24,14 +24,13 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from o3drf_eval.datasets.replica import REPLICA_SCENES, write_class_meshes
-from o3drf_eval.export import DEFAULT_NUM_RAYS, MIN_MESH_POINTS, LoadedScene, Segmented
+from o3drf_eval.export import DEFAULT_NUM_RAYS, MIN_MESH_POINTS, LoadedScene, SegmentationOptions, Segmented
 from o3drf_eval.replica_ground_truth import ReplicaGroundTruthOptions, select_classes
 from o3drf_eval.replica_reports import scene_markdown, summary_tables
 from o3drf_eval.reports import (
     MissingInputError,
     check_grid_numbers,
     check_output_dir,
-    check_segmentation_numbers,
     fail,
     format_number,
     require_dir,
@@ -268,19 +267,9 @@ def _score_class(
 
 
 @dataclass(kw_only=True)
-class _ReplicaScoringOptions(ReplicaGroundTruthOptions):
+class _ReplicaScoringOptions(SegmentationOptions, ReplicaGroundTruthOptions):
     classes: tuple[str, ...] | None = None
     """Classes to score (ground-truth class names); default: every labelled class of the scene."""
-    threshold: float | None = None
-    """Relevancy threshold in (0, 1); default: the paper's (0.55 for o3drf-nerf, 0.6 for o3drf-splat)."""
-    num_points: int = PAPER_NUM_POINTS
-    """Points segmented per query (the paper exports 30K)."""
-    num_rays: int = DEFAULT_NUM_RAYS
-    """NeRF: rays cast over the training cameras for the surface pool (one pool per run, cached next to it)."""
-    seed: int = 0
-    """Seed of the rays and of the subset of points kept."""
-    cleanup: bool = True
-    """Remove outlier points of each query before meshing; --no-cleanup is the paper's protocol."""
     pitch: float = DEFAULT_PITCH
     """Volume-F1 grid spacing in metres."""
     radius: float = DEFAULT_RADIUS
@@ -295,7 +284,7 @@ class _ReplicaScoringOptions(ReplicaGroundTruthOptions):
     """Also write the predicted per-class meshes (PLY) next to the report."""
 
     def check_numbers(self) -> None:
-        check_segmentation_numbers(self.threshold, self.num_points, self.num_rays)
+        self.check_segmentation()
         check_grid_numbers(self.pitch, self.radius, self.max_grid_points)
 
     def check_grid(self, ground_truth: dict[str, trimesh.Trimesh], classes: Sequence[str]) -> None:
