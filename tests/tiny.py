@@ -15,7 +15,6 @@ from o3drf_nerfstudio.o3drf_config import o3drf_nerf_small_config
 from o3drf_nerfstudio.training import synthetic_config
 
 TINY_MODEL = dict(
-    implementation="torch",
     num_levels=4,
     max_res=64,
     log2_hashmap_size=12,
@@ -30,9 +29,7 @@ TINY_MODEL = dict(
     language_num_levels=4,
     language_max_res=64,
     language_log2_hashmap_size=12,
-    language_features_per_level=2,
     language_hidden_dim=16,
-    language_num_layers=2,
     num_language_samples=4,
     eval_num_rays_per_chunk=1024,
     # A run of a few steps must see opaque geometry from the start: nerfacto's initial density and proposal
