@@ -9,7 +9,6 @@ loaded pipeline once the splat is built.
 from __future__ import annotations
 
 import copy
-import json
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +16,7 @@ import torch
 import yaml
 from nerfstudio.engine.trainer import TrainerConfig
 
+from o3drf_nerfstudio.json_files import read_json_file
 from o3drf_nerfstudio.o3drf_config import NERF_METHODS
 
 
@@ -91,9 +91,7 @@ def attach_nerf(trainer_config: TrainerConfig, config_path: Path) -> None:
 def check_same_frame(config_path: Path, transform: torch.Tensor, scale: float) -> None:
     """The splat's dataparser transform must be the NeRF's, or the NeRF's points land in the wrong place."""
     saved = Path(config_path).parent / "dataparser_transforms.json"
-    if not saved.is_file():
-        raise FileNotFoundError(f"{saved} not found: the o3drf-nerf run is incomplete (nerfstudio writes it at start)")
-    reference = json.loads(saved.read_text())
+    reference = read_json_file(saved, "the o3drf-nerf run is incomplete: nerfstudio writes it at the start")
     same = np.allclose(np.asarray(reference["transform"]), transform.cpu().numpy(), atol=1e-5) and np.isclose(
         float(reference["scale"]), float(scale), rtol=1e-6
     )

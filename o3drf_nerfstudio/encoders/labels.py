@@ -18,7 +18,6 @@ Files (written by ``o3drf-synth``): for an image ``<root>/images/<stem>.png`` th
 from __future__ import annotations
 
 import hashlib
-import json
 import re
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -44,6 +43,7 @@ from o3drf_nerfstudio.encoders.label_space import (
     part_embedding,
     seeded_unit,
 )
+from o3drf_nerfstudio.json_files import read_json_file
 from o3drf_nerfstudio.paper_constants import DEFAULT_CANONICAL_PHRASES
 
 LABELS_FILE = "labels.json"
@@ -60,10 +60,9 @@ def _sha256_of_file(path: Path) -> str:
 
 def read_class_names(labels_path: Path) -> dict[int, str]:
     """Instance id -> class name from a ``labels.json``."""
-    if not labels_path.is_file():
-        raise FileNotFoundError(f"labels file '{labels_path}' not found; {PRODUCED_BY}")
+    data = read_json_file(labels_path, f"a labels file; {PRODUCED_BY}")
     try:
-        classes = json.loads(labels_path.read_text())["classes"]
+        classes = data["classes"]
         names = {int(entry["id"]): str(entry["name"]) for entry in classes}
     except (ValueError, KeyError, TypeError) as error:
         raise ValueError(
