@@ -262,9 +262,7 @@ def write_class_meshes(meshes: dict[str, trimesh.Trimesh], folder: Path) -> Path
 def read_class_meshes(folder: Path) -> dict[str, trimesh.Trimesh]:
     """Read what ``write_class_meshes`` wrote."""
     index_path = Path(folder) / _CLASS_INDEX_FILE
-    if not index_path.is_file():
-        raise FileNotFoundError(f"{index_path} not found: write per-class meshes with write_class_meshes first")
-    index = json.loads(index_path.read_text(encoding="utf-8"))
+    index = read_json_file(index_path, "write per-class meshes with write_class_meshes first")
     meshes = {}
     for name, file_name in index.items():
         path = Path(folder) / file_name
