@@ -39,7 +39,6 @@ from o3drf_eval.demo_segments import (
 from o3drf_eval.demo_tabletop import SceneBoxCrop, crops_to_scene_box, scene_box_crop, score_classes
 from o3drf_eval.reports import MissingInputError
 from o3drf_eval.volume_mode import ShellMode
-from o3drf_nerfstudio.json_files import read_json_file
 from o3drf_nerfstudio.paper_constants import PAPER_NERF_THRESHOLD, PAPER_NUM_POINTS, PAPER_SPLAT_THRESHOLD
 
 CONSOLE = Console()
@@ -382,10 +381,15 @@ def score(stage: dict, segments_dir: Path, scene_dir: Path, args: DemoArgs, out:
 
 
 def read_stage(folder: Path) -> dict:
-    return read_json_file(
-        Path(folder) / STAGE_FILE,
-        "--score-only takes the --out folder of an o3drf-demo --segment-only run; if it is one, run that stage again",
-    )
+    path = Path(folder) / STAGE_FILE
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"--score-only {folder}: no {STAGE_FILE} in it; pass the --out folder of an o3drf-demo --segment-only run"
+        )
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path} is not valid JSON ({error}): run the --segment-only stage again") from error
 
 
 def run(args: DemoArgs) -> dict:
