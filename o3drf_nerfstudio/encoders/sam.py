@@ -1,12 +1,14 @@
 """SAM's automatic mask generator as the segmenter (the paper's source of scale-free object masks).
 
-The generator's settings are SAM's defaults (chosen by its authors for ViT-H) and are exposed so that a run can
-trade masks for time; all of them except the batch size change the masks, so they key the target cache.
+The generator's settings start at ``SamAutomaticMaskGenerator``'s own defaults (chosen by SAM's authors for ViT-H),
+read from its signature rather than copied, and are exposed so that a run can trade masks for time; all of them
+except the batch size change the masks, so they key the target cache.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import inspect
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal
 
@@ -31,6 +33,13 @@ SAM_CHECKPOINT_URLS = {
     "vit_b": "https://dl.fbaipublicfiles.com/segment_anything/sam_vit_b_01ec64.pth",
 }
 
+_GENERATOR_PARAMETERS = inspect.signature(SamAutomaticMaskGenerator).parameters
+
+
+def sam_default(name: str) -> Any:
+    """``SamAutomaticMaskGenerator``'s default for its argument ``name``."""
+    return _GENERATOR_PARAMETERS[name].default
+
 
 @dataclass
 class SAMSegmenterConfig(NamedByTarget, InstantiateConfig):
@@ -43,27 +52,27 @@ class SAMSegmenterConfig(NamedByTarget, InstantiateConfig):
     """The SAM weights file for ``model_type`` (relative paths are relative to the working directory)."""
     random_weights: bool = False
     """Seeded random weights: for tests and benchmarks only (the masks carry no meaning)."""
-    points_per_side: int = 32
+    points_per_side: int = sam_default("points_per_side")
     """Prompt grid is points_per_side x points_per_side."""
-    points_per_batch: int = 64
+    points_per_batch: int = sam_default("points_per_batch")
     """Prompts decoded together: memory/speed only, does not change the masks."""
-    pred_iou_thresh: float = 0.88
+    pred_iou_thresh: float = sam_default("pred_iou_thresh")
     """Masks whose predicted IoU (SAM's own quality estimate) is below this are dropped."""
-    stability_score_thresh: float = 0.95
+    stability_score_thresh: float = sam_default("stability_score_thresh")
     """Masks whose stability (IoU between the mask at two logit cut-offs) is below this are dropped."""
-    stability_score_offset: float = 1.0
+    stability_score_offset: float = sam_default("stability_score_offset")
     """How far apart the two cut-offs of the stability score are, in logits."""
-    box_nms_thresh: float = 0.7
+    box_nms_thresh: float = sam_default("box_nms_thresh")
     """Box IoU above which non-maximum suppression drops the weaker of two masks."""
-    crop_n_layers: int = 0
+    crop_n_layers: int = sam_default("crop_n_layers")
     """If > 0, SAM also runs on 2^layer x 2^layer crops of the image per layer (slower, more small masks)."""
-    crop_nms_thresh: float = 0.7
+    crop_nms_thresh: float = sam_default("crop_nms_thresh")
     """Box IoU for the suppression between masks of different crops."""
-    crop_overlap_ratio: float = 512 / 1500
+    crop_overlap_ratio: float = sam_default("crop_overlap_ratio")
     """How much neighbouring crops overlap, as a fraction of the image's size."""
-    crop_n_points_downscale_factor: int = 1
+    crop_n_points_downscale_factor: int = sam_default("crop_n_points_downscale_factor")
     """The prompt grid of crop layer n has points_per_side / factor^n points per side."""
-    min_mask_region_area: int = 0
+    min_mask_region_area: int = sam_default("min_mask_region_area")
     """If > 0, holes and islands smaller than this many pixels are removed (uses OpenCV)."""
 
     def cache_settings(self) -> dict[str, Any]:
@@ -81,19 +90,7 @@ class SAMSegmenterConfig(NamedByTarget, InstantiateConfig):
             raise weights_missing_error(f"SAM {self.model_type}", checkpoint.absolute(), f"wget {url}")
 
 
-SAM_GENERATOR_OPTIONS = (
-    "points_per_side",
-    "points_per_batch",
-    "pred_iou_thresh",
-    "stability_score_thresh",
-    "stability_score_offset",
-    "box_nms_thresh",
-    "crop_n_layers",
-    "crop_nms_thresh",
-    "crop_overlap_ratio",
-    "crop_n_points_downscale_factor",
-    "min_mask_region_area",
-)
+SAM_GENERATOR_OPTIONS = tuple(f.name for f in fields(SAMSegmenterConfig) if f.name in _GENERATOR_PARAMETERS)
 """The config fields that are ``SamAutomaticMaskGenerator`` arguments of the same name."""
 
 
