@@ -251,8 +251,6 @@ class LoadedScene:
         return self._pools[key]
 
     def _cached_pool(self, cameras, num_rays: int, seed: int, crop: CropBox | None):
-        import torch
-
         from o3drf_eval.pool_cache import CACHE_FOLDER, load_pool, pool_key, save_pool
         from o3drf_nerfstudio import surface_query
 
@@ -269,13 +267,11 @@ class LoadedScene:
         folder = self.config_path.parent / CACHE_FOLDER
         stored = load_pool(folder, key)
         if stored is not None:
-            return surface_query.SurfacePoints(
-                *(torch.from_numpy(stored[name]) for name in ("points", "colors", "origins"))
-            )
+            return surface_query.SurfacePoints.from_arrays(stored)
         pool = self.model.query_pool(
             cameras, num_rays=num_rays, seed=seed, crop=None if crop is None else crop.oriented_box()
         )
-        save_pool(folder, key, {name: getattr(pool, name).numpy() for name in ("points", "colors", "origins")})
+        save_pool(folder, key, pool.as_arrays())
         return pool
 
     def _to_original(self, points: np.ndarray) -> np.ndarray:

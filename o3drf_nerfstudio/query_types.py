@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from jaxtyping import Float, Int
 
@@ -28,3 +30,21 @@ class SurfacePoints:
         """The points where ``keep`` (a mask or indices) holds."""
         indices = None if self.indices is None else self.indices[keep]
         return SurfacePoints(self.points[keep], self.colors[keep], self.origins[keep], indices)
+
+    @staticmethod
+    def concatenate(parts: Sequence[SurfacePoints]) -> SurfacePoints:
+        """The points of ``parts`` in order (NeRF surface points: their Gaussian indices are not kept)."""
+        return SurfacePoints(*(torch.cat([getattr(part, name) for part in parts]) for name in _POSITIONED))
+
+    def as_arrays(self) -> dict[str, np.ndarray]:
+        """Positions, colours and origins as numpy arrays by field name (the query pool cache's format)."""
+        return {name: getattr(self, name).numpy() for name in _POSITIONED}
+
+    @staticmethod
+    def from_arrays(arrays: Mapping[str, np.ndarray]) -> SurfacePoints:
+        """The inverse of ``as_arrays``."""
+        return SurfacePoints(*(torch.from_numpy(arrays[name]) for name in _POSITIONED))
+
+
+_POSITIONED = ("points", "colors", "origins")
+"""The per-point fields every set of surface points has (``indices`` is the splat's only)."""

@@ -14,11 +14,13 @@ batched call.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 
 import torch
-from jaxtyping import Float
+from jaxtyping import Float, Int
 from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.data.scene_box import OrientedBox
 from nerfstudio.model_components.ray_generators import RayGenerator
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -39,6 +41,31 @@ def sample_pixel_indices(cameras: Cameras, count: int, generator: torch.Generato
     y = (torch.rand(count, generator=generator) * heights[cam]).long()
     x = (torch.rand(count, generator=generator) * widths[cam]).long()
     return torch.stack([cam, y, x], dim=-1)
+
+
+@contextmanager
+def casting_rays(
+    model, cameras: Cameras, total: int, label: str, progress: bool = True
+) -> Iterator[Callable[[Int[torch.Tensor, "B 3"]], RayBundle]]:
+    """For casting ``total`` rays of ``cameras`` through ``model`` batch by batch: the model in eval mode (restored
+    on exit) and a progress bar named ``label``. Yields ``rays_through(pixels)``: the ray bundle, on the model's
+    device, through a batch of (camera, y, x) pixels; each call advances the bar by the batch."""
+    device = model.device
+    ray_generator = RayGenerator(cameras.to(device)).to(device)  # its pixel-coordinate buffer starts on the CPU
+    was_training = model.training
+    model.eval()
+    columns = (TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    try:
+        with Progress(*columns, disable=not progress, transient=True) as bar:
+            task = bar.add_task("rays", total=total)
+
+            def rays_through(pixels: Int[torch.Tensor, "B 3"]) -> RayBundle:
+                bar.update(task, advance=len(pixels))
+                return ray_generator(pixels.to(device))
+
+            yield rays_through
+    finally:
+        model.train(was_training)
 
 
 @torch.no_grad()
@@ -63,31 +90,19 @@ def surface_points(
     """
     if num_rays < 1:
         raise ValueError(f"num_rays must be >= 1, got {num_rays}")
-    device = model.device
     generator = torch.Generator().manual_seed(seed)
-    ray_generator = RayGenerator(cameras.to(device)).to(device)  # its pixel-coordinate buffer starts on the CPU
     parts: list[SurfacePoints] = []
-    was_training = model.training
-    model.eval()
-    columns = (TextColumn("[bold]surface points"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
-    try:
-        with Progress(*columns, disable=not progress, transient=True) as bar:
-            task = bar.add_task("rays", total=num_rays)
-            for start in range(0, num_rays, rays_per_batch):
-                count = min(rays_per_batch, num_rays - start)
-                ray_bundle = ray_generator(sample_pixel_indices(cameras, count, generator).to(device))
-                outputs = model.get_outputs(model.collider(ray_bundle))  # geometry only: no query is set here
-                points = ray_bundle.origins + ray_bundle.directions * outputs["depth"]
-                keep = outputs["accumulation"][:, 0] > min_accumulation
-                if crop is not None:
-                    keep &= crop.within(points)
-                parts.append(
-                    SurfacePoints(points[keep].cpu(), outputs["rgb"][keep].cpu(), ray_bundle.origins[keep].cpu())
-                )
-                bar.update(task, advance=count)
-    finally:
-        model.train(was_training)
-    return SurfacePoints(*(torch.cat([getattr(p, name) for p in parts]) for name in ("points", "colors", "origins")))
+    with casting_rays(model, cameras, num_rays, "surface points", progress) as rays_through:
+        for start in range(0, num_rays, rays_per_batch):
+            count = min(rays_per_batch, num_rays - start)
+            ray_bundle = rays_through(sample_pixel_indices(cameras, count, generator))
+            outputs = model.get_outputs(model.collider(ray_bundle))  # geometry only: no query is set here
+            points = ray_bundle.origins + ray_bundle.directions * outputs["depth"]
+            keep = outputs["accumulation"][:, 0] > min_accumulation
+            if crop is not None:
+                keep &= crop.within(points)
+            parts.append(SurfacePoints(points[keep].cpu(), outputs["rgb"][keep].cpu(), ray_bundle.origins[keep].cpu()))
+    return SurfacePoints.concatenate(parts)
 
 
 def select_relevant(

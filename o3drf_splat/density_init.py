@@ -20,11 +20,9 @@ from jaxtyping import Float, Int
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.field_components.field_heads import FieldHeadNames
-from nerfstudio.model_components.ray_generators import RayGenerator
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from o3drf_nerfstudio.surface_query import RAYS_PER_BATCH
-from o3drf_splat.init_points import InitialGaussians
+from o3drf_nerfstudio.surface_query import casting_rays
+from o3drf_splat.init_points import InitialGaussians, RayBudget
 
 LOGGER = logging.getLogger(__name__)
 
@@ -108,38 +106,22 @@ def nerf_ray_samples(
 
 @torch.no_grad()
 def densest_points(
-    model,
-    cameras: Cameras,
-    num_points: int,
-    num_rays: int,
-    rays_per_batch: int = RAYS_PER_BATCH,
-    seed: int = 0,
-    progress: bool = True,
+    model, cameras: Cameras, num_points: int, rays: RayBudget, progress: bool = True
 ) -> tuple[InitialGaussians, Float[torch.Tensor, " N"]]:
-    """The ``num_points`` samples of highest density among the samples of ``num_rays`` distinct training rays,
+    """The ``num_points`` samples of highest density among the samples of ``rays.max_rays`` distinct training rays,
     and their densities (descending)."""
-    device = model.device
-    generator = torch.Generator().manual_seed(seed)
-    pixels = distinct_pixel_indices(cameras, num_rays, generator)
-    if len(pixels) < num_rays:
-        LOGGER.info("Only %d training pixels: casting one ray through each instead of %d", len(pixels), num_rays)
-    ray_generator = RayGenerator(cameras.to(device)).to(device)  # its pixel-coordinate buffer starts on the CPU
+    generator = torch.Generator().manual_seed(rays.seed)
+    pixels = distinct_pixel_indices(cameras, rays.max_rays, generator)
+    if len(pixels) < rays.max_rays:
+        LOGGER.info("Only %d training pixels: casting one ray through each instead of %d", len(pixels), rays.max_rays)
     top = RunningTopK(num_points)
-    was_training = model.training
-    model.eval()
-    columns = (TextColumn("[bold]NeRF densest points"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
-    try:
-        with Progress(*columns, disable=not progress, transient=True) as bar:
-            task = bar.add_task("rays", total=len(pixels))
-            for batch in pixels.split(rays_per_batch):
-                ray_bundle = ray_generator(batch.to(device))
-                positions, densities, colors = nerf_ray_samples(model, ray_bundle)
-                origins = ray_bundle.origins[:, None, :].expand_as(positions)
-                payload = torch.cat([positions, colors, origins], dim=-1).reshape(-1, 9)
-                top.update(densities.reshape(-1), payload)
-                bar.update(task, advance=len(batch))
-    finally:
-        model.train(was_training)
+    with casting_rays(model, cameras, len(pixels), "NeRF densest points", progress) as rays_through:
+        for batch in pixels.split(rays.per_batch):
+            ray_bundle = rays_through(batch)
+            positions, densities, colors = nerf_ray_samples(model, ray_bundle)
+            origins = ray_bundle.origins[:, None, :].expand_as(positions)
+            payload = torch.cat([positions, colors, origins], dim=-1).reshape(-1, 9)
+            top.update(densities.reshape(-1), payload)
     densities, payload = top.result()
     if len(densities) < num_points:
         LOGGER.warning(

@@ -48,39 +48,47 @@ class InitialGaussians:
         return int(self.means.shape[0])
 
 
+@dataclass(frozen=True)
+class RayBudget:
+    """The training rays an initialisation casts: at most ``max_rays`` (the surface cloud stops once it has its
+    points; the densest points cast that many distinct rays), ``per_batch`` per NeRF evaluation, drawn with
+    ``seed``. The pipeline's ``init_max_rays``, ``init_rays_per_batch`` and ``init_seed``."""
+
+    max_rays: int
+    per_batch: int = RAYS_PER_BATCH
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.max_rays < 1 or self.per_batch < 1:
+            raise ValueError(f"max_rays and per_batch must be >= 1, got {self.max_rays} and {self.per_batch}")
+
+
 @torch.no_grad()
 def exported_point_cloud(
-    model,
-    cameras: Cameras,
-    num_points: int,
-    max_rays: int,
-    rays_per_batch: int = RAYS_PER_BATCH,
-    seed: int = 0,
-    progress: bool = True,
+    model, cameras: Cameras, num_points: int, rays: RayBudget, progress: bool = True
 ) -> InitialGaussians:
     """``ns-export pointcloud`` of an o3drf-nerf: ``num_points`` median-depth surface points, outliers removed.
 
-    Rays are cast in rounds (round ``r`` is ``surface_points`` with seed ``seed + r``; the first round casts
+    Rays are cast in rounds (round ``r`` is ``surface_points`` with seed ``rays.seed + r``; the first round casts
     ``num_points`` rays rounded up to whole batches, later ones what the hit rate so far says is missing) until
-    ``num_points`` points survive the outlier removal, which is run on everything collected, or ``max_rays`` rays
-    are spent. The first ``num_points`` inliers are kept (the rays are random, so they are a random subset).
+    ``num_points`` points survive the outlier removal, which is run on everything collected, or ``rays.max_rays``
+    rays are spent. The first ``num_points`` inliers are kept (the rays are random, so they are a random subset).
     """
-    if num_points < 1 or max_rays < 1:
-        raise ValueError(f"num_points and max_rays must be >= 1, got {num_points} and {max_rays}")
+    if num_points < 1:
+        raise ValueError(f"num_points must be >= 1, got {num_points}")
+    max_rays, per_batch = rays.max_rays, rays.per_batch
     parts: list[SurfacePoints] = []
     cast = 0
     wanted = num_points
     while True:
-        count = min(math.ceil(wanted / rays_per_batch) * rays_per_batch, max_rays - cast)
+        count = min(math.ceil(wanted / per_batch) * per_batch, max_rays - cast)
         parts.append(
             surface_points(
-                model, cameras, num_rays=count, rays_per_batch=rays_per_batch, seed=seed + len(parts), progress=progress
+                model, cameras, num_rays=count, rays_per_batch=per_batch, seed=rays.seed + len(parts), progress=progress
             )
         )
         cast += count
-        cloud = SurfacePoints(
-            *(torch.cat([getattr(p, name) for p in parts]) for name in ("points", "colors", "origins"))
-        )
+        cloud = SurfacePoints.concatenate(parts)
         inliers = np.flatnonzero(
             statistical_inliers(cloud.points.numpy(), EXPORTER_OUTLIER_NEIGHBOURS, EXPORTER_OUTLIER_STD_RATIO)
         )

@@ -20,7 +20,7 @@ from o3drf_nerfstudio.backends import BackendsConfig
 from o3drf_nerfstudio.pipeline import O3DRFPipelineBase, setup_model
 from o3drf_nerfstudio.surface_query import RAYS_PER_BATCH
 from o3drf_splat.density_init import densest_points
-from o3drf_splat.init_points import InitialGaussians, exported_point_cloud
+from o3drf_splat.init_points import InitialGaussians, RayBudget, exported_point_cloud
 from o3drf_splat.nerf_source import NeRFSource, check_same_frame
 
 InitMethod = Literal["surface", "density"]
@@ -76,9 +76,9 @@ class O3DRFSplatPipeline(O3DRFPipelineBase):
 
 def initial_gaussians_from_nerf(config: O3DRFSplatPipelineConfig, nerf_model, cameras) -> InitialGaussians:
     """The configured initialisation (``init_method``) over the NeRF's training ``cameras``."""
-    kwargs = dict(rays_per_batch=config.init_rays_per_batch, seed=config.init_seed)
+    rays = RayBudget(config.init_max_rays, config.init_rays_per_batch, config.init_seed)
     if config.init_method == "surface":
-        return exported_point_cloud(nerf_model, cameras, config.num_gaussians, config.init_max_rays, **kwargs)
+        return exported_point_cloud(nerf_model, cameras, config.num_gaussians, rays)
     if config.init_method == "density":
-        return densest_points(nerf_model, cameras, config.num_gaussians, config.init_max_rays, **kwargs)[0]
+        return densest_points(nerf_model, cameras, config.num_gaussians, rays)[0]
     raise ValueError(f"unknown init_method '{config.init_method}'; choose 'surface' or 'density'")

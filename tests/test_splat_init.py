@@ -13,7 +13,7 @@ from nerfstudio.model_components.ray_generators import RayGenerator
 
 from o3drf_nerfstudio.point_cleanup import statistical_inliers
 from o3drf_nerfstudio.surface_query import surface_points
-from o3drf_splat.init_points import exported_point_cloud
+from o3drf_splat.init_points import RayBudget, exported_point_cloud
 from tests.fakes import FakeNerfModel
 
 DEPTH = 4.0
@@ -50,8 +50,7 @@ class _NeRF(FakeNerfModel):
 def test_centres_are_the_surface_points_of_the_rounds_less_the_outliers():
     # 300 points with 64-ray batches: round 0 casts 320 rays (whole batches), about half of them opaque; round 1
     # casts what the hit rate says is missing. Reproduce both rounds with surface_points and the same seeds.
-    found = exported_point_cloud(_NeRF(), _camera(), num_points=300, max_rays=10_000, rays_per_batch=64, seed=5,
-                                 progress=False)  # fmt: skip
+    found = exported_point_cloud(_NeRF(), _camera(), 300, RayBudget(10_000, per_batch=64, seed=5), progress=False)
     assert len(found) == 300
     first = surface_points(_NeRF(), _camera(), num_rays=320, rays_per_batch=64, seed=5, progress=False)
     inliers_first = statistical_inliers(first.points.numpy(), 20, 10.0)
@@ -76,8 +75,7 @@ def test_centres_are_the_surface_points_of_the_rounds_less_the_outliers():
 def test_a_spent_ray_budget_gives_fewer_centres_and_says_how_to_get_more(caplog):
     # 200 rays, about half opaque: about 100 points for the 1000 asked for.
     with caplog.at_level(logging.WARNING):
-        found = exported_point_cloud(_NeRF(), _camera(), num_points=1000, max_rays=200, rays_per_batch=64, seed=0,
-                                     progress=False)  # fmt: skip
+        found = exported_point_cloud(_NeRF(), _camera(), 1000, RayBudget(200, per_batch=64), progress=False)
     pool = surface_points(_NeRF(), _camera(), num_rays=200, rays_per_batch=64, seed=0, progress=False)
     kept = statistical_inliers(pool.points.numpy(), 20, 10.0)
     assert len(found) == int(kept.sum()) < 200
@@ -91,4 +89,13 @@ def test_a_nerf_that_sees_nothing_opaque_is_named():
             return {**outputs, "accumulation": torch.zeros_like(outputs["accumulation"])}
 
     with pytest.raises(ValueError, match="sees \\(almost\\) nothing opaque"):
-        exported_point_cloud(_Empty(), _camera(), num_points=10, max_rays=256, rays_per_batch=64, progress=False)
+        exported_point_cloud(_Empty(), _camera(), 10, RayBudget(256, per_batch=64), progress=False)
+
+
+def test_ray_budget_and_point_count_are_checked():
+    with pytest.raises(ValueError, match="max_rays and per_batch must be >= 1, got 0 and 64"):
+        RayBudget(0, per_batch=64)
+    with pytest.raises(ValueError, match="got 10 and 0"):
+        RayBudget(10, per_batch=0)
+    with pytest.raises(ValueError, match="num_points must be >= 1, got 0"):
+        exported_point_cloud(_NeRF(), _camera(), 0, RayBudget(256), progress=False)

@@ -24,7 +24,7 @@ from o3drf_nerfstudio.point_cleanup import CleanupConfig, statistical_inliers
 from o3drf_nerfstudio.relevancy import relevancy
 from o3drf_nerfstudio.surface_query import surface_points
 from o3drf_splat.density_init import RunningTopK, densest_points, distinct_pixel_indices, nerf_ray_samples
-from o3drf_splat.init_points import exported_point_cloud
+from o3drf_splat.init_points import RayBudget, exported_point_cloud
 from o3drf_splat.model import INITIAL_OPACITY
 from o3drf_splat.nerf_source import NeRFSource
 from o3drf_splat.rasterizer import rasterize, resolve_backend, sh_to_rgb, world_to_camera_opencv
@@ -231,8 +231,9 @@ def assert_each_origin_is_a_camera(found_origins: torch.Tensor, cameras: Cameras
 
 def test_initial_centres_are_the_nerfs_surface_points_after_outlier_removal(cameras, nerf_model):
     # 300 points in 256-ray batches: one round of 512 rays (the tiny NeRF is opaque everywhere).
-    found = exported_point_cloud(nerf_model, cameras, num_points=NUM_GAUSSIANS, max_rays=INIT_MAX_RAYS,
-                                 rays_per_batch=256, seed=3, progress=False)  # fmt: skip
+    found = exported_point_cloud(
+        nerf_model, cameras, NUM_GAUSSIANS, RayBudget(INIT_MAX_RAYS, 256, seed=3), progress=False
+    )
     pool = surface_points(nerf_model, cameras, num_rays=512, rays_per_batch=256, seed=3, progress=False)
     assert len(pool) == 512
     inliers = torch.from_numpy(statistical_inliers(pool.points.numpy(), neighbours=20, std_ratio=10.0))
@@ -259,8 +260,7 @@ def test_initial_centres_are_the_nerfs_surface_points_after_outlier_removal(came
 
 
 def test_density_initialisation_takes_the_densest_samples(cameras, nerf_model):
-    found, densities = densest_points(nerf_model, cameras, num_points=50, num_rays=300, rays_per_batch=64, seed=3,
-                                      progress=False)  # fmt: skip
+    found, densities = densest_points(nerf_model, cameras, 50, RayBudget(300, per_batch=64, seed=3), progress=False)
     # brute force: the same rays in one batch, every sample, one top-50
     pixels = distinct_pixel_indices(cameras, 300, torch.Generator().manual_seed(3))
     with torch.no_grad():
@@ -282,10 +282,11 @@ def test_init_method_picks_the_initialisation(cameras, nerf_model):
 
     config = O3DRFSplatPipelineConfig(num_gaussians=50, init_max_rays=300, init_rays_per_batch=64, init_seed=3)
     assert config.init_method == "surface"
-    surface = exported_point_cloud(nerf_model, cameras, 50, 300, rays_per_batch=64, seed=3, progress=False)
+    rays = RayBudget(300, per_batch=64, seed=3)
+    surface = exported_point_cloud(nerf_model, cameras, 50, rays, progress=False)
     assert torch.equal(initial_gaussians_from_nerf(config, nerf_model, cameras).means, surface.means)
     config.init_method = "density"
-    density, _ = densest_points(nerf_model, cameras, 50, 300, rays_per_batch=64, seed=3, progress=False)
+    density, _ = densest_points(nerf_model, cameras, 50, rays, progress=False)
     assert torch.equal(initial_gaussians_from_nerf(config, nerf_model, cameras).means, density.means)
     config.init_method = "sfm"  # type: ignore[assignment]
     with pytest.raises(ValueError, match="unknown init_method 'sfm'"):
@@ -313,10 +314,7 @@ def test_field_rgb_colours_come_from_the_ray_direction(cameras, nerf_model):
 
 # ---------------------------------------------------------------------------------------------- training
 def test_training_keeps_means_and_count_and_trains_the_rest(splat_state, cameras, nerf_model):
-    initial = exported_point_cloud(
-        nerf_model, cameras, num_points=NUM_GAUSSIANS, max_rays=INIT_MAX_RAYS, rays_per_batch=256, seed=0,
-        progress=False,
-    )  # fmt: skip
+    initial = exported_point_cloud(nerf_model, cameras, NUM_GAUSSIANS, RayBudget(INIT_MAX_RAYS, 256), progress=False)
     means = splat_state["gauss_params.means"]
     assert means.shape == (NUM_GAUSSIANS, 3)
     assert torch.equal(means, initial.means)  # bitwise: never optimised

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from nerfstudio.cameras.cameras import Cameras, CameraType
 from nerfstudio.data.scene_box import OrientedBox
 
 from o3drf_nerfstudio.point_cleanup import CleanupConfig
 from o3drf_nerfstudio.query_types import SurfacePoints
-from o3drf_nerfstudio.surface_query import segment_queries, select_relevant, surface_points
+from o3drf_nerfstudio.surface_query import casting_rays, segment_queries, select_relevant, surface_points
 from tests.fakes import FakeNerfModel
 
 MEDIAN_DEPTH = 4.0
@@ -57,6 +58,40 @@ def test_pool_points_sit_at_the_median_depth_of_opaque_rays_without_a_scene_box_
     # Every point lies 4 m away, far outside a [-1, 1]^3 scene box: nothing is cropped by default.
     assert (pool.points[:, 2] < -1).all()
     assert torch.equal(pool.origins, torch.zeros_like(pool.origins))
+
+
+def test_casting_rays_gives_the_pixels_rays_in_eval_mode_and_restores_the_mode_on_error():
+    model, camera = _Model(), _camera_at_origin_looking_down_minus_z()
+    pixels = torch.tensor([[0, 12, 16], [0, 0, 0], [0, 23, 31]])
+    with casting_rays(model, camera, total=3, label="test", progress=False) as rays_through:
+        assert not model.training
+        bundle = rays_through(pixels)
+    assert model.training
+    # The principal point's pixel centre (12.5, 16.5) is half a pixel off the axis; pixel (0, 0) points up-left.
+    fx = 20.0
+    expected = torch.tensor([[0.5 / fx, -0.5 / fx, -1.0], [-15.5 / fx, 11.5 / fx, -1.0], [15.5 / fx, -11.5 / fx, -1.0]])
+    torch.testing.assert_close(bundle.directions, expected / expected.norm(dim=-1, keepdim=True))
+    assert torch.equal(bundle.origins, torch.zeros(3, 3))
+    with pytest.raises(RuntimeError, match="inside"):
+        with casting_rays(model, camera, total=3, label="test", progress=False):
+            raise RuntimeError("inside")
+    assert model.training
+    model.eval()
+    with casting_rays(model, camera, total=3, label="test", progress=False):
+        pass
+    assert not model.training  # a model in eval mode stays in it
+
+
+def test_surface_points_concatenate_and_round_trip_through_arrays():
+    first = SurfacePoints(torch.zeros(2, 3), torch.ones(2, 3), torch.full((2, 3), 2.0), torch.tensor([4, 5]))
+    second = SurfacePoints(torch.ones(1, 3), torch.zeros(1, 3), torch.full((1, 3), 3.0))
+    both = SurfacePoints.concatenate([first, second])
+    assert torch.equal(both.points, torch.tensor([[0.0] * 3, [0.0] * 3, [1.0] * 3])) and both.indices is None
+    assert torch.equal(both.origins[:, 0], torch.tensor([2.0, 2.0, 3.0]))
+    arrays = both.as_arrays()
+    assert sorted(arrays) == ["colors", "origins", "points"]
+    back = SurfacePoints.from_arrays(arrays)
+    assert all(torch.equal(getattr(back, name), getattr(both, name)) for name in ("points", "colors", "origins"))
 
 
 def test_pool_keeps_only_points_inside_the_optional_box():
