@@ -58,12 +58,7 @@ class BakeVariant:
 
 
 def build_field(smoke: bool, device: torch.device) -> LanguageField:
-    config = O3DRFModelConfig()
-    sizes = dict(
-        num_levels=config.language_num_levels, max_res=config.language_max_res, base_res=config.language_base_res,
-        log2_hashmap_size=config.language_log2_hashmap_size, features_per_level=config.language_features_per_level,
-        hidden_dim=config.language_hidden_dim, num_layers=config.language_num_layers,
-    )  # fmt: skip
+    sizes = O3DRFModelConfig().language_field_args()
     if smoke:
         sizes.update(SMOKE_FIELD)
     torch.manual_seed(0)

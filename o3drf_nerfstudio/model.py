@@ -79,6 +79,23 @@ class O3DRFModelConfig(NerfactoModelConfig):
     sigma 0.01, all samplers' weights). 0, the default, is the paper's RGB-only training; > 0 needs the maps in
     the batch: --pipeline.datamanager.load-depth True."""
 
+    def language_field_args(self) -> dict[str, int]:
+        """The ``LanguageField`` arguments the ``language_<argument>`` fields set: its grid, MLP and head widths."""
+        return {name: getattr(self, f"language_{name}") for name in LANGUAGE_FIELD_ARGUMENTS}
+
+
+LANGUAGE_FIELD_ARGUMENTS = (
+    "num_levels",
+    "base_res",
+    "max_res",
+    "log2_hashmap_size",
+    "features_per_level",
+    "hidden_dim",
+    "num_layers",
+    "bottleneck_dim",
+)
+"""The ``LanguageField`` arguments that ``O3DRFModelConfig`` sets, each by its field ``language_<argument>``."""
+
 
 class O3DRFModel(QueryModel, NerfactoModel):
     config: O3DRFModelConfig
@@ -96,14 +113,7 @@ class O3DRFModel(QueryModel, NerfactoModel):
             embedding_dim=embedding_dim,
             dino_dim=dino_dim,
             spatial_distortion=self.field.spatial_distortion,
-            num_levels=self.config.language_num_levels,
-            base_res=self.config.language_base_res,
-            max_res=self.config.language_max_res,
-            log2_hashmap_size=self.config.language_log2_hashmap_size,
-            features_per_level=self.config.language_features_per_level,
-            hidden_dim=self.config.language_hidden_dim,
-            num_layers=self.config.language_num_layers,
-            bottleneck_dim=self.config.language_bottleneck_dim,
+            **self.config.language_field_args(),
             implementation=self.config.implementation,
         )
         self.setup_queries(self.config.canonical_phrases, self.config.composite_threshold)

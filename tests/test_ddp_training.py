@@ -17,6 +17,7 @@ import torch
 from o3drf_nerfstudio.language_field import LanguageField
 from o3drf_nerfstudio.losses import pointwise_semantic_loss
 from tests.distributed import run_ranks
+from tests.tiny import tiny_language_field
 
 WORLD_SIZE = 2
 NUM_RAYS, NUM_SAMPLES, EMBEDDING_DIM = 32, 4, 8
@@ -25,18 +26,7 @@ STEPS = 3
 
 
 def _language_field() -> LanguageField:
-    torch.manual_seed(0)
-    return LanguageField(
-        torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]),
-        embedding_dim=EMBEDDING_DIM,
-        num_levels=2,
-        max_res=16,
-        log2_hashmap_size=8,
-        features_per_level=2,
-        hidden_dim=16,
-        num_layers=2,
-        implementation="torch",
-    )
+    return tiny_language_field(EMBEDDING_DIM)
 
 
 def _batch(rank: int, step: int):

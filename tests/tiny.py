@@ -7,9 +7,11 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
+import torch
 from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
 from nerfstudio.engine.trainer import TrainerConfig
 
+from o3drf_nerfstudio.language_field import LanguageField
 from o3drf_nerfstudio.model import O3DRFModelConfig
 from o3drf_nerfstudio.o3drf_config import o3drf_nerf_small_config
 from o3drf_nerfstudio.training import synthetic_config
@@ -45,6 +47,15 @@ def tiny_model_config(**overrides) -> O3DRFModelConfig:
     """o3drf-nerf-small's model at test size, with fixed cameras (the synthetic poses are exact)."""
     small = o3drf_nerf_small_config().pipeline.model
     return replace(small, **{**TINY_MODEL, "camera_optimizer": CameraOptimizerConfig(mode="off"), **overrides})
+
+
+def tiny_language_field(embedding_dim: int, **overrides) -> LanguageField:
+    """A seeded ``LanguageField`` of the tiny model's sizes over the box [-1, 1]^3, on the torch hash grid;
+    ``overrides`` are ``LanguageField`` arguments (``dino_dim``, ``bottleneck_dim``, ...)."""
+    torch.manual_seed(0)
+    aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
+    arguments = {**tiny_model_config().language_field_args(), **overrides}
+    return LanguageField(aabb, embedding_dim, implementation="torch", **arguments)
 
 
 def tiny_synthetic_config(
