@@ -12,7 +12,7 @@ from pathlib import Path
 import tomllib
 from nerfstudio.plugins.types import MethodSpecification
 
-from o3drf_nerfstudio.o3drf_config import o3drf_nerf_config, o3drf_nerf_small_config
+from o3drf_nerfstudio.o3drf_config import o3drf_nerf_config, o3drf_nerf_small_config, proposal_networks
 from o3drf_nerfstudio.training import synthetic_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -80,6 +80,16 @@ def test_the_variant_differs_from_o3drf_nerf_only_in_the_documented_fields() -> 
     # Built anew each time: changing one config never changes another.
     small.pipeline.model.num_levels = 99
     assert o3drf_nerf_small_config().pipeline.model.num_levels == 8
+
+
+def test_proposal_networks_at_nerfactos_sizes_are_nerfactos_own() -> None:
+    from nerfstudio.models.nerfacto import NerfactoModelConfig
+
+    nerfacto = NerfactoModelConfig().proposal_net_args_list
+    assert proposal_networks(hidden_dim=16, log2_hashmap_size=17, num_levels=5, max_res=(128, 256)) == nerfacto
+    small = o3drf_nerf_small_config().pipeline.model.proposal_net_args_list
+    assert [net["log2_hashmap_size"] for net in small] == [15, 15]  # the README's 2^15
+    assert [{**net, "log2_hashmap_size": 17} for net in small] == nerfacto  # and nothing else changed
 
 
 def test_pyproject_registers_the_variant_under_its_method_name() -> None:
