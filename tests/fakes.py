@@ -3,6 +3,7 @@
 import inspect
 
 import torch
+from nerfstudio.cameras.cameras import Cameras, CameraType
 
 
 def assert_same_parameters(fake: type, real: type, *methods: str) -> None:
@@ -16,6 +17,15 @@ def assert_same_parameters(fake: type, real: type, *methods: str) -> None:
 def harmonic_mean(precision: float, recall: float) -> float:
     """F1 worked from a report's own precision and recall (0 when both are 0), to check the F1 it reports."""
     return 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
+
+
+def camera_at_origin() -> Cameras:
+    """One 32 x 24 pinhole camera at the origin looking down -z (nerfstudio's OpenGL convention), focal length 20,
+    principal point at the image centre: pixel (y, x)'s ray has direction (x + 0.5 - 16, 12 - y - 0.5, -20)."""
+    return Cameras(
+        camera_to_worlds=torch.eye(4)[None, :3, :], fx=20.0, fy=20.0, cx=16.0, cy=12.0, width=32, height=24,
+        camera_type=CameraType.PERSPECTIVE,
+    )  # fmt: skip
 
 
 class FakeNerfModel:

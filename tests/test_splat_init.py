@@ -8,27 +8,19 @@ import logging
 import numpy as np
 import pytest
 import torch
-from nerfstudio.cameras.cameras import Cameras, CameraType
 from nerfstudio.model_components.ray_generators import RayGenerator
 
 from o3drf_nerfstudio.point_cleanup import statistical_inliers
 from o3drf_nerfstudio.surface_query import surface_points
 from o3drf_splat.init_points import RayBudget, exported_point_cloud
-from tests.fakes import FakeNerfModel
+from tests.fakes import FakeNerfModel, camera_at_origin
 
 DEPTH = 4.0
 OUTLIER_DEPTH = 4000.0
 
 
-def _camera() -> Cameras:
-    return Cameras(
-        camera_to_worlds=torch.eye(4)[None, :3, :], fx=20.0, fy=20.0, cx=16.0, cy=12.0, width=32, height=24,
-        camera_type=CameraType.PERSPECTIVE,
-    )  # fmt: skip
-
-
 def _direction_of_pixel(y: int, x: int) -> torch.Tensor:
-    return RayGenerator(_camera())(torch.tensor([[0, y, x]])).directions[0]
+    return RayGenerator(camera_at_origin())(torch.tensor([[0, y, x]])).directions[0]
 
 
 class _NeRF(FakeNerfModel):
@@ -50,14 +42,18 @@ class _NeRF(FakeNerfModel):
 def test_centres_are_the_surface_points_of_the_rounds_less_the_outliers():
     # 300 points with 64-ray batches: round 0 casts 320 rays (whole batches), about half of them opaque; round 1
     # casts what the hit rate says is missing. Reproduce both rounds with surface_points and the same seeds.
-    found = exported_point_cloud(_NeRF(), _camera(), 300, RayBudget(10_000, per_batch=64, seed=5), progress=False)
+    found = exported_point_cloud(
+        _NeRF(), camera_at_origin(), 300, RayBudget(10_000, per_batch=64, seed=5), progress=False
+    )
     assert len(found) == 300
-    first = surface_points(_NeRF(), _camera(), num_rays=320, rays_per_batch=64, seed=5, progress=False)
+    first = surface_points(_NeRF(), camera_at_origin(), num_rays=320, rays_per_batch=64, seed=5, progress=False)
     inliers_first = statistical_inliers(first.points.numpy(), 20, 10.0)
     hit_rate_first = inliers_first.sum() / 320
     missing = 300 - int(inliers_first.sum())
     second_rays = int(np.ceil(np.ceil(missing / hit_rate_first * 1.05) / 64) * 64)
-    second = surface_points(_NeRF(), _camera(), num_rays=second_rays, rays_per_batch=64, seed=6, progress=False)
+    second = surface_points(
+        _NeRF(), camera_at_origin(), num_rays=second_rays, rays_per_batch=64, seed=6, progress=False
+    )
     points = torch.cat([first.points, second.points])
     inliers = statistical_inliers(points.numpy(), 20, 10.0)
     # The isolated far point was seen and removed, so the outlier removal is exercised here.
@@ -75,8 +71,8 @@ def test_centres_are_the_surface_points_of_the_rounds_less_the_outliers():
 def test_a_spent_ray_budget_gives_fewer_centres_and_says_how_to_get_more(caplog):
     # 200 rays, about half opaque: about 100 points for the 1000 asked for.
     with caplog.at_level(logging.WARNING):
-        found = exported_point_cloud(_NeRF(), _camera(), 1000, RayBudget(200, per_batch=64), progress=False)
-    pool = surface_points(_NeRF(), _camera(), num_rays=200, rays_per_batch=64, seed=0, progress=False)
+        found = exported_point_cloud(_NeRF(), camera_at_origin(), 1000, RayBudget(200, per_batch=64), progress=False)
+    pool = surface_points(_NeRF(), camera_at_origin(), num_rays=200, rays_per_batch=64, seed=0, progress=False)
     kept = statistical_inliers(pool.points.numpy(), 20, 10.0)
     assert len(found) == int(kept.sum()) < 200
     assert "--pipeline.init-max-rays" in caplog.text and "--pipeline.num-gaussians" in caplog.text
@@ -89,7 +85,7 @@ def test_a_nerf_that_sees_nothing_opaque_is_named():
             return {**outputs, "accumulation": torch.zeros_like(outputs["accumulation"])}
 
     with pytest.raises(ValueError, match="sees \\(almost\\) nothing opaque"):
-        exported_point_cloud(_Empty(), _camera(), 10, RayBudget(256, per_batch=64), progress=False)
+        exported_point_cloud(_Empty(), camera_at_origin(), 10, RayBudget(256, per_batch=64), progress=False)
 
 
 def test_ray_budget_and_point_count_are_checked():
@@ -98,4 +94,4 @@ def test_ray_budget_and_point_count_are_checked():
     with pytest.raises(ValueError, match="got 10 and 0"):
         RayBudget(10, per_batch=0)
     with pytest.raises(ValueError, match="num_points must be >= 1, got 0"):
-        exported_point_cloud(_NeRF(), _camera(), 0, RayBudget(256), progress=False)
+        exported_point_cloud(_NeRF(), camera_at_origin(), 0, RayBudget(256), progress=False)

@@ -5,13 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from nerfstudio.cameras.cameras import Cameras, CameraType
 from nerfstudio.data.scene_box import OrientedBox
 
 from o3drf_nerfstudio.point_cleanup import CleanupConfig
 from o3drf_nerfstudio.query_types import SurfacePoints
 from o3drf_nerfstudio.surface_query import casting_rays, segment_queries, select_relevant, surface_points
-from tests.fakes import FakeNerfModel
+from tests.fakes import FakeNerfModel, camera_at_origin
 
 MEDIAN_DEPTH = 4.0
 EXPECTED_DEPTH = 2.5
@@ -32,24 +31,9 @@ class _Model(FakeNerfModel):
         }
 
 
-def _camera_at_origin_looking_down_minus_z() -> Cameras:
-    return Cameras(
-        camera_to_worlds=torch.eye(4)[None, :3, :],
-        fx=20.0,
-        fy=20.0,
-        cx=16.0,
-        cy=12.0,
-        width=32,
-        height=24,
-        camera_type=CameraType.PERSPECTIVE,
-    )
-
-
 def test_pool_points_sit_at_the_median_depth_of_opaque_rays_without_a_scene_box_crop():
     model = _Model()
-    pool = surface_points(
-        model, _camera_at_origin_looking_down_minus_z(), num_rays=2000, rays_per_batch=512, progress=False
-    )
+    pool = surface_points(model, camera_at_origin(), num_rays=2000, rays_per_batch=512, progress=False)
     assert model.training  # restored
     distances = pool.points.norm(dim=-1)  # the camera sits at the origin, directions are unit
     torch.testing.assert_close(distances, torch.full_like(distances, MEDIAN_DEPTH))
@@ -61,7 +45,7 @@ def test_pool_points_sit_at_the_median_depth_of_opaque_rays_without_a_scene_box_
 
 
 def test_casting_rays_gives_the_pixels_rays_in_eval_mode_and_restores_the_mode_on_error():
-    model, camera = _Model(), _camera_at_origin_looking_down_minus_z()
+    model, camera = _Model(), camera_at_origin()
     pixels = torch.tensor([[0, 12, 16], [0, 0, 0], [0, 23, 31]])
     with casting_rays(model, camera, total=3, label="test", progress=False) as rays_through:
         assert not model.training
@@ -96,10 +80,10 @@ def test_surface_points_concatenate_and_round_trip_through_arrays():
 
 def test_pool_keeps_only_points_inside_the_optional_box():
     box = OrientedBox(R=torch.eye(3), T=torch.tensor([0.0, 0.0, -4.0]), S=torch.tensor([4.0, 1.0, 4.0]))
-    pool = surface_points(_Model(), _camera_at_origin_looking_down_minus_z(), num_rays=2000, progress=False, crop=box)
+    pool = surface_points(_Model(), camera_at_origin(), num_rays=2000, progress=False, crop=box)
     assert len(pool) > 0
     assert (pool.points[:, 1].abs() < 0.5).all()  # the box's 1 m side along y
-    unbounded = surface_points(_Model(), _camera_at_origin_looking_down_minus_z(), num_rays=2000, progress=False)
+    unbounded = surface_points(_Model(), camera_at_origin(), num_rays=2000, progress=False)
     assert len(pool) < len(unbounded)
 
 
