@@ -19,6 +19,7 @@ from o3drf_eval.cli import COMMANDS
 from o3drf_eval.export import LoadedScene, Segmented
 from o3drf_eval.volume import volume_f1
 from tests.fakes import assert_same_parameters
+from tests.flag_refusals import SEGMENTATION_REFUSALS
 from tests.test_datasets_2d import lerf_label, write_lerf_fixture, write_ovs3d_fixture
 from tests.test_datasets_replica import write_semantic_ply
 
@@ -454,9 +455,7 @@ def test_replica_report_keeps_the_classes_scored_before_a_failure(tmp_path, monk
 @pytest.mark.parametrize(
     "flags, message",
     [
-        (("--threshold", "2"), "--threshold must lie strictly between 0 and 1"),
-        (("--num-rays", "0"), "--num-rays must be >= 1"),
-        (("--num-points", "-5"), "--num-points must be >= 1"),
+        *SEGMENTATION_REFUSALS,
         (("--pitch", "1.0"), "--pitch 1 is coarse against every ground-truth class"),
         (("--pitch", "1e-5"), "use a pitch of"),
         (("--pitch", "nan"), "--pitch must be a positive finite number, got nan"),

@@ -19,6 +19,7 @@ from o3drf_eval.export_files import export_stem
 from o3drf_eval.meshing import read_points_ply
 from o3drf_eval.reports import MissingInputError
 from tests.fakes import assert_same_parameters
+from tests.flag_refusals import SEGMENTATION_REFUSALS
 
 
 def segmented(query: str, num_points: int, with_mesh: bool = True, threshold: float = 0.55) -> Segmented:
@@ -119,16 +120,7 @@ def test_write_segmented_keeps_its_signature_and_returns_what_it_wrote(tmp_path)
     assert Path(written["points"]).name == f"{export_stem('vase')}_points.ply"
 
 
-@pytest.mark.parametrize(
-    "flags, message",
-    [
-        (("--threshold", "-1"), "--threshold must lie strictly between 0 and 1"),
-        (("--threshold", "2.0"), "keeps no point"),
-        (("--threshold", "nan"), "--threshold"),
-        (("--num-points", "-5"), "--num-points must be >= 1"),
-        (("--num-rays", "0"), "--num-rays must be >= 1"),
-    ],
-)
+@pytest.mark.parametrize("flags, message", SEGMENTATION_REFUSALS)
 def test_out_of_range_numbers_are_refused_before_loading(monkeypatch, capsys, tmp_path, flags, message):
     monkeypatch.setattr(export.LoadedScene, "load", classmethod(lambda cls, path: pytest.fail("loaded a model")))
     monkeypatch.setattr(
