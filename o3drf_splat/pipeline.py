@@ -54,8 +54,17 @@ class O3DRFSplatPipeline(O3DRFPipelineBase):
     config: O3DRFSplatPipelineConfig
 
     def check_config(self, config: VanillaPipelineConfig, test_mode: str) -> None:
-        if test_mode == "val" and config.load_nerf is None:
+        if test_mode != "val":
+            return  # a loaded run restores its Gaussians from the checkpoint
+        if config.load_nerf is None:
             raise ValueError("o3drf-splat starts from a trained NeRF: ns-train o3drf-splat --load-nerf PATH/config.yml")
+        for flag, value in (
+            ("num-gaussians", config.num_gaussians),
+            ("init-max-rays", config.init_max_rays),
+            ("init-rays-per-batch", config.init_rays_per_batch),
+        ):
+            if value < 1:
+                raise ValueError(f"--pipeline.{flag} must be >= 1, got {value}")
 
     def build_model(self, device: str, grad_scaler: GradScaler | None) -> None:
         """The Gaussians initialised from the NeRF when training (where nerfstudio would pass SfM seed points); the
