@@ -39,7 +39,7 @@ def test_bottleneck_puts_every_embedding_in_a_bottleneck_plus_one_dimensional_sp
     # normalize(W h + b) with h in R^7: at most 8 independent directions, the 9th singular value is round-off
     narrow = _singular_values(_field(bottleneck_dim=7))
     assert narrow[8] < 1e-5
-    # the same field without the bottleneck (h in R^32) spans many more
+    # the same field without the bottleneck (h in R^16, the tiny hidden width) spans many more
     wide = _singular_values(_field())
     assert wide[8] > 1e-3
     assert _field(bottleneck_dim=7).final_linear.in_features == 7
