@@ -38,7 +38,7 @@ logger = logging.getLogger(__name__)
 REPLICA_SCENES = ("office0", "office1", "office2", "office3", "office4", "room0", "room1", "room2")
 # Labels that name no object: scoring a query for them means nothing.
 UNLABELLED_CLASS_NAMES = ("undefined",)
-_CLASS_INDEX_FILE = "classes.json"
+CLASS_INDEX_FILE = "classes.json"
 SEMANTIC_MESH_FILE = "habitat/mesh_semantic.ply"
 """The original release's semantic mesh, relative to a scene folder: quad faces with a per-face ``object_id``."""
 INFO_SEMANTIC_FILE = "habitat/info_semantic.json"
@@ -278,14 +278,14 @@ def write_class_meshes(meshes: dict[str, trimesh.Trimesh], folder: Path) -> Path
         used.add(stem.lower())
         write_bytes_atomic(folder / f"{stem}.ply", trimesh.exchange.ply.export_ply(mesh, encoding="binary"))
         index[name] = f"{stem}.ply"
-    index_path = folder / _CLASS_INDEX_FILE
+    index_path = folder / CLASS_INDEX_FILE
     write_bytes_atomic(index_path, json.dumps(index, indent=2, sort_keys=True).encode("utf-8"))
     return index_path
 
 
 def read_class_meshes(folder: Path) -> dict[str, trimesh.Trimesh]:
     """Read what ``write_class_meshes`` wrote."""
-    index_path = Path(folder) / _CLASS_INDEX_FILE
+    index_path = Path(folder) / CLASS_INDEX_FILE
     index = read_json_file(index_path, "write per-class meshes with write_class_meshes first")
     meshes = {}
     for name, file_name in index.items():

@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-import numpy as np
 import tyro
 from rich.console import Console
 
@@ -54,8 +53,6 @@ VOLUME_RADIUS = 0.02
 half must not."""
 ROOM_DEPTH_LOSS_MULT = 0.01
 """The room's default depth-loss weight (RGB-D input)."""
-ROOM_RELEVANCY_CLASSES = ("wall", "floor", "table")
-"""The room's classes whose relevancy maps the report shows (the tabletop shows its first three)."""
 
 
 @dataclass
@@ -138,6 +135,9 @@ class DemoArgs:
     volumetric (the occupancy carved from the training views)."""
     volume: VolumeConfig = field(default_factory=VolumeConfig)
     """The volumetric protocol's settings."""
+    picture_width: int = 320
+    """The pictures (pictures/, linked from report.md) are rendered at least this wide: the views' width times the
+    smallest integer that reaches it."""
     eval_2d: bool = False
     """Also score the paper's 2D protocol on the same run: each method's relevancy at the views held out of
     training against their masks, mIoU at the paper's LERF and 3D-OVS thresholds and mAP, beside the 3D F1
@@ -209,23 +209,15 @@ def _scene_folder(args: DemoArgs, out: Path) -> Path:
     return scene_dir
 
 
-def write_relevancy_pngs(scene, queries: list[str], out: Path) -> list[str]:
-    """One view (the first training image) for three classes: relevancy maps, turbo colour map; file names."""
-    import matplotlib
+def write_pictures(scene, scene_dir: Path, threshold: float, out: Path, min_width: int) -> dict:
+    """The method's pictures (``o3drf_eval.demo.pictures``) of every evaluated class, asked as ``o3drf-eval`` asks
+    (its normalised name; ``replica_eval.class_query`` imports the scorer's libigl, which this half must not)."""
+    from o3drf_eval.demo.pictures import write_method_pictures
+    from o3drf_nerfstudio.encoders.labels import normalise_class_name
 
-    matplotlib.use("Agg")
-    from matplotlib import colormaps
-    from PIL import Image
-
-    camera = scene.pipeline.datamanager.train_dataset.cameras[0:1]
-    maps = scene.render_relevancy(camera, queries)
-    written = []
-    for name, relevancy in zip(queries, maps, strict=True):
-        heat = (colormaps["turbo"](np.clip(relevancy, 0, 1))[..., :3] * 255).astype(np.uint8)
-        path = out / f"relevancy_{name.replace(' ', '_')}.png"
-        Image.fromarray(heat).save(path)
-        written.append(path.name)
-    return written
+    names = list(evaluated_classes(scene_dir))
+    queries = [normalise_class_name(n) for n in names]
+    return write_method_pictures(scene, scene_dir, names, queries, threshold, out, min_width=min_width)
 
 
 def segment_method(scene, queries: list[str], args: DemoArgs, num_rays: int, threshold: float) -> MethodSegments:
@@ -309,19 +301,21 @@ def segment(args: DemoArgs, out: Path, device: str) -> dict:
         save_segments(segments_file(out, "nerf"), segment_method(scene, queries, args, num_rays, args.threshold))
     with timer("find_latency"):
         find_ms = find_latency(scene, queries, args, num_rays, args.threshold)
-    with timer("relevancy_maps"):
-        shown = list(ROOM_RELEVANCY_CLASSES) if room else queries[:3]
-        pngs = write_relevancy_pngs(scene, shown, out)
+    with timer("pictures"):
+        pictures = write_pictures(scene, scene_dir, args.threshold, out, args.picture_width)
     methods = {
         "nerf": {
             "threshold": args.threshold,
             "language_loss": args.language_loss,
             "depth_loss_mult": depth_loss_mult,
             "find_ms": find_ms,
+            "pictures": pictures,
         }
     }
     if args.splat:
-        methods["splat"] = segment_splat(Path(config_path), queries, args, out, outputs, device, small, timer)
+        methods["splat"] = segment_splat(
+            Path(config_path), scene_dir, queries, args, out, outputs, device, small, timer
+        )
     stage = {
         "scene": args.scene,
         "seed": args.seed,
@@ -332,7 +326,6 @@ def segment(args: DemoArgs, out: Path, device: str) -> dict:
         "config": str(config_path),
         "scene_dir": str(scene_dir),
         "methods": methods,
-        "relevancy_maps": pngs,
         "timings": timer.seconds,
     }
     if args.eval_2d:
@@ -345,6 +338,7 @@ def segment(args: DemoArgs, out: Path, device: str) -> dict:
 
 def segment_splat(
     nerf_config: Path,
+    scene_dir: Path,
     queries: list[str],
     args: DemoArgs,
     out: Path,
@@ -376,12 +370,15 @@ def segment_splat(
         save_segments(segments_file(out, "splat"), segment_method(splat, queries, args, 0, args.splat_threshold))
     with timer("splat_find_latency"):
         find_ms = find_latency(splat, queries, args, 0, args.splat_threshold)
+    with timer("splat_pictures"):
+        pictures = write_pictures(splat, scene_dir, args.splat_threshold, out, args.picture_width)
     return {
         "threshold": args.splat_threshold,
         "steps": steps,
         "num_gaussians": num_gaussians,
         "config": str(splat_config),
         "find_ms": find_ms,
+        "pictures": pictures,
     }
 
 
@@ -392,12 +389,7 @@ def score(stage: dict, segments_dir: Path, scene_dir: Path, args: DemoArgs, out:
     """Mesh and score every method's saved segments; writes ``report.json`` / ``report.md`` under ``out``."""
     timer = Timer(stage["timings"])
     report = {key: stage[key] for key in ("scene", "seed", "device", "steps", "config")}
-    report.update(
-        pitch=args.pitch,
-        radius=args.radius,
-        shell=args.shell,
-        relevancy_maps=[str(segments_dir / name) for name in stage["relevancy_maps"]],
-    )
+    report.update(pitch=args.pitch, radius=args.radius, shell=args.shell)
     protocols = check_protocols(args.protocols)
     report["protocols"] = list(protocols)
     truth = true_instances(scene_dir, stage["scene"])
@@ -434,6 +426,11 @@ def score(stage: dict, segments_dir: Path, scene_dir: Path, args: DemoArgs, out:
                     }
                 }
             scored["instances"] = score_segmented_instances(stored.segments.parts, truth)
+        settings = dict(settings)
+        record = settings.pop("pictures", None)
+        if record is not None:
+            with timer("mesh_pictures" if method == "nerf" else f"{method}_mesh_pictures"):
+                scored["pictures"] = report_pictures(method, record, segments_dir, mesh_dirs, out)
         report[method] = section(scored, **settings)
     if stage.get("eval_2d"):
         from o3drf_eval.demo.eval2d import add_to_report
@@ -446,6 +443,44 @@ def score(stage: dict, segments_dir: Path, scene_dir: Path, args: DemoArgs, out:
             print_table(part, f"{method}, {PROTOCOL_NAMES[protocol]}", CONSOLE)
     CONSOLE.print(f"[bold green]report: {out / 'report.json'}, {out / 'report.md'}")
     return report
+
+
+def report_pictures(method: str, record: dict, segments_dir: Path, mesh_dirs: dict, out: Path) -> dict:
+    """The segment half's pictures of a method, linked from ``out``, and per protocol its meshes over the scene."""
+    from o3drf_eval.demo.pictures import relative, write_mesh_picture
+
+    meshes = {}
+    for protocol, folder in mesh_dirs.items():
+        found = scored_meshes(folder, list(record["colours"]))
+        title = f"o3drf-{method}: the {protocol} meshes over the scene"
+        written = write_mesh_picture(record, segments_dir, found, out, f"{method}_meshes_{protocol}.png", title)
+        meshes[protocol] = written
+    return {
+        "view": record["view"],
+        "per_class": {
+            name: {**entry, "file": relative(segments_dir / entry["file"], out)}
+            for name, entry in record["per_class"].items()
+        },
+        "composite": relative(segments_dir / record["composite"], out),
+        "meshes": meshes,
+        "not_shown": [name for name in record["colours"] if name not in record["per_class"]],
+    }
+
+
+def scored_meshes(folder: Path, names: list[str]) -> dict[str, object]:
+    """The meshes the score half wrote into ``folder``, per class name (None where a class has none): the Replica
+    commands' folder (``classes.json``, the room) or ``o3drf-export``'s files (the tabletop)."""
+    import trimesh
+
+    from o3drf_eval.datasets.replica import CLASS_INDEX_FILE, read_class_meshes
+    from o3drf_eval.export.files import mesh_path
+    from o3drf_eval.protocols.replica_eval import class_query
+
+    if (Path(folder) / CLASS_INDEX_FILE).is_file():
+        meshes = read_class_meshes(folder)
+        return {name: meshes.get(name) for name in names}
+    paths = {name: mesh_path(folder, class_query(name)) for name in names}
+    return {name: trimesh.load(path, force="mesh") if path.is_file() else None for name, path in paths.items()}
 
 
 def mesh_folder(method: str, protocol: MeshProtocol) -> str:

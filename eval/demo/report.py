@@ -78,6 +78,27 @@ def _latency_lines(method: str, latency: dict) -> list[str]:
     ]
 
 
+def _picture_lines(method: str, pictures: dict) -> list[str]:
+    """The method's pictures (``o3drf_eval.demo.pictures``), linked relative to the report."""
+    lines = [
+        f"### o3drf-{method}: pictures",
+        "",
+        f"All classes at view {pictures['view']} (each pixel in the colour of its most relevant class, where that "
+        "relevancy exceeds the threshold), and each protocol's meshes over the same view:",
+        "",
+        f"![o3drf-{method}: all classes]({pictures['composite']})",
+        "",
+    ]
+    for protocol, link in pictures["meshes"].items():
+        lines += [f"![o3drf-{method}: {protocol} meshes]({link})", ""]
+    lines += ["| class | view | RGB and relevancy |", "|---|---|---|"]
+    for name, entry in pictures["per_class"].items():
+        lines.append(f"| {name} | {entry['view']} | ![{name}]({entry['file']}) |")
+    if pictures["not_shown"]:
+        lines += ["", f"Not in the pictured views: {', '.join(pictures['not_shown'])}."]
+    return lines + [""]
+
+
 def write_report(report: dict, out: Path) -> None:
     lines = [
         f"# o3drf demo: synthetic {report['scene']} (seed {report['seed']})",
@@ -106,6 +127,8 @@ def write_report(report: dict, out: Path) -> None:
             lines += _instance_lines(method, method_part["instances"])
         if "find_ms" in method_part:
             lines += _latency_lines(method, method_part["find_ms"])
+        if "pictures" in method_part:
+            lines += _picture_lines(method, method_part["pictures"])
     lines += demo_eval2d.markdown_lines(report)  # nothing without --eval-2d
     lines += ["Timings (s): " + ", ".join(f"{k} {v}" for k, v in report["timings"].items())]
     write_text_atomic(out / "report.md", "\n".join(lines) + "\n")

@@ -87,3 +87,12 @@ class DataparserTransform:
 
     def to_dataparser(self, points: Float[np.ndarray, "N 3"]) -> Float[np.ndarray, "N 3"]:
         return to_dataparser_frame(points, self.transform, self.scale)
+
+    def camera_to_original(self, camera_to_world: Float[np.ndarray, "3 4"]) -> Float[np.ndarray, "3 4"]:
+        """A camera-to-world matrix of the model's frame in the original frame: the centre maps as a point, the
+        axes turn back by the transform's rotation (nerfstudio's dataparsers left-multiply the poses by it and
+        scale the centres only, so the axes keep unit length)."""
+        camera_to_world = np.asarray(camera_to_world, dtype=np.float64)
+        rotation = np.linalg.inv(_homogeneous(self.transform))[:3, :3]
+        centre = self.to_original(camera_to_world[None, :3, 3])[0]
+        return np.concatenate([rotation @ camera_to_world[:3, :3], centre[:, None]], axis=1)

@@ -420,6 +420,11 @@ class LoadedScene:
 
     def render_relevancy(self, camera, queries: Sequence[str]) -> np.ndarray:
         """[Q, H, W] float32 relevancy maps of ``queries`` at one camera."""
+        return self.render_view(camera, queries)[1]
+
+    def render_view(self, camera, queries: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+        """One render of a camera: its [H, W, 3] RGB in [0, 1] and the [Q, H, W] relevancy maps of ``queries``
+        (float32)."""
         import torch
 
         from o3drf_nerfstudio.queries import relevancy_maps
@@ -433,7 +438,8 @@ class LoadedScene:
                 outputs = self.model.get_outputs_for_camera(camera.to(self.model.device))
         finally:
             self.model.set_queries([])
-        return relevancy_maps(outputs, queries).float().cpu().numpy()
+        rgb = outputs["rgb"].float().clamp(0.0, 1.0).cpu().numpy()
+        return rgb, relevancy_maps(outputs, queries).float().cpu().numpy()
 
     def render_relevancy_at_image(self, image_name: str, queries: Sequence[str]) -> np.ndarray:
         return self.render_relevancy(self.camera_for_image(image_name), queries)

@@ -25,6 +25,21 @@ class MeshScene:
     """Per object name, the surface points the cameras see on it (what a perfect 3D query segments)."""
 
 
+def first_hits(
+    mesh: trimesh.Trimesh, camera_to_world: np.ndarray, directions: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The first surface of ``mesh`` along each pixel's ray of one camera (``directions``: its [H, W, 3] z-depth-1
+    ray directions in camera axes, ``view_directions``): the hit pixels' flat indices, the faces hit, their
+    z-depths."""
+    local = directions.reshape(-1, 3)
+    world = local @ camera_to_world[:, :3].T
+    unit = world / np.linalg.norm(world, axis=-1, keepdims=True)
+    origins = np.repeat(camera_to_world[:, 3][None], len(unit), axis=0)
+    locations, rays, triangles = mesh.ray.intersects_location(origins, unit, multiple_hits=False)
+    z = (locations - origins[rays]) @ -camera_to_world[:, 2]
+    return rays, triangles, z
+
+
 def render_scene(cameras: Cameras, objects: dict[str, trimesh.Trimesh], progress: bool = False) -> MeshScene:
     """The first surface along every pixel's ray (z-depth) and the object it belongs to, per camera."""
     names = list(objects)
@@ -36,12 +51,7 @@ def render_scene(cameras: Cameras, objects: dict[str, trimesh.Trimesh], progress
     depth = np.full((num, height, width), np.inf)
     hit_owner = np.full((num, height, width), -1)
     for camera in track(range(num), "casting the exact views", total=num, disable=not progress):
-        local = directions[camera].reshape(-1, 3)
-        world = local @ c2w[camera, :, :3].T
-        unit = world / np.linalg.norm(world, axis=-1, keepdims=True)
-        origins = np.repeat(c2w[camera, :, 3][None], len(unit), axis=0)
-        locations, rays, triangles = combined.ray.intersects_location(origins, unit, multiple_hits=False)
-        z = (locations - origins[rays]) @ -c2w[camera, :, 2]
+        rays, triangles, z = first_hits(combined, c2w[camera], directions[camera])
         depth.reshape(num, -1)[camera, rays] = z
         hit_owner.reshape(num, -1)[camera, rays] = owner[triangles]
     views = surfaces_from_depth(cameras, torch.as_tensor(depth, dtype=torch.float32))

@@ -37,7 +37,11 @@ def test_room_demo_from_a_relative_folder_and_export_from_another(tmp_path, monk
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
     monkeypatch.chdir(tmp_path / "a")
-    report = run(DemoArgs(scene="room", out=Path("demo_out"), num_views=16, width=32, height=18, splat=False, **TINY))
+    report = run(
+        DemoArgs(
+            scene="room", out=Path("demo_out"), num_views=16, width=32, height=18, splat=False, picture_width=64, **TINY
+        )
+    )
     out = tmp_path / "a" / "demo_out"
     on_disk = json.loads((out / "report.json").read_text())
     assert on_disk == json.loads(json.dumps(report)) and on_disk["scene"] == "room"
@@ -58,12 +62,11 @@ def test_room_demo_from_a_relative_folder_and_export_from_another(tmp_path, monk
     markdown = (out / "report.md").read_text()
     assert "synthetic room" in markdown and "Surface pool:" in markdown and "| wall-plug |" in markdown
     assert "### o3drf-nerf: instances" in markdown and "| chair | 2 |" in markdown
-    assert [Path(p).name for p in on_disk["relevancy_maps"]] == [
-        "relevancy_wall.png",
-        "relevancy_floor.png",
-        "relevancy_table.png",
-    ]
-    assert all(Image.open(p).size == (32, 18) for p in on_disk["relevancy_maps"])
+    shown = nerf["pictures"]  # at --picture-width 64: 32 x 18 twice
+    assert set(shown["per_class"]) | set(shown["not_shown"]) == set(CLASS_NAMES)
+    assert all(Image.open(out / e["file"]).size == (64 + 2 + 64, 18 + 36) for e in shown["per_class"].values())
+    for link in (shown["composite"], shown["meshes"]["poisson"], shown["meshes"]["volumetric"]):
+        assert f"]({link})" in markdown and Image.open(out / link).size[0] == 64
 
     # The run was trained with replica-data on the room; its saved config names only absolute paths.
     config_path = Path(on_disk["config"])
@@ -78,6 +81,10 @@ def test_room_demo_from_a_relative_folder_and_export_from_another(tmp_path, monk
     assert again["nerf"]["protocols"] == report["nerf"]["protocols"]
     assert again["nerf"]["surface"] == report["nerf"]["surface"]
     assert again["nerf"]["instances"] == report["nerf"]["instances"]
+    scored = tmp_path / "b" / "scored"  # the segment half's pictures linked from there, the meshes' written there
+    for entry in again["nerf"]["pictures"]["per_class"].values():
+        assert (scored / entry["file"]).resolve().parent == out / "pictures"
+    assert (scored / again["nerf"]["pictures"]["meshes"]["poisson"]).is_file()
 
     # From another working directory the run loads and exports.
     from o3drf_eval.export.loaded_scene import ExportArgs, main
@@ -210,13 +217,7 @@ def test_the_segment_half_runs_without_open3d_libigl_or_embree(room: Path, tmp_p
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
-    assert sorted(p.name for p in out.iterdir()) == [
-        "relevancy_floor.png",
-        "relevancy_table.png",
-        "relevancy_wall.png",
-        "segments.json",
-        "segments_nerf.npz",
-    ]
+    assert sorted(p.name for p in out.iterdir()) == ["pictures", "segments.json", "segments_nerf.npz"]
     stage = json.loads((out / "segments.json").read_text())
     assert stage["scene_dir"] == str(room) and Path(stage["config"]).is_relative_to(tmp_path / "runs")
     assert sorted(load_segments(out / "segments_nerf.npz").parts) == sorted(class_query(n) for n in CLASS_NAMES)

@@ -75,12 +75,15 @@ def test_short_demo_writes_a_valid_report(tmp_path):
         "load",
         "query",
         "find_latency",
-        "relevancy_maps",
+        "pictures",
         "splat_train",
         "splat_query",
         "splat_find_latency",
+        "splat_pictures",
         "mesh_score",
+        "mesh_pictures",
         "splat_mesh_score",
+        "splat_mesh_pictures",
         "relevancy_2d",
     }
     assert timings == set(on_disk["timings"])
@@ -97,9 +100,20 @@ def test_short_demo_writes_a_valid_report(tmp_path):
     assert markdown.count("| class | true | instances | found | extra |") == 2
     assert markdown.count('`find("') == 2
     assert markdown.index("(the paper's protocol)") < markdown.index("volumetric: the carved occupancy")
-    assert len(on_disk["relevancy_maps"]) == 3
-    for png in on_disk["relevancy_maps"]:
-        assert Image.open(png).size == (32, 24)
+    # The pictures, linked from report.md: per class RGB | relevancy at 320 x 240 (32 x 24 ten times), the composite
+    # and each protocol's meshes over its view.
+    for method in ("nerf", "splat"):
+        shown = on_disk[method]["pictures"]
+        assert set(shown["per_class"]) | set(shown["not_shown"]) == evaluated
+        links = [e["file"] for e in shown["per_class"].values()] + [shown["composite"], *shown["meshes"].values()]
+        assert list(shown["meshes"]) == ["poisson", "volumetric"]
+        for link in links:
+            assert f"]({link})" in markdown
+        for entry in shown["per_class"].values():
+            assert Image.open(out / entry["file"]).size == (320 + 2 + 320, 18 + 240)
+        for link in (shown["composite"], *shown["meshes"].values()):
+            width, height = Image.open(out / link).size
+            assert width == 320 and height > 18 + 240
     # --eval-2d: both methods' relevancy at the held-out view, scored as computed here from the saved maps.
     for method in ("nerf", "splat"):
         part = on_disk["eval_2d"][method]
@@ -124,13 +138,13 @@ def test_the_demos_volume_defaults_are_the_evaluators() -> None:
 @pytest.mark.slow
 def test_a_scoring_half_that_dies_says_how_to_finish(tmp_path):
     """The score half runs in a process of its own; when it ends without a report the command says so and how to
-    finish from the saved segments (here its stage record lacks every method's entry, so it raises)."""
+    finish from the saved segments (here its stage record lacks the run's config, so it raises a KeyError)."""
     from o3drf_eval.demo.cli import ScoringStopped, score_in_own_process
 
     out = tmp_path / "out"
     out.mkdir()
     (out / "report.json").write_text("{}")  # a previous run's report must not pass for this one's
-    stage = {"timings": {}, "scene": "tabletop", "seed": 0, "device": "cpu", "steps": 1, "config": {}}
+    stage = {"timings": {}, "scene": "tabletop", "seed": 0, "device": "cpu", "steps": 1}
     with pytest.raises(ScoringStopped, match=r"exit code 1\b.*finish with o3drf-demo --score-only .*--out"):
         score_in_own_process(stage, out, tmp_path / "no_scene", DemoArgs(out=out), out)
     assert not (out / "report.json").exists()
