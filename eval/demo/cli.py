@@ -1,11 +1,11 @@
 """``o3drf-demo``: the whole product on an embedded synthetic scene, offline, end to end.
 
 Two halves, one code path. The first (``segment``) generates (or reuses) the scene, trains o3drf-nerf with the
-label backends (and o3drf-splat from it), queries every evaluated class in 3D, renders relevancy maps of one
-view and saves each method's segmented points (``o3drf_eval.export.segments``) with ``segments.json``. The second
-(``score``) meshes those points, scores each class against its ground truth by volume F1 and its instances
-against the true instances (``instance_eval``), and writes
-``report.json`` / ``report.md``. ``--segment-only`` stops after the first half (it needs no open3d or
+label backends (and o3drf-splat from it), queries every evaluated class in 3D, renders each method's pictures
+(``o3drf_eval.demo.pictures``) and saves its segmented points (``o3drf_eval.export.segments``) with
+``segments.json``. The second (``score``) meshes those points, scores each class against its ground truth by volume
+F1 and its instances against the true instances (``instance_eval``), paints the meshes over the pictured view, and
+writes ``report.json`` / ``report.md``. ``--segment-only`` stops after the first half (it needs no open3d or
 libigl), ``--score-only <folder>`` runs the second on such a folder. ``--scene room``
 trains through ``replica-data`` and scores as ``o3drf-eval replica`` does (``o3drf_eval.demo.room``), with the room's
 geometry in the report.
