@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 from jaxtyping import Bool, Float, UInt8
 
-from o3drf_eval.protocols.relevancy_pictures import GAP_GREY, GAP_PX, save_png, turbo
+from o3drf_eval.protocols.relevancy_pictures import save_png, side_by_side, turbo
 
 LOGGER = logging.getLogger(__name__)
 
@@ -104,11 +104,6 @@ def captioned(image: UInt8[np.ndarray, "H W 3"], text: str) -> UInt8[np.ndarray,
     strip = Image.new("RGB", (image.shape[1], CAPTION_PX))
     ImageDraw.Draw(strip).text((4, 2), text, fill=(255, 255, 255), font=ImageFont.load_default(size=13))
     return np.concatenate([np.asarray(strip), image], axis=0)
-
-
-def side_by_side(left: UInt8[np.ndarray, "H W 3"], right: UInt8[np.ndarray, "H W 3"]) -> UInt8[np.ndarray, "H W2 3"]:
-    gap = np.tile(np.asarray(GAP_GREY, dtype=np.uint8), (left.shape[0], GAP_PX, 1))
-    return np.concatenate([left, gap, right], axis=1)
 
 
 def class_panel(

@@ -40,12 +40,17 @@ def outcome_image(prediction: Bool[np.ndarray, "H W"], truth: Bool[np.ndarray, "
     return image
 
 
+def side_by_side(left: UInt8[np.ndarray, "H W 3"], right: UInt8[np.ndarray, "H W 3"]) -> UInt8[np.ndarray, "H W2 3"]:
+    """Two pictures of one height, a grey column of ``GAP_PX`` between them."""
+    gap = np.tile(np.asarray(GAP_GREY, dtype=np.uint8), (left.shape[0], GAP_PX, 1))
+    return np.concatenate([left, gap, right], axis=1)
+
+
 def relevancy_picture(
     relevancy: Float[np.ndarray, "H W"], truth: Bool[np.ndarray, "H W"], threshold: float
 ) -> UInt8[np.ndarray, "H W2 3"]:
     """The map and its outcome at ``threshold`` (strictly above it is the prediction, as the metrics count it)."""
-    gap = np.tile(np.asarray(GAP_GREY, dtype=np.uint8), (truth.shape[0], GAP_PX, 1))
-    return np.concatenate([turbo(relevancy), gap, outcome_image(relevancy > threshold, truth)], axis=1)
+    return side_by_side(turbo(relevancy), outcome_image(relevancy > threshold, truth))
 
 
 def save_png(path: Path, image: UInt8[np.ndarray, "H W 3"]) -> Path:
