@@ -100,8 +100,9 @@ def random_scene(n: int, width: int, height: int, cameras: int, seed: int, devic
     )
 
 
-def render_reference(scene: Scene, colors: torch.Tensor, backgrounds: torch.Tensor | None):
-    return rasterize_reference(
+def positional(scene: Scene, colors: torch.Tensor) -> tuple:
+    """The arguments that gsplat's ``rasterization`` and ``rasterize_reference`` both take first, in their order."""
+    return (
         scene.means,
         scene.quats,
         scene.scales,
@@ -111,6 +112,12 @@ def render_reference(scene: Scene, colors: torch.Tensor, backgrounds: torch.Tens
         scene.Ks,
         scene.width,
         scene.height,
+    )
+
+
+def render_reference(scene: Scene, colors: torch.Tensor, backgrounds: torch.Tensor | None):
+    return rasterize_reference(
+        *positional(scene, colors),
         near_plane=GSPLAT_SETTINGS["near_plane"],
         far_plane=GSPLAT_SETTINGS["far_plane"],
         backgrounds=backgrounds,
@@ -123,15 +130,7 @@ def render_gsplat(scene: Scene, colors: torch.Tensor, backgrounds: torch.Tensor 
     from gsplat import rasterization
 
     return rasterization(
-        scene.means,
-        scene.quats,
-        scene.scales,
-        scene.opacities,
-        colors,
-        scene.viewmats,
-        scene.Ks,
-        scene.width,
-        scene.height,
+        *positional(scene, colors),
         backgrounds=backgrounds,
         **GSPLAT_SETTINGS,
     )
