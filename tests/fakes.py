@@ -49,3 +49,32 @@ class FakeNerfModel:
 
     def collider(self, ray_bundle):
         return ray_bundle
+
+
+class SegmentManyFake:
+    """``LoadedScene.segment_many`` with the real parameters (``assert_same_parameters`` keeps them so), for fakes of
+    a loaded run: it records each call as (queries, threshold, num_points, num_rays, seed, cleanup) in ``calls``,
+    the last ``crop`` and ``volume``, and answers from the subclass's ``answer``."""
+
+    calls: list
+    crop = None
+    volume = None
+
+    def segment_many(
+        self,
+        queries,
+        threshold=None,
+        num_points=30000,
+        num_rays=1 << 20,
+        seed=0,
+        mesh=True,
+        cleanup=True,
+        crop=None,
+        volume=None,
+    ):
+        self.calls.append((list(queries), threshold, num_points, num_rays, seed, cleanup))
+        self.crop, self.volume = crop, volume
+        return {query: self.answer(query, threshold) for query in queries}
+
+    def answer(self, query: str, threshold):
+        raise NotImplementedError

@@ -21,7 +21,7 @@ from o3drf_eval.export.loaded_scene import ExportArgs, Segmented, read_run_confi
 from o3drf_eval.export.meshing import read_points_ply
 from o3drf_eval.export.volumes import DatasetVolume, load_volume, volume_mesh
 from o3drf_eval.inputs import MissingInputError
-from tests.fakes import assert_same_parameters
+from tests.fakes import SegmentManyFake, assert_same_parameters
 from tests.flag_refusals import SEGMENTATION_REFUSALS
 
 
@@ -34,7 +34,7 @@ def segmented(query: str, num_points: int, with_mesh: bool = True, threshold: fl
     )
 
 
-class FakeScene:
+class FakeScene(SegmentManyFake):
     """Stands in for a loaded run: known segmentation results per query."""
 
     method = "nerf"
@@ -43,22 +43,8 @@ class FakeScene:
         self.results = results
         self.calls: list = []
 
-    def segment_many(
-        self,
-        queries,
-        threshold=None,
-        num_points=30000,
-        num_rays=1 << 20,
-        seed=0,
-        mesh=True,
-        cleanup=True,
-        crop=None,
-        volume=None,
-    ):
-        self.calls.append((list(queries), threshold, num_points, num_rays, seed, cleanup))
-        self.crop = crop
-        self.volume = volume
-        return {query: self.carved(self.results[query]) if volume else self.results[query] for query in queries}
+    def answer(self, query: str, threshold) -> Segmented:
+        return self.carved(self.results[query]) if self.volume else self.results[query]
 
     @staticmethod
     def carved(part: Segmented) -> Segmented:

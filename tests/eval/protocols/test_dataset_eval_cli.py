@@ -20,7 +20,7 @@ from o3drf_eval.protocols import eval2d, replica_eval
 from o3drf_eval.protocols.cli import COMMANDS
 from tests.eval.datasets.test_datasets_2d import lerf_label, write_lerf_fixture, write_ovs3d_fixture
 from tests.eval.datasets.test_datasets_replica import write_semantic_ply
-from tests.fakes import assert_same_parameters
+from tests.fakes import SegmentManyFake, assert_same_parameters
 from tests.flag_refusals import SEGMENTATION_REFUSALS
 
 PITCH, RADIUS = 0.02, 0.02
@@ -42,7 +42,7 @@ def segmented(query: str, mesh: trimesh.Trimesh | None, threshold: float, num_po
 
 
 @dataclass
-class FakeScene:
+class FakeScene(SegmentManyFake):
     """Stands in for o3drf_eval.export.loaded_scene.LoadedScene: known meshes per query (None: too few points for a
     mesh),
     known relevancy per image. Its methods take the real ones' arguments and return the real result types."""
@@ -53,20 +53,8 @@ class FakeScene:
     default_threshold: float = 0.55
     calls: list = field(default_factory=list)
 
-    def segment_many(
-        self,
-        queries,
-        threshold=None,
-        num_points=30000,
-        num_rays=1 << 20,
-        seed=0,
-        mesh=True,
-        cleanup=True,
-        crop=None,
-        volume=None,
-    ):
-        self.calls.append((list(queries), threshold, num_points, num_rays, seed, cleanup))
-        return {query: segmented(query, self.meshes[query], threshold, num_points=5) for query in queries}
+    def answer(self, query: str, threshold) -> Segmented:
+        return segmented(query, self.meshes[query], threshold, num_points=5)
 
     def render_relevancy_at_image(self, image_name, queries):
         self.calls.append((image_name, list(queries)))
