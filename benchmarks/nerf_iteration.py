@@ -32,7 +32,7 @@ from nerfstudio.engine.optimizers import AdamOptimizerConfig, Optimizers
 from nerfstudio.models.nerfacto import NerfactoModelConfig
 
 from benchmarks import _timing
-from o3drf_nerfstudio.o3drf_config import o3drf_nerf_config
+from o3drf_nerfstudio.o3drf_config import o3drf_nerf_config, proposal_networks
 from o3drf_nerfstudio.offline import deferred_lpips
 from o3drf_nerfstudio.widths import METADATA_KEY, widths_metadata
 
@@ -48,10 +48,7 @@ SMOKE_SIZES = dict(
     hidden_dim_color=16,
     num_proposal_samples_per_ray=(16, 8),
     num_nerf_samples_per_ray=8,
-    proposal_net_args_list=[
-        {"hidden_dim": 8, "log2_hashmap_size": 10, "num_levels": 2, "max_res": 32, "use_linear": False},
-        {"hidden_dim": 8, "log2_hashmap_size": 10, "num_levels": 2, "max_res": 64, "use_linear": False},
-    ],
+    proposal_net_args_list=proposal_networks(hidden_dim=8, log2_hashmap_size=10, num_levels=2, max_res=(32, 64)),
 )
 SMOKE_LANGUAGE_SIZES = dict(
     language_num_levels=4,
