@@ -272,18 +272,7 @@ def invariant_checks(device: str) -> list[tuple[str, float, float]]:
     subset, _, _ = render_reference(scene, colors[:, 2:5].contiguous(), None)
     checks.append(("channels are independent", float((subset - base_colors[..., 2:5]).abs().max()), 1e-6))
 
-    chunked, _, _ = rasterize_reference(
-        scene.means,
-        scene.quats,
-        scene.scales,
-        scene.opacities,
-        colors,
-        scene.viewmats,
-        scene.Ks,
-        scene.width,
-        scene.height,
-        chunk_elements=100,
-    )
+    chunked, _, _ = rasterize_reference(*positional(scene, colors), chunk_elements=100)
     checks.append(("chunk size does not matter", float((chunked - base_colors).abs().max()), 1e-6))
     return checks
 
